@@ -1,0 +1,1 @@
+"""Developer tools run by `./mocap` (not part of the built extension)."""
