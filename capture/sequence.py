@@ -1,0 +1,298 @@
+"""A capture sequence on disk: calibration, per-camera frames (images or video), masks, depth.
+
+Layout (see capture/README.md)::
+
+    SEQ/calibration.toml                 # or SEQ/intrinsics.yml + SEQ/extrinsics.yml (OpenCV)
+    SEQ/videos/<cam>.<mp4|avi|mov|mkv>   # or SEQ/images/<cam>/<frame>.<png|jpg>
+    SEQ/masks/<cam>/<frame>.png          # optional silhouettes, non-zero = person
+    SEQ/depth/<cam>/<frame>.png          # optional depth, 16-bit millimetres
+    SEQ/background/<cam>.<png|jpg>       # optional clean plate (the scene without the person)
+    SEQ/capture.toml                     # optional capture parameters (observations.Params)
+    SEQ/init.json                        # optional initialisation (used by tracking)
+
+`open` checks the whole layout (camera names, frame counts, image sizes, complete files)
+before anything is computed, and raises `InputError` naming the offending file.
+"""
+
+import glob
+import io
+import os
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from . import calibration
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv")
+
+
+# ----------------------------------------------------------------------------- reading files
+
+
+def check_complete(path):
+    """Raise `InputError` when a PNG or JPEG file is missing, empty or cut short."""
+    try:
+        size = os.path.getsize(path)
+        with io.open(path, "rb") as f:
+            head = f.read(8)
+            f.seek(max(0, size - 32))
+            tail = f.read()
+    except OSError as err:
+        raise InputError(f"cannot read {path}: {err.strerror}", path=path) from None
+    if head.startswith(b"\x89PNG"):
+        if b"IEND" not in tail:
+            raise InputError(f"{path}: truncated PNG (no IEND chunk)", path=path)
+    elif head.startswith(b"\xff\xd8"):
+        if b"\xff\xd9" not in tail:
+            raise InputError(f"{path}: truncated JPEG (no end-of-image marker)", path=path)
+    elif size == 0:
+        raise InputError(f"{path}: empty file", path=path)
+
+
+def read_image(path, gray=False, unchanged=False):
+    """Read an image (BGR uint8, or gray; `unchanged` keeps depth and channels); `InputError` if bad."""
+    check_complete(path)
+    flags = cv2.IMREAD_UNCHANGED if unchanged else (cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+    image = cv2.imread(os.fspath(path), flags)
+    if image is None:
+        raise InputError(f"cannot decode image {path}", path=path)
+    return image
+
+
+def _files(folder, extensions):
+    return sorted(p for p in glob.glob(os.path.join(glob.escape(folder), "*"))
+                  if p.lower().endswith(extensions) and os.path.isfile(p))
+
+
+# ----------------------------------------------------------------------------- video
+
+
+class _Video:
+    """Sequential-friendly frame access to one video file."""
+
+    def __init__(self, path):
+        self.path = path
+        self.capture = cv2.VideoCapture(path)
+        if not self.capture.isOpened():
+            raise InputError(f"cannot open video {path} (unreadable or truncated)", path=path)
+        self.count = int(self.capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.fps = float(self.capture.get(cv2.CAP_PROP_FPS)) or None
+        self.next = 0
+        if self.count <= 0:
+            raise InputError(f"video {path} has no frames (unreadable or truncated)", path=path)
+        last = self.read(self.count - 1)         # a cut-short file cannot decode its last frame
+        self.size = (last.shape[1], last.shape[0])
+
+    def read(self, i):
+        if i != self.next:
+            self.capture.set(cv2.CAP_PROP_POS_FRAMES, i)
+        ok, frame = self.capture.read()
+        if not ok or frame is None:
+            raise InputError(f"video {self.path}: cannot decode frame {i} of {self.count} "
+                             "(unreadable or truncated)", path=self.path, frame=i)
+        self.next = i + 1
+        return frame
+
+
+# ----------------------------------------------------------------------------- the sequence
+
+
+@dataclass(eq=False)
+class Sequence:
+    """Frames of every calibrated camera.  Frame i of a camera is its i-th file in sorted order."""
+
+    path: str
+    rig: calibration.Rig
+    calibration_files: list
+    n_frames: int
+    images: dict                    # cam -> list of image paths, or None for a video camera
+    videos: dict                    # cam -> video path (cameras filmed as video)
+    masks: dict = field(default_factory=dict)        # cam -> list of mask paths
+    depths: dict = field(default_factory=dict)       # cam -> list of depth paths
+    backgrounds: dict = field(default_factory=dict)  # cam -> clean-plate path
+    fps: float = None
+    init_path: str = None
+    params_path: str = None
+    _open_videos: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def cameras(self):
+        """Camera names, in calibration order."""
+        return self.rig.names
+
+    def __len__(self):
+        return self.n_frames
+
+    def _check_frame(self, i):
+        if not 0 <= i < self.n_frames:
+            raise InputError(f"{self.path}: frame {i} out of range (the sequence has {self.n_frames} frames)",
+                             path=self.path, frame=i)
+
+    def image(self, cam, i):
+        """Frame `i` of camera `cam`: BGR uint8 (H, W, 3)."""
+        self._check_frame(i)
+        if cam in self.videos:
+            video = self._open_videos.get(cam)
+            if video is None:
+                video = self._open_videos[cam] = _Video(self.videos[cam])
+            return video.read(i)
+        return read_image(self.images[cam][i])
+
+    def mask(self, cam, i):
+        """The given silhouette of `cam` in frame `i` (bool, True = person), or None."""
+        self._check_frame(i)
+        if cam not in self.masks:
+            return None
+        return read_image(self.masks[cam][i], gray=True) > 0
+
+    def depth(self, cam, i):
+        """The depth image of `cam` in frame `i` in metres (float32, 0 = no depth), or None."""
+        self._check_frame(i)
+        if cam not in self.depths:
+            return None
+        path = self.depths[cam][i]
+        depth = read_image(path, unchanged=True)
+        if depth.dtype != np.uint16 or depth.ndim != 2:
+            raise InputError(f"{path}: depth must be a 16-bit single-channel PNG in millimetres", path=path)
+        return depth.astype(np.float32) * 0.001
+
+    def background(self, cam):
+        """The clean plate of `cam` (BGR uint8), or None."""
+        path = self.backgrounds.get(cam)
+        return None if path is None else read_image(path)
+
+    def frame_files(self, i):
+        """Every input file that frame `i` depends on (for cache keys)."""
+        files = list(self.calibration_files)
+        for cam in self.cameras:
+            files.append(self.videos[cam] if cam in self.videos else self.images[cam][i])
+            for table in (self.masks, self.depths):
+                if cam in table:
+                    files.append(table[cam][i])
+        return files
+
+
+def open(path):
+    """Open and check a sequence folder (layout in the module docstring)."""
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        raise InputError(f"sequence folder not found: {path}", path=path)
+    rig, calibration_files = _load_calibration(path)
+    names = rig.names
+    images_dir, videos_dir = os.path.join(path, "images"), os.path.join(path, "videos")
+    images, videos = {}, {}
+    for cam in names:
+        folder = os.path.join(images_dir, cam)
+        video_files = [p for p in _files(videos_dir, VIDEO_EXTENSIONS)
+                       if os.path.splitext(os.path.basename(p))[0] == cam] if os.path.isdir(videos_dir) else []
+        if os.path.isdir(folder):
+            images[cam] = _files(folder, IMAGE_EXTENSIONS)
+            if not images[cam]:
+                raise InputError(f"{folder}: no .png/.jpg images for camera {cam}", path=folder)
+        elif video_files:
+            videos[cam] = video_files[0]
+        else:
+            raise InputError(f"missing camera folder {folder} (or video {videos_dir}/{cam}.mp4) for camera "
+                             f"{cam!r} of {calibration_files[0]}", path=folder)
+    _check_no_stray_cameras(images_dir, names, calibration_files[0])
+    _check_no_stray_cameras(videos_dir, names, calibration_files[0], videos=True)
+
+    open_videos = {cam: _Video(p) for cam, p in videos.items()}
+    counts = {cam: len(files) for cam, files in images.items()}
+    counts.update({cam: v.count for cam, v in open_videos.items()})
+    if len(set(counts.values())) != 1:
+        detail = ", ".join(f"{cam}: {n}" for cam, n in counts.items())
+        raise InputError(f"{path}: cameras have different frame counts ({detail})", path=path)
+    n_frames = next(iter(counts.values()))
+
+    for cam in names:                      # sizes against the calibration, files complete
+        camera = rig[cam]
+        if cam in images:
+            for p in images[cam]:
+                check_complete(p)
+            first = read_image(images[cam][0])
+            size = (first.shape[1], first.shape[0])
+            where = images[cam][0]
+        else:
+            size, where = open_videos[cam].size, videos[cam]
+        if tuple(camera.size) != size:
+            raise InputError(f"{where}: image size {size[0]}x{size[1]} differs from the calibration's "
+                             f"{camera.size[0]}x{camera.size[1]} for camera {cam!r}", path=where)
+
+    masks = _optional_frames(path, "masks", names, n_frames, rig)
+    depths = _optional_frames(path, "depth", names, n_frames, rig)
+    backgrounds = {}
+    for cam in names:
+        plates = [p for p in _files(os.path.join(path, "background"), IMAGE_EXTENSIONS)
+                  if os.path.splitext(os.path.basename(p))[0] == cam]
+        if plates:
+            check_complete(plates[0])
+            backgrounds[cam] = plates[0]
+    fps = next((v.fps for v in open_videos.values() if v.fps), None) or rig.metadata.get("fps")
+    init = os.path.join(path, "init.json")
+    params = os.path.join(path, "capture.toml")
+    return Sequence(path=path, rig=rig, calibration_files=calibration_files, n_frames=n_frames,
+                    images=images, videos=videos, masks=masks, depths=depths, backgrounds=backgrounds,
+                    fps=float(fps) if fps else None, init_path=init if os.path.exists(init) else None,
+                    params_path=params if os.path.exists(params) else None, _open_videos=open_videos)
+
+
+def _load_calibration(path):
+    toml_path = os.path.join(path, "calibration.toml")
+    if os.path.exists(toml_path):
+        return calibration.load_toml(toml_path), [toml_path]
+    intrinsics, extrinsics = os.path.join(path, "intrinsics.yml"), os.path.join(path, "extrinsics.yml")
+    if os.path.exists(intrinsics) and os.path.exists(extrinsics):
+        rig = calibration.load_opencv(intrinsics, extrinsics, size=_first_image_size(path))
+        return rig, [intrinsics, extrinsics]
+    raise InputError(f"{path}: no calibration.toml (or intrinsics.yml + extrinsics.yml)", path=toml_path)
+
+
+def _first_image_size(path):
+    """Size of the 'left' camera's first frame (OpenCV YAML files do not store it)."""
+    for folder in (os.path.join(path, "images", "left"),):
+        files = _files(folder, IMAGE_EXTENSIONS)
+        if files:
+            image = read_image(files[0])
+            return image.shape[1], image.shape[0]
+    return None
+
+
+def _check_no_stray_cameras(folder, names, calibration_path, videos=False):
+    if not os.path.isdir(folder):
+        return
+    if videos:
+        found = {os.path.splitext(os.path.basename(p))[0] for p in _files(folder, VIDEO_EXTENSIONS)}
+    else:
+        found = {d for d in os.listdir(folder) if os.path.isdir(os.path.join(folder, d))}
+    stray = sorted(found - set(names))
+    if stray:
+        raise InputError(f"{folder}: camera(s) {', '.join(stray)} are not in {calibration_path} "
+                         f"(its cameras: {', '.join(names)}); camera names must match", path=folder)
+
+
+def _optional_frames(path, kind, names, n_frames, rig):
+    """masks/<cam>/ or depth/<cam>/ files, checked against the frame count and image size."""
+    root = os.path.join(path, kind)
+    if not os.path.isdir(root):
+        return {}
+    _check_no_stray_cameras(root, names, "the calibration")
+    found = {}
+    for cam in names:
+        folder = os.path.join(root, cam)
+        if not os.path.isdir(folder):
+            continue
+        files = _files(folder, (".png",))
+        if len(files) != n_frames:
+            raise InputError(f"{folder}: {len(files)} {kind} files for {n_frames} frames", path=folder)
+        for p in files:
+            check_complete(p)
+        first = read_image(files[0], unchanged=True)
+        if (first.shape[1], first.shape[0]) != tuple(rig[cam].size):
+            raise InputError(f"{files[0]}: size {first.shape[1]}x{first.shape[0]} differs from camera "
+                             f"{cam!r}'s {rig[cam].size[0]}x{rig[cam].size[1]}", path=files[0])
+        found[cam] = files
+    return found
