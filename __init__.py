@@ -19,7 +19,8 @@ def _configure_numba_cache():
 
     import bpy
 
-    if "numba" in sys.modules:
+    if "numba" in sys.modules or not __package__.startswith("bl_ext."):
+        # Too late, or loaded from a checkout by ./mocap, which sets NUMBA_CACHE_DIR itself.
         return
     path = bpy.utils.extension_path_user(__package__, path="numba_cache", create=True)
     os.environ["NUMBA_CACHE_DIR"] = path

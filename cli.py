@@ -102,7 +102,10 @@ def main(argv=None, in_blender=False):
 
 def blender_command(argv):
     """Entry point for `bpy.utils.register_cli_command('mocap', ...)`."""
-    return main(list(argv), in_blender=True)
+    try:
+        return main(list(argv), in_blender=True)
+    except SystemExit as exit_:  # argparse's --help and usage errors
+        return exit_.code if isinstance(exit_.code, int) else 1
 
 
 if __name__ == "__main__":
