@@ -119,7 +119,7 @@ def _views_from_list(path, names):
 
 
 def detect(gray, board):
-    """Board corners in one image: (object points (N, 3) float32, image points (N, 2) float32, ids) or None."""
+    """Board corners in one image: (object points (N, 3), image points (N, 2), corner ids) or None."""
     charuco = board.charuco()
     if charuco is None:
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE

@@ -251,7 +251,7 @@ def _toml_key(key):
 def save(rig, path):
     """Write `rig` as an Anipose / Pose2Sim ``calibration.toml`` (atomically)."""
     lines = []
-    for i, camera in enumerate(rig.cameras):
+    for camera in rig.cameras:
         lines += [f"[{_toml_key(camera.name)}]",
                   f"name = {_toml_value(camera.name)}",
                   f"size = {_toml_value(list(camera.size))}",

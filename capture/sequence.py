@@ -187,7 +187,7 @@ def open(path):
     for cam in names:
         folder = os.path.join(images_dir, cam)
         video_files = [p for p in _files(videos_dir, VIDEO_EXTENSIONS)
-                       if os.path.splitext(os.path.basename(p))[0] == cam] if os.path.isdir(videos_dir) else []
+                       if os.path.splitext(os.path.basename(p))[0] == cam]
         if os.path.isdir(folder):
             images[cam] = _files(folder, IMAGE_EXTENSIONS)
             if not images[cam]:

@@ -1,0 +1,418 @@
+"""Per-frame observations (paper §3.3, §3.4): foreground 3-D points and silhouette rays.
+
+``frame_observations(seq, i, params)`` returns an `Observations` for frame `i` of a
+`sequence.Sequence`: stereo points of every pair (and depth-camera points) with their colour
+and source, restricted to the foreground (foreground.py) and subsampled to
+``params.target_points``, plus the silhouette rays of every camera with a mask (given, or
+from background subtraction).  Results are cached on disk, keyed by the input files (path,
+size, modification time) and the parameters, so a rerun is instant.
+"""
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import struct
+import tomllib
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..progress import call
+from . import foreground, stereo
+from .silhouette import Rays, silhouette_rays
+
+CACHE_VERSION = 1
+
+
+@dataclass
+class Params:
+    """Capture parameters; any of them can be set in ``SEQ/capture.toml``."""
+
+    pairs: list = None                 # [[left, right], ...]; None: choose (stereo.choose_pairs)
+    max_pair_angle: float = 40.0       # degrees between viewing directions of a pair
+    volume: list = None                # working volume [[x0, y0, z0], [x1, y1, z1]] (world, metres)
+    depth_range: list = None           # [near, far] metres; None: from the volume (else 1-8 m)
+    block_size: int = None             # SGBM block; None: from the resolution
+    target_points: int = 3000          # points per frame after subsampling (paper: 2,000-4,000)
+    rays_per_camera: int = 200         # silhouette rays per camera per frame
+    background: str = "auto"           # "auto" (clean plate, else median), "none"
+    background_frames: int = 25        # frames sampled for the median background
+    min_background_frames: int = 8     # fewer frames than this: no median background
+    background_threshold: float = 30.0 # colour difference (0-255) that makes a pixel foreground
+    background_disparity: float = 1.0  # foreground must be this many pixels closer than the background
+    floor: object = "auto"             # "auto" (RANSAC), "none", or [a, b, c, d]: a x + b y + c z + d = 0
+    floor_margin: float = 0.03         # metres above the floor that still count as floor
+    erode: int = 1                     # pixels trimmed off the mask edge before taking stereo points
+    seed: int = 0
+
+    @classmethod
+    def load(cls, path):
+        """Defaults overridden by the keys of a TOML file (unknown keys are an error)."""
+        try:
+            with io.open(path, "rb") as f:
+                data = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise InputError(f"{path}: cannot read capture parameters ({err})", path=path) from None
+        return cls.from_dict(data, path)
+
+    @classmethod
+    def from_dict(cls, data, where="parameters"):
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"{where}: unknown capture parameter(s) {', '.join(unknown)}; "
+                             f"known: {', '.join(sorted(known))}", path=where)
+        return cls(**data)
+
+    def key(self):
+        return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+
+
+@dataclass
+class Observations:
+    """What the solver fits in one frame (world frame, metres)."""
+
+    frame: int
+    points: np.ndarray                 # (N, 3) float64 stereo / depth points (Eq. 15 attractors)
+    colours: np.ndarray                # (N, 3) uint8 RGB
+    source_pair: np.ndarray            # (N,) int16 index into `sources`
+    sources: list                      # e.g. ["left-right", "depth:kinect"]
+    rays: dict                         # camera name -> silhouette.Rays (Eq. 16)
+    flags: list = field(default_factory=list)   # e.g. "no_points", "no_silhouettes"
+    normals: np.ndarray = None         # (N, 3) or None (not estimated)
+
+    @property
+    def empty(self):
+        return len(self.points) == 0
+
+    def save(self, path):
+        """Write as .npz, atomically (a crash never leaves a partial file)."""
+        arrays = dict(frame=np.int64(self.frame), points=self.points, colours=self.colours,
+                      source_pair=self.source_pair, sources=np.array(self.sources, dtype=str),
+                      flags=np.array(self.flags, dtype=str), ray_cameras=np.array(list(self.rays), dtype=str))
+        if self.normals is not None:
+            arrays["normals"] = self.normals
+        for k, r in enumerate(self.rays.values()):
+            arrays[f"ray{k}_origins"], arrays[f"ray{k}_directions"] = r.origins, r.directions
+            arrays[f"ray{k}_pixels"] = r.pixels
+        _atomic(path, lambda f: np.savez(f, **arrays))
+
+    @classmethod
+    def load(cls, path):
+        with np.load(path, allow_pickle=False) as z:
+            rays = {str(cam): Rays(z[f"ray{k}_origins"], z[f"ray{k}_directions"], z[f"ray{k}_pixels"])
+                    for k, cam in enumerate(z["ray_cameras"])}
+            return cls(frame=int(z["frame"]), points=z["points"], colours=z["colours"],
+                       source_pair=z["source_pair"], sources=[str(s) for s in z["sources"]], rays=rays,
+                       flags=[str(s) for s in z["flags"]],
+                       normals=z["normals"] if "normals" in z.files else None)
+
+
+def _atomic(path, write):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        with io.open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+# ----------------------------------------------------------------------------- the extractor
+
+
+class Extractor:
+    """Everything computed once per sequence: stereo pairs, background model, floor."""
+
+    def __init__(self, seq, params):
+        self.seq, self.params = seq, params
+        rig = seq.rig
+        names = stereo.choose_pairs(rig, params.max_pair_angle, params.pairs)
+        for a, b in names:
+            for cam in (a, b):
+                if cam not in rig.names:
+                    raise InputError(f"stereo pair {a}-{b}: no camera {cam!r} in the calibration "
+                                     f"({', '.join(rig.names)})", path=seq.calibration_files[0])
+        self.pairs = []
+        for a, b in names:
+            depth_range = params.depth_range or stereo.depth_range_of([rig[a], rig[b]], params.volume)
+            self.pairs.append(stereo.rectify_pair(rig[a], rig[b], depth_range, params.block_size))
+        self.sources = [p.name for p in self.pairs] + [f"depth:{cam}" for cam in seq.depths]
+        self.backgrounds = self._background_images()
+        self.background_disparity = {}
+        self.floor = self._floor()
+        self._pixels = {}
+
+    # -- background model
+    def _background_images(self):
+        """cam -> static-background image (clean plate, else median of sampled frames) or None."""
+        seq, params = self.seq, self.params
+        if params.background == "none":
+            return {}
+        backgrounds = {}
+        for cam in seq.cameras:
+            plate = seq.background(cam)
+            if plate is not None:
+                backgrounds[cam] = plate
+            elif len(seq) >= params.min_background_frames:
+                frames = background_frames(len(seq), params.background_frames)
+                backgrounds[cam] = foreground.median_background([seq.image(cam, i) for i in frames])
+        return backgrounds
+
+    def _background_points(self):
+        """Stereo of the background images: per-pair disparity (kept) and world points (for the floor)."""
+        points = []
+        for pair in self.pairs:
+            left, right = (self.backgrounds.get(c.name) for c in (pair.left, pair.right))
+            if left is None or right is None:
+                continue
+            d = pair.disparity(*pair.rectify(left, right))
+            self.background_disparity[pair.name] = d
+            v, u = np.nonzero(np.isfinite(d))
+            points.append(pair.reproject(u, v, d[v, u]))
+        return np.concatenate(points) if points else np.zeros((0, 3))
+
+    def _floor(self):
+        """The floor plane: given, or RANSAC in the background's points (None: no floor removal)."""
+        floor = self.params.floor
+        points = self._background_points()
+        if isinstance(floor, (list, tuple)):
+            n = np.asarray(floor[:3], float)
+            scale = np.linalg.norm(n) * (1.0 if n @ self._up() > 0 else -1.0)    # normal up
+            return foreground.Plane(n / scale, float(floor[3]) / scale)
+        if floor != "auto" or not len(points):
+            return None
+        points = points[foreground.inside_volume(points, self.params.volume)]
+        return foreground.detect_floor(points, self._up(), seed=self.params.seed)
+
+    def _up(self):
+        up = np.mean([c.up for c in self.seq.rig], axis=0)
+        return up / np.linalg.norm(up)
+
+    # -- one frame
+    def person_mask(self, cam, image, i):
+        """The person's mask in camera `cam` (given, else background subtraction), or None."""
+        mask = self.seq.mask(cam, i)
+        if mask is None and cam in self.backgrounds:
+            mask = foreground.difference_mask(image, self.backgrounds[cam], self.params.background_threshold)
+        return mask
+
+    def frame(self, i):
+        seq, params = self.seq, self.params
+        used = {c.name for p in self.pairs for c in (p.left, p.right)} | set(seq.depths)
+        images, masks = {}, {}
+        for cam in seq.cameras:
+            if cam in used or cam in seq.masks or cam in self.backgrounds:
+                images[cam] = seq.image(cam, i)
+                masks[cam] = self.person_mask(cam, images[cam], i)
+        points, colours, sources = [], [], []
+        for k, pair in enumerate(self.pairs):
+            X, rgb = self._pair_points(pair, images[pair.left.name], images[pair.right.name],
+                                       masks[pair.left.name])
+            points.append(X)
+            colours.append(rgb)
+            sources.append(np.full(len(X), k, np.int16))
+        for k, cam in enumerate(seq.depths, start=len(self.pairs)):
+            X, rgb = self._depth_points(cam, i, images[cam], masks[cam])
+            points.append(X)
+            colours.append(rgb)
+            sources.append(np.full(len(X), k, np.int16))
+        points = np.concatenate(points) if points else np.zeros((0, 3))
+        colours = np.concatenate(colours) if colours else np.zeros((0, 3), np.uint8)
+        sources = np.concatenate(sources) if sources else np.zeros(0, np.int16)
+        keep = foreground.inside_volume(points, params.volume)
+        floor = self.floor
+        if floor is None and params.floor == "auto" and not self.backgrounds and len(points):
+            floor = foreground.detect_floor(points, self._up(), seed=params.seed)
+        keep &= foreground.above_floor(points, floor, params.floor_margin)
+        points, colours, sources = points[keep], colours[keep], sources[keep]
+        if len(points) > params.target_points:
+            rng = np.random.default_rng((params.seed, i))
+            pick = np.sort(rng.choice(len(points), params.target_points, replace=False))
+            points, colours, sources = points[pick], colours[pick], sources[pick]
+        rays = {cam: silhouette_rays(seq.rig[cam], m, params.rays_per_camera)
+                for cam, m in masks.items() if m is not None}
+        flags = []
+        if len(points) == 0:
+            flags.append("no_points")
+        if not rays:
+            flags.append("no_silhouettes")
+        if not self.pairs and not seq.depths:
+            flags.append("no_stereo_pairs")
+        if not self.backgrounds and not seq.masks:
+            flags.append("no_background_model")
+        return Observations(frame=i, points=points.astype(np.float64), colours=colours.astype(np.uint8),
+                            source_pair=sources, sources=list(self.sources), rays=rays, flags=flags)
+
+    def _pair_points(self, pair, left, right, mask):
+        """Foreground world points and RGB colours of one stereo pair in one frame."""
+        left_rect, right_rect = pair.rectify(left, right)
+        if mask is None:
+            mask_rect = np.ones(left_rect.shape[:2], bool)
+        else:
+            mask_rect = pair.rectify_left(mask.astype(np.uint8))
+            if self.params.erode > 0:
+                k = 2 * self.params.erode + 1
+                mask_rect = cv2.erode(mask_rect, np.ones((k, k), np.uint8))
+            mask_rect = mask_rect > 0
+        rows = np.flatnonzero(mask_rect.any(axis=1))
+        if len(rows) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        d = self._cropped_disparity(pair, left_rect, right_rect, mask_rect, rows)
+        valid = mask_rect & np.isfinite(d)
+        background = self.background_disparity.get(pair.name)
+        if background is not None:      # the person stands in front of the static scene
+            valid &= ~(background + self.params.background_disparity >= d)
+        v, u = np.nonzero(valid)
+        return pair.reproject(u, v, d[v, u]), left_rect[v, u, ::-1]
+
+    @staticmethod
+    def _cropped_disparity(pair, left_rect, right_rect, mask_rect, rows):
+        """SGBM on the bounding box of the mask only (plus the search range), NaN elsewhere.
+
+        Rows are independent after rectification, and left pixel x matches right pixels
+        x - d with d in [minDisparity, minDisparity + numDisparities), so the crop keeps
+        every match of the masked pixels.
+        """
+        h, w = mask_rect.shape
+        cols = np.flatnonzero(mask_rect.any(axis=0))
+        p = pair.parameters
+        margin = p["blockSize"] + 2
+        y0, y1 = max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)
+        x0 = max(0, cols[0] - p["minDisparity"] - p["numDisparities"] - margin)
+        x1 = min(w, cols[-1] + 1 + margin)
+        d = np.full((h, w), np.nan, np.float32)
+        d[y0:y1, x0:x1] = pair.disparity(left_rect[y0:y1, x0:x1], right_rect[y0:y1, x0:x1])
+        return d
+
+    def _depth_points(self, cam, i, image, mask):
+        """World points of a depth camera's frame (16-bit mm in `cam`'s intrinsics)."""
+        camera = self.seq.rig[cam]
+        depth = self.seq.depth(cam, i)
+        if cam not in self._pixels:        # undistorted normalised coordinates of every pixel
+            h, w = depth.shape
+            v, u = np.mgrid[0:h, 0:w]
+            self._pixels[cam] = camera.normalized(np.column_stack([u.ravel(), v.ravel()])).reshape(h, w, 2)
+        valid = depth > 0
+        if mask is not None:
+            valid &= mask
+        v, u = np.nonzero(valid)
+        z = depth[v, u].astype(np.float64)
+        xy = self._pixels[cam][v, u]
+        X_cam = np.column_stack([xy * z[:, None], z])
+        return (X_cam - camera.t) @ camera.R, image[v, u, ::-1]
+
+
+def background_frames(n_frames, count):
+    """Indices of the frames sampled for the median background."""
+    return sorted(set(np.linspace(0, n_frames - 1, min(count, n_frames)).round().astype(int).tolist()))
+
+
+# ----------------------------------------------------------------------------- cache
+
+
+def params_for(seq, params=None):
+    """`params`, else ``SEQ/capture.toml``, else the defaults."""
+    if params is not None:
+        return params
+    return Params.load(seq.params_path) if seq.params_path else Params()
+
+
+def cache_key(seq, i, params):
+    """Hash of the parameters and of every input file frame `i` depends on (path, size, mtime)."""
+    files = list(seq.frame_files(i)) + sorted(seq.backgrounds.values())
+    if params.background != "none" and len(seq) >= params.min_background_frames:
+        for f in background_frames(len(seq), params.background_frames):
+            files += seq.frame_files(f)
+    h = hashlib.sha256(f"v{CACHE_VERSION}\n{params.key()}\n{i}\n".encode())
+    for path in dict.fromkeys(files):
+        st = os.stat(path)
+        h.update(f"{os.path.abspath(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:32]
+
+
+def default_cache_dir(seq):
+    return os.path.join(seq.path, ".cache", "observations")
+
+
+def extractor(seq, params):
+    """The sequence's `Extractor` for `params` (built once, kept on the sequence)."""
+    memo = seq.__dict__.setdefault("_extractors", {})
+    key = params.key()
+    if key not in memo:
+        memo[key] = Extractor(seq, params)
+    return memo[key]
+
+
+def frame_observations(seq, i, params=None, cache=True, cache_dir=None):
+    """The `Observations` of frame `i` (from the disk cache when the inputs are unchanged)."""
+    params = params_for(seq, params)
+    seq._check_frame(i)
+    path = None
+    if cache:
+        path = os.path.join(cache_dir or default_cache_dir(seq), f"{i:06d}-{cache_key(seq, i, params)}.npz")
+        if os.path.exists(path):
+            try:
+                return Observations.load(path)
+            except (OSError, ValueError, KeyError):
+                pass           # unreadable cache entry: recompute and overwrite
+    obs = extractor(seq, params).frame(i)
+    if path is not None:
+        for old in _stale_entries(os.path.dirname(path), i):
+            os.remove(old)
+        obs.save(path)
+    return obs
+
+
+def _stale_entries(folder, i):
+    if not os.path.isdir(folder):
+        return []
+    prefix = f"{i:06d}-"
+    return [os.path.join(folder, f) for f in os.listdir(folder)
+            if f.startswith(prefix) and f.endswith(".npz")]
+
+
+def sequence_observations(seq, frames, params=None, cache=True, cache_dir=None, progress=None):
+    """Observations of each frame index in `frames`, in order (a generator), reporting progress."""
+    frames = list(frames)
+    for k, i in enumerate(frames):
+        call(progress, k / max(len(frames), 1), f"frame {i}")
+        yield frame_observations(seq, i, params, cache, cache_dir)
+    call(progress, 1.0, "done")
+
+
+# ----------------------------------------------------------------------------- PLY
+
+
+def write_ply(path, points, colours):
+    """Binary little-endian PLY: float32 x y z (metres) and uchar red green blue."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    colours = np.asarray(colours, np.uint8).reshape(-1, 3)
+    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    vertex["red"], vertex["green"], vertex["blue"] = colours.T
+    header = ("ply\nformat binary_little_endian 1.0\ncomment metaball_mocap capture, world frame, metres\n"
+              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    _atomic(path, lambda f: (f.write(header.encode("ascii")), f.write(vertex.tobytes())))
+
+
+def read_ply(path):
+    """Read a PLY written by `write_ply`: (points (N, 3) float64, colours (N, 3) uint8)."""
+    with io.open(path, "rb") as f:
+        data = f.read()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii")
+    n = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
+    record = struct.calcsize("<fffBBB")
+    raw = np.frombuffer(data[end:end + n * record], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    points = np.column_stack([raw["x"], raw["y"], raw["z"]]).astype(np.float64)
+    return points, np.column_stack([raw["red"], raw["green"], raw["blue"]])

@@ -1,0 +1,61 @@
+"""Silhouettes (paper §3.4): a person mask -> outline points -> world camera rays.
+
+Each outline point defines the ray through the camera's optical centre that is tangent to
+the body: the input of the silhouette constraint, Eq. 16.  Outline points on the image
+border are dropped (there the outline is the image edge, not the body's).
+"""
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Rays:
+    """Silhouette rays of one camera in one frame (world frame)."""
+
+    origins: np.ndarray        # (N, 3) the optical centre, repeated
+    directions: np.ndarray     # (N, 3) unit vectors
+    pixels: np.ndarray         # (N, 2) the outline points (distorted image coordinates)
+
+    def __len__(self):
+        return len(self.directions)
+
+    @classmethod
+    def empty(cls):
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2)))
+
+
+def outline(mask, count=200, min_area=0.002, border=2):
+    """Outline points of the person mask (bool (H, W)): about `count` points, evenly spaced.
+
+    Outer contours of components covering at least `min_area` of the image; points within
+    `border` pixels of the image edge are dropped.
+    """
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    min_pixels = min_area * m.size
+    contours = [c.reshape(-1, 2) for c in contours if cv2.contourArea(c) >= min_pixels]
+    if not contours:
+        return np.zeros((0, 2))
+    total = sum(len(c) for c in contours)
+    step = max(1.0, total / max(count, 1))
+    points = []
+    for c in contours:
+        idx = np.round(np.arange(0, len(c), step)).astype(int)
+        points.append(c[idx[idx < len(c)]])
+    points = np.concatenate(points).astype(np.float64)
+    h, w = m.shape
+    keep = ((points[:, 0] >= border) & (points[:, 0] < w - border) &
+            (points[:, 1] >= border) & (points[:, 1] < h - border))
+    return points[keep]
+
+
+def silhouette_rays(camera, mask, count=200):
+    """World-frame camera rays through the outline of `mask` (calibration.Camera, bool (H, W))."""
+    pixels = outline(mask, count)
+    if len(pixels) == 0:
+        return Rays.empty()
+    origins, directions = camera.ray(pixels)
+    return Rays(origins, directions, pixels)

@@ -1,0 +1,146 @@
+"""Dense stereo (paper §3.3): pairs of calibrated cameras -> disparity -> world-frame 3-D points.
+
+The paper used a correlation-based stereo algorithm; here it is OpenCV's semi-global matcher
+(``cv2.StereoSGBM``) on rectified pairs, with its left-right consistency check
+(``disp12MaxDiff``) and speckle filter, and parameters derived from the resolution, the
+baseline and the depth range of the working volume (`matcher_parameters`).
+"""
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+DEFAULT_DEPTH_RANGE = (1.0, 8.0)       # metres, when neither a depth range nor a volume is given
+
+
+def choose_pairs(rig, max_angle=40.0, names=None):
+    """Stereo pairs of the rig: [(left name, right name), ...].
+
+    `names` overrides the choice.  Otherwise every two cameras whose viewing directions are
+    within `max_angle` degrees and whose baseline is non-zero and mostly horizontal in the
+    first camera's image (SGBM matches along rows) form a pair, ordered left to right.
+    """
+    if names is not None:
+        return [(str(a), str(b)) for a, b in names]
+    pairs = []
+    for a, b in itertools.combinations(rig.cameras, 2):
+        angle = math.degrees(math.acos(np.clip(a.axis @ b.axis, -1.0, 1.0)))
+        baseline = b.center - a.center
+        if angle > max_angle or np.linalg.norm(baseline) < 1e-3:
+            continue
+        across, down = a.R[0] @ baseline, a.R[1] @ baseline
+        if abs(across) < abs(down):
+            continue
+        pairs.append((a.name, b.name) if across > 0 else (b.name, a.name))
+    return pairs
+
+
+def matcher_parameters(width, focal, baseline, depth_range, channels=3, block_size=None):
+    """SGBM parameters for a rectified pair.
+
+    Disparity d = f B / Z, so the depth range [z_near, z_far] of the working volume fixes the
+    disparity search range; the block grows with the resolution; P1, P2 and the speckle window
+    follow OpenCV's recommendations (8 and 32 x channels x block^2).
+    """
+    z_near, z_far = depth_range
+    d_min = max(0, int(math.floor(focal * baseline / z_far)) - 2)
+    d_max = int(math.ceil(focal * baseline / max(z_near, 1e-3))) + 2
+    num = int(math.ceil(max(d_max - d_min, 16) / 16.0)) * 16
+    num = min(num, max(16, (width // 2) // 16 * 16))
+    if block_size is None:
+        block_size = 3 if width < 700 else 5 if width < 1400 else 7
+    area_scale = (width / 640.0) ** 2
+    return dict(minDisparity=d_min, numDisparities=num, blockSize=block_size,
+                P1=8 * channels * block_size ** 2, P2=32 * channels * block_size ** 2,
+                disp12MaxDiff=1, preFilterCap=63, uniquenessRatio=10,
+                speckleWindowSize=int(np.clip(100 * area_scale, 50, 400)), speckleRange=2,
+                mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+
+
+def compute_disparity(matcher, left, right):
+    """SGBM disparity in pixels (float32), NaN where invalid."""
+    raw = matcher.compute(left, right)
+    disparity = raw.astype(np.float32) * (1.0 / 16.0)
+    disparity[raw < (matcher.getMinDisparity() * 16)] = np.nan
+    return disparity
+
+
+@dataclass(eq=False)
+class Pair:
+    """A rectified stereo pair: maps from each original image to the rectified frame, and SGBM."""
+
+    name: str
+    left: object                  # calibration.Camera
+    right: object
+    size: tuple                   # rectified (width, height)
+    maps: tuple                   # (left map x, left map y, right map x, right map y)
+    Q: np.ndarray                 # 4x4 disparity -> rectified-left 3-D (cv2.stereoRectify)
+    to_world: np.ndarray          # 3x3: rectified-left coordinates -> world rotation
+    matcher: object               # cv2.StereoSGBM
+    parameters: dict
+
+    def rectify(self, left_image, right_image, interpolation=cv2.INTER_LINEAR):
+        """Original images -> rectified images (rows are epipolar lines)."""
+        lx, ly, rx, ry = self.maps
+        return (cv2.remap(left_image, lx, ly, interpolation),
+                cv2.remap(right_image, rx, ry, interpolation))
+
+    def rectify_left(self, image, interpolation=cv2.INTER_NEAREST):
+        """An image of the left camera (e.g. a mask) -> rectified left frame."""
+        return cv2.remap(image, self.maps[0], self.maps[1], interpolation)
+
+    def disparity(self, left_rect, right_rect):
+        return compute_disparity(self.matcher, left_rect, right_rect)
+
+    def reproject(self, u, v, d):
+        """Rectified-left pixels (u, v) with disparities d -> world points (N, 3), via Q."""
+        h = np.column_stack([u, v, d, np.ones_like(d)]).astype(np.float64) @ self.Q.T
+        X = h[:, :3] / h[:, 3:4]
+        return X @ self.to_world.T + self.left.center
+
+
+def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, alpha=0.0):
+    """Rectification maps, Q and an SGBM matcher for cameras `left`, `right` (calibration.Camera)."""
+    R = right.R @ left.R.T                 # left camera -> right camera
+    T = right.t - R @ left.t
+    size = tuple(left.size)
+    if left.fisheye and right.fisheye:
+        R1, R2, P1, P2, Q = cv2.fisheye.stereoRectify(
+            left.K, left.dist.reshape(4, 1), right.K, right.dist.reshape(4, 1), size, R, T.reshape(3, 1),
+            cv2.CALIB_ZERO_DISPARITY, size, 0.0, 1.0)
+        init = cv2.fisheye.initUndistortRectifyMap
+        m1 = init(left.K, left.dist.reshape(4, 1), R1, P1, size, cv2.CV_16SC2)
+        m2 = init(right.K, right.dist.reshape(4, 1), R2, P2, size, cv2.CV_16SC2)
+    else:
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, _pinhole(left), right.K, _pinhole(right), size,
+                                                    R, T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY,
+                                                    alpha=alpha)
+        m1 = cv2.initUndistortRectifyMap(left.K, _pinhole(left), R1, P1, size, cv2.CV_16SC2)
+        m2 = cv2.initUndistortRectifyMap(right.K, _pinhole(right), R2, P2, size, cv2.CV_16SC2)
+    focal, baseline = float(P1[0, 0]), float(np.linalg.norm(T))
+    parameters = matcher_parameters(size[0], focal, baseline, depth_range, block_size=block_size)
+    matcher = cv2.StereoSGBM_create(**parameters)
+    return Pair(name=f"{left.name}-{right.name}", left=left, right=right, size=size,
+                maps=(m1[0], m1[1], m2[0], m2[1]), Q=Q, to_world=left.R.T @ R1.T, matcher=matcher,
+                parameters=parameters)
+
+
+def _pinhole(camera):
+    if camera.fisheye:
+        raise ValueError(f"camera {camera.name}: cannot pair a fisheye with a pinhole camera")
+    return camera.dist
+
+
+def depth_range_of(cameras, volume):
+    """Near and far depth of the working volume's corners seen from `cameras` (metres)."""
+    if volume is None:
+        return DEFAULT_DEPTH_RANGE
+    lo, hi = np.asarray(volume, float)
+    corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+    z = np.concatenate([c.to_camera(corners)[:, 2] for c in cameras])
+    inside = all(np.all((c.center >= lo) & (c.center <= hi)) for c in cameras)
+    z_near = 0.3 if inside else max(0.3, float(z.min()))
+    return z_near, max(float(z.max()), z_near + 0.1)
