@@ -21,6 +21,8 @@ COMMANDS = {
                "write per-frame 3-D points (PLY) and silhouette rays of a sequence", True),
     "track": ("pipeline", "track_main", "track and fit a sequence, write results", True),
     "bench": ("bench", "bench_main", "run benchmarks (solver, capture, track, accuracy)", False),
+    "synth": ("synth.commands", "synth_main",
+              "render a synthetic calibrated sequence with ground truth (bpy + Cycles)", False),
     "package": ("tools.package", "package_main",
                 "download the bundled wheels and build the per-platform extension zips", False),
     "test": ("tools.devtest", "test_main", "ruff check + the whole test suite", False),
@@ -60,6 +62,20 @@ def _add_arguments(name, sub):
         sub.add_argument("names", nargs="*", help="benchmarks to run (default: all)")
         sub.add_argument("--json", action="store_true", help="print one JSON object")
         sub.add_argument("--quick", action="store_true", help="small CI-sized versions")
+    elif name == "synth":
+        sub.add_argument("--out", required=True, help="sequence folder to write")
+        sub.add_argument("--motion", default="walk",
+                         help="walk | arms | fast | cmu[:PATH.bvh] (default walk)")
+        sub.add_argument("--frames", default="0:40", help="A:B frame range of the motion (default 0:40)")
+        sub.add_argument("--fps", type=float, default=25.0, help="frame rate of the sequence (default 25)")
+        sub.add_argument("--resolution", default="640x480", help="WxH (default 640x480)")
+        sub.add_argument("--cameras", type=int, default=2, help="2 (stereo pair) or 3 (+ third camera)")
+        sub.add_argument("--baseline", type=float, default=0.4, help="stereo baseline in m (default 0.4)")
+        sub.add_argument("--distance", type=float, default=3.5, help="camera distance in m (default 3.5)")
+        sub.add_argument("--noise", type=float, default=0.0, help="image noise sigma in grey levels")
+        sub.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel (default 16)")
+        sub.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+        sub.add_argument("--quiet", action="store_true", help="no progress bars")
     elif name == "package":
         sub.add_argument("--out", default="dist", help="output folder for the zips (default dist)")
         sub.add_argument("--platforms", default="",
