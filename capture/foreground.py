@@ -109,7 +109,7 @@ def detect_floor(points, up, max_tilt=30.0, tolerance=0.02, iterations=400, min_
     n, offset = best
     inliers = points[np.abs(points @ n + offset) < tolerance]       # least-squares refinement
     centroid = inliers.mean(axis=0)
-    n = np.linalg.svd(inliers - centroid)[2][2]
+    n = np.linalg.eigh(np.cov((inliers - centroid).T))[1][:, 0]     # least-variance direction
     n = n if n @ up > 0 else -n
     plane = Plane(n, -float(n @ centroid))
     if np.median(plane.height(points)) < -tolerance:      # most of the scene below it: not a floor
