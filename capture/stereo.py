@@ -39,21 +39,30 @@ def choose_pairs(rig, max_angle=40.0, names=None):
 
 
 def matcher_parameters(width, focal, baseline, depth_range, channels=3, block_size=None):
-    """SGBM parameters for a rectified pair.
+    """SGBM parameters for a rectified pair whose scene lies within `depth_range` (metres).
 
     Disparity d = f B / Z, so the depth range [z_near, z_far] of the working volume fixes the
-    disparity search range; the block grows with the resolution; P1, P2 and the speckle window
-    follow OpenCV's recommendations (8 and 32 x channels x block^2).
+    disparity search range.
     """
     z_near, z_far = depth_range
-    d_min = max(0, int(math.floor(focal * baseline / z_far)) - 2)
-    d_max = int(math.ceil(focal * baseline / max(z_near, 1e-3))) + 2
-    num = int(math.ceil(max(d_max - d_min, 16) / 16.0)) * 16
+    return sgbm_parameters(width, focal * baseline / z_far, focal * baseline / max(z_near, 1e-3),
+                           channels, block_size)
+
+
+def sgbm_parameters(width, d_min, d_max, channels=3, block_size=None):
+    """SGBM parameters for disparities in [d_min, d_max] pixels on images `width` pixels wide.
+
+    The block grows with the resolution; P1, P2 follow OpenCV's recommendation (8 and 32 x
+    channels x block^2); uniqueness, the left-right check (disp12MaxDiff) and the speckle
+    filter (window growing with the image area) remove unreliable matches.
+    """
+    low = max(0, int(math.floor(d_min)) - 2)
+    num = int(math.ceil(max(math.ceil(d_max) + 2 - low, 16) / 16.0)) * 16
     num = min(num, max(16, (width // 2) // 16 * 16))
     if block_size is None:
         block_size = 3 if width < 700 else 5 if width < 1400 else 7
     area_scale = (width / 640.0) ** 2
-    return dict(minDisparity=d_min, numDisparities=num, blockSize=block_size,
+    return dict(minDisparity=low, numDisparities=num, blockSize=block_size,
                 P1=8 * channels * block_size ** 2, P2=32 * channels * block_size ** 2,
                 disp12MaxDiff=1, preFilterCap=63, uniquenessRatio=10,
                 speckleWindowSize=int(np.clip(100 * area_scale, 50, 400)), speckleRange=2,

@@ -1,0 +1,114 @@
+"""Capture benchmark: stereo -> foreground points per frame, one pair, at three resolutions.
+
+`./mocap bench capture --json`.  The scene is synthetic and exact (`synthetic_sequence`): a
+rectified pair looking at a textured wall with a textured person-sized board moving in front
+of it, written to disk as a sequence folder with a clean plate, so the timing covers the
+whole per-frame path: reading the images, background subtraction, rectification, SGBM,
+reprojection and the foreground tests.  The paper's resolution is 768x288.
+"""
+
+import os
+import shutil
+import tempfile
+import time
+
+import cv2
+import numpy as np
+
+RESOLUTIONS = ((768, 288), (640, 480), (1280, 720))
+BASELINE = 0.4          # metres
+WALL_DEPTH = 5.0
+PERSON_DEPTH = 3.0
+VOLUME = [[-1.5, -1.5, 2.0], [1.5, 1.5, 4.0]]
+
+
+def _texture(rng, height, width):
+    """High-contrast multi-scale noise, BGR uint8."""
+    image = np.zeros((height, width, 3), np.float32)
+    for scale in (2, 5, 11):
+        small = rng.random((height // scale + 2, width // scale + 2, 3)).astype(np.float32)
+        image += cv2.resize(small, (width + 2 * scale, height + 2 * scale))[:height, :width]
+    image -= image.min()
+    return (255 * image / image.max()).astype(np.uint8)
+
+
+def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=True):
+    """Write a two-camera sequence folder; returns the true person depth (metres).
+
+    Cameras 'left' (world frame) and 'right' (BASELINE to its right), focal 0.8 x width.  The
+    person is a fronto-parallel ellipse at PERSON_DEPTH moving left to right in front of a wall
+    at WALL_DEPTH; disparities are whole pixels, so the right image is exact.
+    """
+    from ..capture import calibration
+
+    rng = np.random.default_rng(seed)
+    f = 0.8 * width
+    d_wall = int(round(f * BASELINE / WALL_DEPTH))
+    d_person = int(round(f * BASELINE / PERSON_DEPTH))
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    rig = calibration.Rig([
+        calibration.Camera("left", (width, height), K, np.zeros(5), np.eye(3), np.zeros(3)),
+        calibration.Camera("right", (width, height), K.copy(), np.zeros(5), np.eye(3),
+                           np.array([-BASELINE, 0, 0])),
+    ], {"fps": 25.0})
+    calibration.save(rig, os.path.join(folder, "calibration.toml"))
+    margin = d_person + 8
+    wall = _texture(rng, height, width + margin)
+    person = _texture(rng, height, width + margin)
+    v, u = np.mgrid[0:height, 0:width + margin]
+    for cam in ("left", "right"):
+        os.makedirs(os.path.join(folder, "images", cam), exist_ok=True)
+    if plate:
+        os.makedirs(os.path.join(folder, "background"), exist_ok=True)
+        cv2.imwrite(os.path.join(folder, "background", "left.png"), wall[:, :width])
+        cv2.imwrite(os.path.join(folder, "background", "right.png"), wall[:, d_wall:d_wall + width])
+    for i in range(n_frames):
+        cx = width * (0.3 + 0.4 * i / max(n_frames - 1, 1))
+        inside = ((u - cx) / (0.12 * width)) ** 2 + ((v - 0.5 * height) / (0.4 * height)) ** 2 < 1
+        left = np.where(inside[..., None], person, wall)[:, :width]
+        # right pixel u sees left-coordinate u + d of each layer; the person occludes the wall
+        shifted = np.roll(inside, -d_person, axis=1)[:, :width]
+        right = np.where(shifted[..., None], person[:, d_person:d_person + width],
+                         wall[:, d_wall:d_wall + width])
+        cv2.imwrite(os.path.join(folder, "images", "left", f"{i:06d}.png"), left)
+        cv2.imwrite(os.path.join(folder, "images", "right", f"{i:06d}.png"), right)
+    return f * BASELINE / d_person
+
+
+def _time_resolution(width, height, n_frames):
+    from ..capture import observations, sequence
+
+    folder = tempfile.mkdtemp(prefix=f"capture_bench_{width}x{height}_")
+    try:
+        true_depth = synthetic_sequence(folder, width, height, n_frames)
+        seq = sequence.open(folder)
+        params = observations.Params(volume=VOLUME)
+        extractor = observations.extractor(seq, params)       # once per sequence, not timed per frame
+        extractor.frame(0)                                    # warm-up
+        times, counts, errors = [], [], []
+        for i in range(n_frames):
+            start = time.perf_counter()
+            obs = extractor.frame(i)
+            times.append(time.perf_counter() - start)
+            counts.append(len(obs.points))
+            if len(obs.points):
+                errors.append(float(np.median(np.abs(obs.points[:, 2] - true_depth))))
+        ms = 1000 * float(np.median(times))
+        return {"ms_per_frame": round(ms, 2), "frames_per_second": round(1000 / ms, 1),
+                "points_per_frame": int(np.median(counts)),
+                "median_depth_error_m": round(float(np.median(errors)), 4) if errors else None,
+                "sgbm": {k: extractor.pairs[0].parameters[k] for k in ("minDisparity", "numDisparities",
+                                                                      "blockSize")}}
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def run(quick=False):
+    """Median ms per frame (stereo -> foreground points, one pair) at each resolution."""
+    n_frames = 4 if quick else 12
+    result = {"threads": cv2.getNumThreads(), "frames": n_frames}
+    for width, height in RESOLUTIONS[:1] if quick else RESOLUTIONS:
+        result[f"{width}x{height}"] = _time_resolution(width, height, n_frames)
+    result["target_768x288_fps"] = 20
+    result["meets_target"] = result["768x288"]["frames_per_second"] >= 20
+    return result
