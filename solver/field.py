@@ -1,0 +1,165 @@
+"""The metaball field (§2.3): implicit ellipsoid distance (Eq. 6) and exponential
+potential (Eq. 7), f(X) = sum_i exp(-2 d_i(X)), skin f = 0.5 (T of Eq. 4).
+
+Also the two geometric helpers of the observation model: the closest body part of a point
+or ray (§3.6 segmentation) and the field maximum along a ray (§3.4).
+
+"Radial distance" of X to primitive i: the signed Euclidean distance from X to the lone
+primitive's skin measured along the ray from the primitive's centre through X,
+|X - c| (1 - sqrt(d_T / d_i(X))) with d_T = ln(2)/2 (exp(-2 d_T) = T = 0.5).  It is cheap,
+exact for spheres, negative inside, and is what segmentation and rejection compare.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .kinematics import frames
+from .state import StateLayout
+
+THRESHOLD = 0.5  # T of Eq. 4 / 14
+D_SKIN = math.log(2.0) / 2.0  # d at which a lone primitive's field is T
+SQRT_D_SKIN = math.sqrt(D_SKIN)
+
+
+@njit(cache=True, nogil=True)
+def local_scaled(Rw, cw, lw, i, X0, X1, X2, y):
+    """y = R_i^T (X - c_i) / L_i (Eq. 6 coordinates); returns (d_i, |X - c_i|^2)."""
+    dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+    y[0] = (Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz) / lw[i, 0]
+    y[1] = (Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz) / lw[i, 1]
+    y[2] = (Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz) / lw[i, 2]
+    return y[0] * y[0] + y[1] * y[1] + y[2] * y[2], dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, nogil=True)
+def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y):
+    """§3.6: (part, radial distance) of the primitive whose skin is closest to X.
+
+    prim_reach[i] = max radius * sqrt(d_T) bounds the lone skin, which lets far primitives
+    be skipped without evaluating Eq. 6."""
+    best = np.inf
+    part = -1
+    for i in range(cw.shape[0]):
+        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+        n2 = dx * dx + dy * dy + dz * dz
+        t = best + prim_reach[i]
+        if t <= 0.0 or n2 >= t * t:  # lower bound |X - c| - reach >= best
+            continue
+        d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
+        dist = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+        if dist < best:
+            best = dist
+            part = prim_part[i]
+    return part, best
+
+
+@njit(cache=True, nogil=True)
+def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U):
+    """§3.6 for a ray (origin O, unit direction U): (part, radial distance, t) of the
+    primitive closest to the ray, t the ray parameter of that primitive's smallest d."""
+    best = np.inf
+    part = -1
+    tbest = 0.0
+    for i in range(cw.shape[0]):
+        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+        along = ox * U[0] + oy * U[1] + oz * U[2]
+        line2 = ox * ox + oy * oy + oz * oz - along * along  # squared distance centre-line
+        tb = best + prim_reach[i]
+        if tb <= 0.0 or line2 >= tb * tb:
+            continue
+        # y(t) = y0 + t v in the primitive's scaled frame; d(t) = |y0 + t v|^2
+        a = 0.0
+        b = 0.0
+        c = 0.0
+        for k in range(3):
+            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
+            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
+            a += v * v
+            b += y0 * v
+            c += y0 * y0
+        t = -b / a
+        d = max(c - b * b / a, 1e-300)
+        px, py, pz = ox + t * U[0], oy + t * U[1], oz + t * U[2]
+        dist = math.sqrt(px * px + py * py + pz * pz) * (1.0 - SQRT_D_SKIN / math.sqrt(d))
+        if dist < best:
+            best = dist
+            part = prim_part[i]
+            tbest = t
+    return part, best, tbest
+
+
+@njit(cache=True, nogil=True)
+def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
+    """§3.4: the ray parameter t maximising the part's field sum_i exp(-2 d_i(O + t U))
+    (Newton on the 1-D field with a guarded step); the silhouette point is O + t U.
+
+    coef is scratch [n_prims_in_part, 3] for the quadratics d_i(t) = a t^2 + 2 b t + c."""
+    m = hi - lo
+    for q in range(m):
+        i = part_prims[lo + q]
+        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+        a = 0.0
+        b = 0.0
+        c = 0.0
+        for k in range(3):
+            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
+            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
+            a += v * v
+            b += y0 * v
+            c += y0 * y0
+        coef[q, 0] = a
+        coef[q, 1] = b
+        coef[q, 2] = c
+    t = t0
+    for _it in range(60):
+        f = 0.0
+        g = 0.0
+        h = 0.0
+        amax = 0.0
+        for q in range(m):
+            a, b, c = coef[q, 0], coef[q, 1], coef[q, 2]
+            d = (a * t + 2.0 * b) * t + c
+            e = math.exp(-2.0 * d)
+            dd = 2.0 * (a * t + b)
+            f += e
+            g += -2.0 * e * dd
+            h += e * (4.0 * dd * dd - 4.0 * a)
+            amax = max(amax, a)
+        limit = 0.5 / math.sqrt(amax)  # at most half the smallest radius along the ray
+        if h < 0.0:
+            step = -g / h
+        else:
+            step = limit if g > 0.0 else -limit
+        if step > limit:
+            step = limit
+        elif step < -limit:
+            step = -limit
+        t += step
+        if abs(step) <= 1e-13 * (1.0 + abs(t)):
+            break
+    return t
+
+
+@njit(cache=True, nogil=True)
+def _field_kernel(Rw, cw, lw, prim_part, n_parts, X, out):
+    y = np.empty(3)
+    for n in range(X.shape[0]):
+        for i in range(cw.shape[0]):
+            d, _ = local_scaled(Rw, cw, lw, i, X[n, 0], X[n, 1], X[n, 2], y)
+            out[n, prim_part[i]] += math.exp(-2.0 * d)
+
+
+def part_fields(model, x, X):
+    """Field of every body part at points X: array [n, n_parts] (Eq. 7 summed per part)."""
+    fr = frames(model, StateLayout(model).check(x))
+    X = np.ascontiguousarray(np.asarray(X, float).reshape(-1, 3))
+    out = np.zeros((X.shape[0], model.n_parts))
+    _field_kernel(fr.prim_R, fr.prim_c, fr.prim_l, model.arrays.prim_part, model.n_parts, X, out)
+    return out
+
+
+def field(model, x, X):
+    """Whole-body field f(X) = sum_i exp(-2 d_i(X)) at points X [n, 3] (Eq. 7)."""
+    return part_fields(model, x, X).sum(axis=1)

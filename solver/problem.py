@@ -1,0 +1,225 @@
+"""One frame's least-squares problem (§3.2, Eq. 9-13): observations + body model + the
+free-parameter selection, evaluated into weighted normal equations.
+
+`Problem.evaluate(x)` = forward kinematics -> segmentation (§3.6) -> residuals and
+per-part normal equations (Eq. 15/16) -> §3.7 part weights and Eq. 13 type weights ->
+H = J^T P J, g = J^T P r over the free parameters.  No full Jacobian is stored; tests and
+small problems can ask for the rows (`Problem.rows`).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from . import weights
+from .field import SQRT_D_SKIN
+from .kinematics import frames
+from .residuals import Terms, points_pass, rays_pass
+from .state import StateLayout
+
+
+@dataclass
+class Options:
+    """Solver options (defaults suit tracking at 30 Hz with 5 mm stereo noise)."""
+
+    lambda_points: float = 1.0  # lambda_type of Eq. 13, in [0, 1]
+    lambda_rays: float = 1.0
+    part_weighting: bool = True  # §3.7 dynamic weights
+    type_normalisation: bool = True  # Eq. 13
+    reject_distance: float = 0.15  # m: observations farther than this from every part are rejected
+    robust_sigma: float = 0.02  # m: Cauchy scale on the geometric distance; <= 0 for plain least squares
+    max_iterations: int = 50
+    ftol: float = 1e-6  # relative cost change
+    xtol: float = 1e-6  # relative step
+    gtol: float = 1e-8  # max |gradient| (scaled, see lm.py)
+    mu0: float = 1e-3  # initial damping relative to the scaled diagonal
+
+
+@dataclass
+class Observations:
+    """Clean observations of one frame.  Build with `make_observations`."""
+
+    points: np.ndarray  # [n, 3] stereo points (m, world)
+    ray_origins: np.ndarray  # [m, 3] silhouette rays: camera centre
+    ray_directions: np.ndarray  # [m, 3] unit directions
+    dropped_points: int = 0  # NaN/inf rows removed
+    dropped_rays: int = 0
+
+    @property
+    def n(self):
+        return self.points.shape[0] + self.ray_origins.shape[0]
+
+
+def make_observations(points=None, ray_origins=None, ray_directions=None):
+    """Validate shapes, drop (and count) rows with NaN/inf or zero-length ray directions."""
+    def arr(v, what):
+        if v is None:
+            return np.zeros((0, 3))
+        a = np.asarray(v, dtype=float)
+        if a.size == 0:
+            return np.zeros((0, 3))
+        if a.ndim != 2 or a.shape[1] != 3:
+            raise InputError(f"{what} must be an array of shape (n, 3), got {a.shape}")
+        return a
+
+    P = arr(points, "points")
+    ok = np.all(np.isfinite(P), axis=1)
+    O, U = arr(ray_origins, "ray origins"), arr(ray_directions, "ray directions")
+    if O.shape != U.shape:
+        raise InputError(f"ray origins {O.shape} and directions {U.shape} differ in shape")
+    norm = np.linalg.norm(U, axis=1) if U.size else np.zeros(0)
+    okr = np.all(np.isfinite(O), axis=1) & np.all(np.isfinite(U), axis=1) & (norm > 1e-12)
+    U = U[okr] / norm[okr, None]
+    return Observations(np.ascontiguousarray(P[ok]), np.ascontiguousarray(O[okr]), np.ascontiguousarray(U),
+                        int((~ok).sum()), int((~okr).sum()))
+
+
+@dataclass
+class Evaluation:
+    """Everything `Problem.evaluate` computes at one state."""
+
+    cost: float  # 0.5 sum c_type P_bp rho(r_i)
+    H: np.ndarray  # [n_free, n_free] J^T P J
+    g: np.ndarray  # [n_free] J^T P r (gradient of cost)
+    point_part: np.ndarray  # [n_points] body part of each point, -1 rejected
+    ray_part: np.ndarray
+    point_residual: np.ndarray
+    ray_residual: np.ndarray
+    ray_points: np.ndarray  # [n_rays, 3] X* of Eq. 16
+    point_counts: np.ndarray  # [n_parts]
+    ray_counts: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_used(self):
+        return int(self.point_counts.sum() + self.ray_counts.sum())
+
+
+class Problem:
+    """The per-frame problem for `model`, `observations` and free parameters `free`
+    (anything `StateLayout.select` takes: "pose", "fit", ...)."""
+
+    def __init__(self, model, observations, free="pose", options=None):
+        self.model = model
+        self.obs = observations
+        self.options = options or Options()
+        self.layout = StateLayout(model)
+        self.free = self.layout.select(free)
+        self.terms = Terms(model, self.layout, self.free)
+        self.coef_points = 1.0
+        self.coef_rays = 1.0
+        n, m, n_parts, k = observations.points.shape[0], observations.ray_origins.shape[0], model.n_parts, \
+            self.terms.max_act
+        self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n))
+        self._ry = dict(assign=np.full(m, -1, np.int64), resid=np.zeros(m), weight=np.zeros(m), dist=np.zeros(m),
+                        t=np.zeros(m))
+        self._Hp = np.zeros((n_parts, k, k))
+        self._gp = np.zeros((n_parts, k))
+        self._Hr = np.zeros((n_parts, k, k))
+        self._gr = np.zeros((n_parts, k))
+        self._no_rows = np.zeros((0, k))
+
+    @property
+    def n_free(self):
+        return self.free.size
+
+    def _geometry(self, x):
+        fr = frames(self.model, x, self.layout)
+        reach = fr.prim_l.max(axis=1) * SQRT_D_SKIN
+        s = self.layout.slices
+        radii = np.ascontiguousarray(x[s["radii"]]).reshape(-1, 3)
+        shape = np.ascontiguousarray(x[s["shape"]])
+        return fr, reach, radii, shape
+
+    def _run(self, x, segment, want, rows_p=None, rows_r=None):
+        """Both kernels; returns per-type stats arrays."""
+        o, t, a = self.options, self.terms, self.model.arrays
+        fr, reach, radii, shape = self._geometry(x)
+        n_parts = self.model.n_parts
+        sp, sr = np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
+        for buf in (self._Hp, self._gp, self._Hr, self._gr):
+            buf[...] = 0.0
+        common = (fr.prim_R, fr.prim_c, fr.prim_l, fr.prim_c1, radii, shape, a.prim_part, t.prim_slot, reach,
+                  t.part_ptr, t.part_prims, fr.w, fr.p, fr.tdir, t.term_ptr, t.term_kind, t.term_slot,
+                  t.term_a, t.term_b, t.term_c, t.part_nact)
+        P, R = self._pt, self._ry
+        if self.obs.points.shape[0]:
+            points_pass(self.obs.points, *common, segment, o.reject_distance, o.robust_sigma, want,
+                        P["assign"], P["resid"], P["weight"], P["dist"], self._Hp, self._gp, sp,
+                        self._no_rows if rows_p is None else rows_p)
+        if self.obs.ray_origins.shape[0]:
+            rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, o.reject_distance,
+                      o.robust_sigma, want, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
+                      self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
+        return sp, sr
+
+    def _scales(self, sp, sr):
+        o = self.options
+        Pp = weights.part_weights(sp[:, 0]) if o.part_weighting else (sp[:, 0] > 0).astype(float)
+        Pr = weights.part_weights(sr[:, 0]) if o.part_weighting else (sr[:, 0] > 0).astype(float)
+        return Pp * self.coef_points, Pr * self.coef_rays, Pp, Pr
+
+    def start(self, x):
+        """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""
+        o = self.options
+        self.coef_points = self.coef_rays = 1.0
+        sp, sr = self._run(x, True, True)
+        _, _, Pp, Pr = self._scales(sp, sr)
+        if o.type_normalisation:
+            self.coef_points = weights.type_coefficient(o.lambda_points, (Pp * sp[:, 2]).sum(), sp[:, 0].sum())
+            self.coef_rays = weights.type_coefficient(o.lambda_rays, (Pr * sr[:, 2]).sum(), sr[:, 0].sum())
+        else:
+            self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
+
+    def evaluate(self, x, want=True, segment=True):
+        """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights
+        recomputed here unless segment=False, which reuses the previous assignment)."""
+        sp, sr = self._run(x, segment, want)
+        scp, scr, _, _ = self._scales(sp, sr)
+        nf = self.n_free
+        H, g = np.zeros((nf, nf)), np.zeros(nf)
+        t = self.terms
+        if want:
+            weights.assemble(self._Hp, self._gp, t.part_cols, t.part_nact, scp, H, g)
+            weights.assemble(self._Hr, self._gr, t.part_cols, t.part_nact, scr, H, g)
+        cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]))
+        U, O = self.obs.ray_directions, self.obs.ray_origins
+        return Evaluation(
+            cost=cost, H=H, g=g, point_part=self._pt["assign"].copy(), ray_part=self._ry["assign"].copy(),
+            point_residual=self._pt["resid"].copy(), ray_residual=self._ry["resid"].copy(),
+            ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(), ray_counts=sr[:, 0].copy(),
+            stats={"point_weight": self._pt["weight"].copy(), "ray_weight": self._ry["weight"].copy(),
+                   "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy()})
+
+    def rows(self, x, segment=True):
+        """Unweighted residuals and dense Jacobian rows over the free parameters, points
+        then rays: (r [n_obs], J [n_obs, n_free], parts [n_obs]); rejected rows are zero."""
+        n, m = self.obs.points.shape[0], self.obs.ray_origins.shape[0]
+        k = self.terms.max_act
+        rp, rr = np.zeros((n, k)), np.zeros((m, k))
+        self._run(x, segment, False, rp, rr)
+        parts = np.concatenate([self._pt["assign"], self._ry["assign"]])
+        J = np.zeros((n + m, self.n_free))
+        compact = np.concatenate([rp, rr])
+        for o in range(n + m):
+            bp = parts[o]
+            if bp >= 0:
+                nact = self.terms.part_nact[bp]
+                J[o, self.terms.part_cols[bp, :nact]] = compact[o, :nact]
+        r = np.concatenate([self._pt["resid"], self._ry["resid"]])
+        return r, J, parts
+
+    def normal_equations(self, x, pose=None):
+        """The per-frame normal-equation pieces for a block-arrow global fit: with `pose`
+        the state indices of this frame's own parameters (default: the pose slices), returns
+        dict(H_pp, H_ps, H_ss, g_p, g_s, cost, pose_cols, shared_cols) where *_p are the free
+        pose columns and *_s all other free columns (skeleton, radii, shape)."""
+        ev = self.evaluate(x)
+        pose = np.arange(self.layout.n_pose) if pose is None else np.asarray(pose)
+        is_pose = np.isin(self.free, pose)
+        ip, is_ = np.flatnonzero(is_pose), np.flatnonzero(~is_pose)
+        H = ev.H
+        return {"H_pp": H[np.ix_(ip, ip)], "H_ps": H[np.ix_(ip, is_)], "H_ss": H[np.ix_(is_, is_)],
+                "g_p": ev.g[ip], "g_s": ev.g[is_], "cost": ev.cost,
+                "pose_cols": self.free[ip], "shared_cols": self.free[is_], "evaluation": ev}

@@ -1,0 +1,330 @@
+"""Observation residuals and their analytic Jacobians (§3.3 Eq. 15, §3.4 Eq. 16).
+
+Stereo point X assigned to body part bp (Eq. 15):
+    r(X) = sum_{i in bp} exp(-2 d_i(x_i)) - 1/2,   x_i = X in primitive i's frame.
+Silhouette ray (origin O, unit direction U) assigned to bp (Eq. 16):
+    r = sum_{i in bp} exp(-2 d_i(X*)) - 1/2,   X* = O + t* U maximising the part's field.
+Because X* maximises the field along the ray, dr/dS = df/dS at fixed X* (envelope theorem),
+so Eq. 17 is implied at convergence (the paper's argument) and rays reuse the point row.
+
+Jacobian of one row.  With e_i = exp(-2 d_i), y_i = x_i / L_i, G_i = grad_X d_i =
+2 R_i (y_i / L_i) (world) and W = sum_i e_i G_i over the primitives that a parameter moves:
+    revolute DoF k (axis w_k, origin p_k):   dr/dtheta_k = 2 (w_k . (X x W) - (w_k x p_k) . W)
+    translation DoF k:                        dr/dtheta_k = 2 w_k . W
+    skeleton parameter s in D_ini of DoF k:  dr/ds += 2 (R_parent(k) dir_k) . W        (Eq. 3)
+    skeleton parameter s in a centre:         dr/ds += 2 e_i G_i . (R_bone c1_i)
+    base radius L_ia (effective l = L s_k):   dr/dL_ia = 4 e_i y_ia^2 / L_ia             (Eq. 6)
+    shape parameter s_k:                      dr/ds_k += 4 e_i y_ia^2 / s_k
+A row only touches the parameters of its part's kinematic chain and primitives, so each
+part has a compact list of columns ("terms" below) and rows are never stored in full: the
+kernels accumulate per-part normal equations J^T w J and J^T w r (compact, upper triangle).
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .field import closest_part, local_scaled, ray_closest_part, ray_field_maximum
+
+REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
+MAX_SLOTS = 16  # bones per body part
+
+
+class Terms:
+    """Per-part Jacobian term tables for one model and one free-parameter selection.
+
+    part_cols[bp, :part_nact[bp]] are the free-parameter indices (0..n_free-1) of part bp's
+    compact columns; term_* (CSR by term_ptr) say how each column is computed (see module doc).
+    """
+
+    def __init__(self, model, layout, free_idx):
+        a = model.arrays
+        n_parts = model.n_parts
+        free_idx = np.asarray(free_idx, np.int64)
+        self.free_idx = free_idx
+        col_of = np.full(layout.size, -1, np.int64)
+        col_of[free_idx] = np.arange(free_idx.size)
+        skel0, rad0, shape0 = (layout.slices[k].start for k in ("skeleton", "radii", "shape"))
+        prim_slot = np.zeros(model.n_primitives, np.int64)
+        part_prims, part_ptr = [], [0]
+        all_terms, term_ptr, cols_list = [], [0], []
+        for bp in range(n_parts):
+            prims = [int(i) for i in np.flatnonzero(a.prim_part == bp)]
+            bones = sorted({int(a.prim_bone[i]) for i in prims})
+            if len(bones) > MAX_SLOTS:
+                raise ValueError(f"body part {model.part_names[bp]} has more than {MAX_SLOTS} bones")
+            for i in prims:
+                prim_slot[i] = bones.index(int(a.prim_bone[i]))
+            part_prims += prims
+            part_ptr.append(len(part_prims))
+            masks = {}
+            for s, b in enumerate(bones):
+                k = b
+                while k >= 0:
+                    masks[k] = masks.get(k, 0) | (1 << s)
+                    k = int(a.dof_parent[k])
+            cols, slot_of = [], {}
+
+            def slot(state_index, cols=cols, slot_of=slot_of):
+                c = int(col_of[state_index])
+                if c < 0:
+                    return -1
+                if c not in slot_of:
+                    slot_of[c] = len(cols)
+                    cols.append(c)
+                return slot_of[c]
+
+            terms = []
+            for k in sorted(masks):
+                s = slot(k)
+                if s >= 0:
+                    terms.append((REVOLUTE if a.dof_kind[k] == 0 else PRISMATIC, s, k, masks[k], -1))
+                if a.dof_skel[k] >= 0:
+                    s = slot(skel0 + a.dof_skel[k])
+                    if s >= 0:
+                        terms.append((SKEL_DOF, s, k, masks[k], -1))
+            terms.sort(key=lambda t: t[3])  # kernels cache the per-mask sums
+            for q, i in enumerate(prims):  # primitive terms store the index q within the part
+                if a.prim_skel[i] >= 0:
+                    s = slot(skel0 + a.prim_skel[i])
+                    if s >= 0:
+                        terms.append((SKEL_PRIM, s, q, -1, -1))
+                for ax in range(3):
+                    s = slot(rad0 + 3 * i + ax)
+                    if s >= 0:
+                        terms.append((RADIUS, s, q, ax, -1))
+                    k = a.prim_shape[i, ax]
+                    if k >= 0:
+                        s = slot(shape0 + k)
+                        if s >= 0:
+                            terms.append((SHAPE, s, q, ax, int(k)))
+            all_terms += terms
+            term_ptr.append(len(all_terms))
+            cols_list.append(cols)
+        t = np.array(all_terms, np.int64).reshape(-1, 5)
+        self.term_kind, self.term_slot, self.term_a, self.term_b, self.term_c = (
+            np.ascontiguousarray(t[:, j]) for j in range(5))
+        self.term_ptr = np.array(term_ptr, np.int64)
+        self.part_ptr = np.array(part_ptr, np.int64)
+        self.part_prims = np.array(part_prims, np.int64)
+        self.prim_slot = prim_slot
+        self.part_nact = np.array([len(c) for c in cols_list], np.int64)
+        self.max_act = max(1, int(self.part_nact.max()))
+        self.part_cols = np.full((n_parts, self.max_act), -1, np.int64)
+        for bp, c in enumerate(cols_list):
+            self.part_cols[bp, :len(c)] = c
+        self.max_prims = int(np.diff(self.part_ptr).max())
+
+
+@njit(cache=True, nogil=True)
+def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
+                    w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
+                    want_row, e, G, Y, Wslot, J):
+    """Residual r (Eq. 15/16), |grad_X f| of the part at X, and (want_row) the compact row J."""
+    lo, hi = part_ptr[bp], part_ptr[bp + 1]
+    n_slots = 0
+    for q in range(hi - lo):
+        s = prim_slot[part_prims[lo + q]]
+        if s + 1 > n_slots:
+            n_slots = s + 1
+    for s in range(n_slots):
+        Wslot[s, 0] = 0.0
+        Wslot[s, 1] = 0.0
+        Wslot[s, 2] = 0.0
+    y = np.empty(3)
+    f = 0.0
+    for q in range(hi - lo):
+        i = part_prims[lo + q]
+        d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
+        ei = math.exp(-2.0 * d)  # Eq. 7 with w_i = 1
+        e[q] = ei
+        g0, g1, g2 = 2.0 * y[0] / lw[i, 0], 2.0 * y[1] / lw[i, 1], 2.0 * y[2] / lw[i, 2]
+        Y[q, 0] = y[0]
+        Y[q, 1] = y[1]
+        Y[q, 2] = y[2]
+        s = prim_slot[i]
+        for r in range(3):
+            Gr = Rw[i, r, 0] * g0 + Rw[i, r, 1] * g1 + Rw[i, r, 2] * g2
+            G[q, r] = Gr
+            Wslot[s, r] += ei * Gr
+        f += ei
+    resid = f - 0.5  # Eq. 15: T = 1/2
+    W0 = 0.0
+    W1 = 0.0
+    W2 = 0.0
+    for s in range(n_slots):
+        W0 += Wslot[s, 0]
+        W1 += Wslot[s, 1]
+        W2 += Wslot[s, 2]
+    gradnorm = 2.0 * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X f| = 2 |sum e_i G_i|
+    if not want_row:
+        return resid, gradnorm
+    for c in range(nact):
+        J[c] = 0.0
+    last_mask = -1
+    M0 = M1 = M2 = 0.0
+    C0 = C1 = C2 = 0.0
+    for t in range(term_ptr[bp], term_ptr[bp + 1]):
+        kind = term_kind[t]
+        if kind <= SKEL_DOF:
+            k = term_a[t]
+            mask = term_b[t]
+            if mask != last_mask:
+                M0 = M1 = M2 = 0.0
+                for s in range(n_slots):
+                    if (mask >> s) & 1:
+                        M0 += Wslot[s, 0]
+                        M1 += Wslot[s, 1]
+                        M2 += Wslot[s, 2]
+                C0 = X1 * M2 - X2 * M1  # X x W
+                C1 = X2 * M0 - X0 * M2
+                C2 = X0 * M1 - X1 * M0
+                last_mask = mask
+            if kind == REVOLUTE:
+                v0 = w[k, 1] * p[k, 2] - w[k, 2] * p[k, 1]  # w x p
+                v1 = w[k, 2] * p[k, 0] - w[k, 0] * p[k, 2]
+                v2 = w[k, 0] * p[k, 1] - w[k, 1] * p[k, 0]
+                val = 2.0 * (w[k, 0] * C0 + w[k, 1] * C1 + w[k, 2] * C2 - v0 * M0 - v1 * M1 - v2 * M2)
+            elif kind == PRISMATIC:
+                val = 2.0 * (w[k, 0] * M0 + w[k, 1] * M1 + w[k, 2] * M2)
+            else:
+                val = 2.0 * (tdir[k, 0] * M0 + tdir[k, 1] * M1 + tdir[k, 2] * M2)
+        else:
+            q = term_a[t]
+            i = part_prims[lo + q]
+            if kind == SKEL_PRIM:
+                val = 2.0 * e[q] * (G[q, 0] * c1w[i, 0] + G[q, 1] * c1w[i, 1] + G[q, 2] * c1w[i, 2])
+            elif kind == RADIUS:
+                ax = term_b[t]
+                val = 4.0 * e[q] * Y[q, ax] * Y[q, ax] / radii[i, ax]
+            else:
+                ax = term_b[t]
+                val = 4.0 * e[q] * Y[q, ax] * Y[q, ax] / shape[term_c[t]]
+        J[term_slot[t]] += val
+    return resid, gradnorm
+
+
+@njit(cache=True, nogil=True)
+def robust(resid, gradnorm, sigma):
+    """Cauchy loss on the geometric distance r / |grad f|: (rho, IRLS weight); sigma <= 0: L2."""
+    if sigma <= 0.0:
+        return resid * resid, 1.0
+    s2 = (gradnorm * sigma) ** 2 + 1e-300
+    z = resid * resid / s2
+    return s2 * math.log1p(z), 1.0 / (1.0 + z)
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(bp, resid, wt, rho, J, nact, H, g, stats):
+    for a in range(nact):
+        ja = wt * J[a]
+        g[bp, a] += ja * resid
+        for b in range(a, nact):
+            H[bp, a, b] += ja * J[b]
+    s = 0.0
+    for a in range(nact):
+        s += J[a] * J[a]
+    stats[bp, 0] += 1.0
+    stats[bp, 1] += rho
+    stats[bp, 2] += wt * s
+
+
+@njit(cache=True, nogil=True)
+def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
+                w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
+                segment, reject, sigma, want, assign, resid, weight, dist, H, g, stats, rows):
+    """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
+    Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
+    (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
+    maxp = 1
+    for bp in range(part_ptr.shape[0] - 1):
+        maxp = max(maxp, part_ptr[bp + 1] - part_ptr[bp])
+    e = np.empty(maxp)
+    G = np.empty((maxp, 3))
+    Y = np.empty((maxp, 3))
+    Wslot = np.empty((16, 3))
+    J = np.zeros(max(1, H.shape[1]))
+    y = np.empty(3)
+    store = rows.shape[0] == X.shape[0]
+    for o in range(X.shape[0]):
+        X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
+        if segment:
+            bp, dd = closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y)
+            dist[o] = dd
+            if dd > reject:
+                bp = -1
+        else:
+            bp = assign[o]
+        if bp < 0:
+            assign[o] = -1
+            resid[o] = 0.0
+            weight[o] = 0.0
+            continue
+        assign[o] = bp
+        nact = part_nact[bp]
+        r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
+                                w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
+                                want or store, e, G, Y, Wslot, J)
+        rho, wt = robust(r, gn, sigma)
+        resid[o] = r
+        weight[o] = wt
+        if store:
+            for a in range(nact):
+                rows[o, a] = J[a]
+        if want:
+            _accumulate(bp, r, wt, rho, J, nact, H, g, stats)
+        else:
+            stats[bp, 0] += 1.0
+            stats[bp, 1] += rho
+
+
+@njit(cache=True, nogil=True)
+def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
+              w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
+              segment, reject, sigma, want, assign, tray, resid, weight, dist, H, g, stats, rows):
+    """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
+    call (the field maximum along the ray, started from tray / the closest primitive)."""
+    maxp = 1
+    for bp in range(part_ptr.shape[0] - 1):
+        maxp = max(maxp, part_ptr[bp + 1] - part_ptr[bp])
+    e = np.empty(maxp)
+    G = np.empty((maxp, 3))
+    Y = np.empty((maxp, 3))
+    coef = np.empty((maxp, 3))
+    Wslot = np.empty((16, 3))
+    J = np.zeros(max(1, H.shape[1]))
+    store = rows.shape[0] == O.shape[0]
+    for o in range(O.shape[0]):
+        if segment:
+            bp, dd, t0 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o])
+            dist[o] = dd
+            if dd > reject:
+                bp = -1
+        else:
+            bp = assign[o]
+            t0 = tray[o]
+        if bp < 0:
+            assign[o] = -1
+            resid[o] = 0.0
+            weight[o] = 0.0
+            continue
+        assign[o] = bp
+        t = ray_field_maximum(Rw, cw, lw, part_prims, part_ptr[bp], part_ptr[bp + 1], O[o], U[o], t0, coef)
+        tray[o] = t
+        X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
+        nact = part_nact[bp]
+        r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
+                                w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
+                                want or store, e, G, Y, Wslot, J)
+        rho, wt = robust(r, gn, sigma)
+        resid[o] = r
+        weight[o] = wt
+        if store:
+            for a in range(nact):
+                rows[o, a] = J[a]
+        if want:
+            _accumulate(bp, r, wt, rho, J, nact, H, g, stats)
+        else:
+            stats[bp, 0] += 1.0
+            stats[bp, 1] += rho
