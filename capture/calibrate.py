@@ -136,7 +136,9 @@ def detect(gray, board):
     if ids is None or len(ids) < 6:
         return None
     ids = ids.ravel()
-    return board.object_points()[ids], corners.reshape(-1, 2).astype(np.float32), ids
+    corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (5, 5), (-1, -1), _SUBPIX)
+    corners3d = np.asarray(charuco.getChessboardCorners(), np.float32).reshape(-1, 3)
+    return corners3d[ids], corners.reshape(-1, 2).astype(np.float32), ids
 
 
 # ----------------------------------------------------------------------------- calibration

@@ -36,10 +36,13 @@ class Camera:
     R: np.ndarray          # 3x3 rotation, world -> camera
     t: np.ndarray          # (3,) translation in metres, world -> camera
     fisheye: bool = False
+    _rvec: tuple = field(default=None, repr=False)   # (Rodrigues vector read, R it gave)
 
     @property
     def rvec(self):
-        """The Rodrigues vector of R (what the TOML stores)."""
+        """The Rodrigues vector of R (what the TOML stores); the one read back while R is unchanged."""
+        if self._rvec is not None and np.array_equal(self._rvec[1], self.R):
+            return self._rvec[0].copy()
         return cv2.Rodrigues(self.R)[0].ravel()
 
     @property
@@ -137,16 +140,16 @@ def _array(value, shape, what, path):
 
 
 def _rotation(value, what, path):
-    """A Rodrigues 3-vector or a 3x3 matrix -> a checked rotation matrix."""
+    """A Rodrigues 3-vector or a 3x3 matrix -> (a checked rotation matrix, the vector or None)."""
     a = _array(value, None, what, path)
     if a.size == 3:
-        return cv2.Rodrigues(a.reshape(3, 1))[0]
+        return cv2.Rodrigues(a.reshape(3, 1))[0], a.ravel()
     if a.shape != (3, 3):
         raise CalibrationError(f"{path}: {what} has shape {a.shape}, expected a Rodrigues vector (3,)"
                                " or a 3x3 matrix", path=path)
     if not np.allclose(a @ a.T, np.eye(3), atol=1e-6) or np.linalg.det(a) < 0:
         raise CalibrationError(f"{path}: {what} is not a rotation (R R^T != I or det R != +1)", path=path)
-    return a
+    return a, None
 
 
 def make_camera(name, size, K, dist, R, t, fisheye=False, path="calibration"):
@@ -167,8 +170,9 @@ def make_camera(name, size, K, dist, R, t, fisheye=False, path="calibration"):
     t = _array(t, None, "translation", where)
     if t.size != 3:
         raise CalibrationError(f"{where}: translation has shape {t.shape}, expected (3,)", path=path)
-    return Camera(name=str(name), size=(int(size[0]), int(size[1])), K=K, dist=dist,
-                  R=_rotation(R, "rotation", where), t=t.ravel(), fisheye=bool(fisheye))
+    R, rvec = _rotation(R, "rotation", where)
+    return Camera(name=str(name), size=(int(size[0]), int(size[1])), K=K, dist=dist, R=R, t=t.ravel(),
+                  fisheye=bool(fisheye), _rvec=None if rvec is None else (rvec, R.copy()))
 
 
 # ----------------------------------------------------------------------------- TOML
