@@ -29,8 +29,8 @@ def test_calibrate_command_on_a_folder(opencv_data, tmp_path):
             shutil.copy(os.path.join(opencv_data, name), images / name)
     out = tmp_path / "calibration.toml"
     root = os.path.join(os.path.dirname(__file__), "..", "..")
-    run = subprocess.run([sys.executable, "-m", "metaball_mocap.cli", "calibrate", str(images), "--out", str(out)],
-                         capture_output=True, text=True, cwd=root)
+    command = [sys.executable, "-m", "metaball_mocap.cli", "calibrate", str(images), "--out", str(out)]
+    run = subprocess.run(command, capture_output=True, text=True, cwd=root)
     assert run.returncode == 0, run.stderr
     rig = calibration.load(out)
     assert rig.metadata["error"] <= 0.5 and "stereo RMS" in run.stdout

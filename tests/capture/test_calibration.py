@@ -96,8 +96,8 @@ def test_project_matches_opencv(tmp_path, rng, fisheye):
     camera = calibration.load(tmp_path / "c.toml").cameras[2 if fisheye else 0]
     X = camera.center + camera.axis * 3 + rng.normal(0, 0.5, (50, 3))
     if fisheye:
-        want, _ = cv2.fisheye.projectPoints(X.reshape(-1, 1, 3), camera.rvec.reshape(3, 1), camera.t.reshape(3, 1),
-                                           camera.K, camera.dist.reshape(4, 1))
+        want, _ = cv2.fisheye.projectPoints(X.reshape(-1, 1, 3), camera.rvec.reshape(3, 1),
+                                            camera.t.reshape(3, 1), camera.K, camera.dist.reshape(4, 1))
     else:
         want, _ = cv2.projectPoints(X, camera.rvec, camera.t, camera.K, camera.dist)
     np.testing.assert_allclose(camera.project(X), want.reshape(-1, 2), atol=1e-9)
@@ -122,8 +122,10 @@ def test_rays_go_through_their_pixels(rng, index):
     ("size", "[640]", "size has shape"),
 ])
 def test_bad_calibration_is_a_clear_error(tmp_path, field, value, message):
-    values = dict(name='"cam"', size="[640, 480]", matrix="[[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]",
-                  distortions="[0.0, 0.0, 0.0, 0.0, 0.0]", rotation="[0.0, 0.0, 0.0]", translation="[0.0, 0.0, 0.0]")
+    values = dict(name='"cam"', size="[640, 480]",
+                  matrix="[[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]",
+                  distortions="[0.0, 0.0, 0.0, 0.0, 0.0]", rotation="[0.0, 0.0, 0.0]",
+                  translation="[0.0, 0.0, 0.0]")
     values[field] = value
     path = tmp_path / "calibration.toml"
     path.write_text("[cam]\n" + "".join(f"{k} = {v}\n" for k, v in values.items()))

@@ -1,0 +1,61 @@
+import os
+
+import cv2
+import numpy as np
+
+from metaball_mocap.capture import calibration, stereo
+
+# Measured with stereo.sgbm_parameters on the full-size pair (1282x1110, block 5, disparities 41-216):
+# 2.5 % of the pixels with a disparity are off by more than 2 px; 72 % of the known pixels get one.
+ALOE_BAD2 = 0.0251
+ALOE_DENSITY = 0.722
+
+
+def test_aloe_bad_2_rate(opencv_data):
+    left = cv2.imread(os.path.join(opencv_data, "aloeL.jpg"))
+    right = cv2.imread(os.path.join(opencv_data, "aloeR.jpg"))
+    truth = cv2.imread(os.path.join(opencv_data, "aloeGT.png"), cv2.IMREAD_UNCHANGED)
+    # the ground truth is 8-bit disparity in pixels at the pair's own resolution, 0 = unknown
+    assert truth.dtype == np.uint8 and truth.shape == left.shape[:2] == right.shape[:2]
+    truth = truth.astype(np.float32)
+    known = truth > 0
+    params = stereo.sgbm_parameters(left.shape[1], truth[known].min(), truth[known].max())
+    disparity = stereo.compute_disparity(cv2.StereoSGBM_create(**params), left, right)
+    valid = known & np.isfinite(disparity)
+    bad2 = float(np.mean(np.abs(disparity[valid] - truth[valid]) > 2.0))
+    density = valid.sum() / known.sum()
+    print(f"Aloe bad-2.0 {bad2:.4f} over {density:.3f} of the known pixels; "
+          f"counting missing as bad {np.mean((~valid | (np.abs(disparity - truth) > 2))[known]):.4f}")
+    assert bad2 <= ALOE_BAD2 + 0.005
+    assert density >= ALOE_DENSITY - 0.02
+
+
+def _camera(name, center, yaw_deg, size=(640, 480)):
+    yaw = np.radians(yaw_deg)
+    R = np.array([[np.cos(yaw), 0, -np.sin(yaw)], [0, 1, 0], [np.sin(yaw), 0, np.cos(yaw)]])
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    return calibration.Camera(name, size, K, np.zeros(5), R, -R @ np.asarray(center, float))
+
+
+def test_choose_pairs_by_angle_and_order():
+    rig = calibration.Rig([_camera("b", [0.5, 0, 0], 0), _camera("a", [0, 0, 0], 0),
+                           _camera("side", [3, 0, 3], 90), _camera("same", [0, 0, 0], 5)])
+    pairs = stereo.choose_pairs(rig)
+    assert ("a", "b") in pairs and ("same", "b") in pairs       # left camera first
+    assert not any("side" in p for p in pairs)                  # 90 degrees apart
+    assert ("a", "same") not in pairs and ("same", "a") not in pairs   # no baseline
+    assert stereo.choose_pairs(rig, names=[["b", "a"]]) == [("b", "a")]
+
+
+def test_rectified_pair_reprojects_exactly():
+    left, right = _camera("l", [0, 0, 0], 3), _camera("r", [0.4, 0.02, 0.05], -4)
+    pair = stereo.rectify_pair(left, right, depth_range=(1.5, 5))
+    X = np.array([[0.1, 0.2, 3.0], [-0.4, -0.3, 2.0], [0.6, 0.1, 4.5]])
+    Q = pair.Q
+    f, cx, cy = Q[2, 3], -Q[0, 3], -Q[1, 3]
+    Xr = (X - left.center) @ pair.to_world          # world -> rectified-left
+    u, v = f * Xr[:, 0] / Xr[:, 2] + cx, f * Xr[:, 1] / Xr[:, 2] + cy
+    d = f * np.linalg.norm(right.center - left.center) / Xr[:, 2]
+    np.testing.assert_allclose(pair.reproject(u, v, d), X, atol=1e-9)
+    assert pair.parameters["minDisparity"] <= d.min() and d.max() < (pair.parameters["minDisparity"]
+                                                                       + pair.parameters["numDisparities"])
