@@ -1,0 +1,131 @@
+"""Bad input: each a clear error naming the file, raised before anything is computed or cached."""
+
+import argparse
+import os
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from metaball_mocap.capture import commands, sequence
+from metaball_mocap.errors import CalibrationError, InputError
+
+
+def _points(path, out):
+    return commands.points_main(argparse.Namespace(sequence=str(path), out=str(out), frames="", quiet=True))
+
+
+def _fails(path, tmp_path, error=InputError, match=None):
+    out = tmp_path / "out"
+    with pytest.raises(error, match=match) as err:
+        _points(path, out)
+    assert not out.exists(), "no output folder for bad input"
+    assert not (path / ".cache").exists(), "no cache for bad input"
+    return str(err.value)
+
+
+def test_good_sequence_opens(synthetic_seq):
+    path, _ = synthetic_seq
+    seq = sequence.open(path)
+    assert seq.cameras == ["left", "right"] and len(seq) == 8 and seq.fps == 25.0
+    assert seq.image("left", 3).shape == (240, 320, 3) and seq.mask("left", 0) is None
+    assert seq.background("right").shape == (240, 320, 3)
+
+
+def test_missing_camera_folder(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    shutil.rmtree(path / "images" / "right")
+    message = _fails(path, tmp_path, match="missing camera folder")
+    assert os.path.join("images", "right") in message
+
+
+def test_camera_names_must_match_the_calibration(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    shutil.copytree(path / "images" / "right", path / "images" / "extra")
+    message = _fails(path, tmp_path, match="not in")
+    assert "extra" in message and "calibration.toml" in message
+
+
+def test_different_frame_counts(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    os.remove(path / "images" / "right" / "000007.png")
+    message = _fails(path, tmp_path, match="different frame counts")
+    assert "left: 8" in message and "right: 7" in message
+
+
+@pytest.mark.parametrize("ext", [".png", ".jpg"])
+def test_truncated_image(synthetic_seq, tmp_path, ext):
+    path, _ = synthetic_seq
+    bad = path / "images" / "left" / f"000005{ext}"
+    if ext == ".jpg":          # an all-JPEG camera
+        for p in sorted((path / "images" / "left").glob("*.png")):
+            cv2.imwrite(str(p.with_suffix(".jpg")), cv2.imread(str(p)))
+            p.unlink()
+    data = bad.read_bytes() if ext == ".jpg" else (path / "images" / "left" / "000005.png").read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    message = _fails(path, tmp_path, match="truncated")
+    assert str(bad) in message
+
+
+def test_unreadable_image(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    bad = path / "images" / "right" / "000002.png"
+    bad.write_bytes(b"this is not an image at all")
+    with pytest.raises(InputError, match="cannot decode") as err:
+        sequence.open(path).image("right", 2)
+    assert str(bad) in str(err.value)
+
+
+def test_image_size_must_match_the_calibration(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    for p in (path / "images" / "left").glob("*.png"):
+        cv2.imwrite(str(p), cv2.resize(cv2.imread(str(p)), (160, 120)))
+    _fails(path, tmp_path, match="differs from the calibration")
+
+
+def test_bad_calibration_in_a_sequence(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    text = (path / "calibration.toml").read_text()
+    scaled = "rotation = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]"
+    (path / "calibration.toml").write_text(text.replace("rotation = [ 0.0, 0.0, 0.0,]", scaled, 1))
+    message = _fails(path, tmp_path, error=CalibrationError, match="not a rotation")
+    assert "calibration.toml" in message and "[left]" in message
+
+
+def test_masks_must_cover_every_frame(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    os.makedirs(path / "masks" / "left")
+    cv2.imwrite(str(path / "masks" / "left" / "000000.png"), np.zeros((240, 320), np.uint8))
+    _fails(path, tmp_path, match="1 masks files for 8 frames")
+
+
+def _to_videos(path, n_frames=8):
+    os.makedirs(path / "videos")
+    for cam in ("left", "right"):
+        writer = cv2.VideoWriter(str(path / "videos" / f"{cam}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25.0,
+                                 (320, 240))
+        for i in range(n_frames):
+            writer.write(cv2.imread(str(path / "images" / cam / f"{i:06d}.png")))
+        writer.release()
+    shutil.rmtree(path / "images")
+
+
+def test_video_input(synthetic_seq):
+    path, _ = synthetic_seq
+    _to_videos(path)
+    seq = sequence.open(path)
+    assert len(seq) == 8 and seq.fps == 25.0 and set(seq.videos) == {"left", "right"}
+    frame = seq.image("right", 6)
+    assert frame.shape == (240, 320, 3)
+    assert seq.image("right", 2).shape == frame.shape       # seeking back works
+
+
+def test_truncated_video(synthetic_seq, tmp_path):
+    path, _ = synthetic_seq
+    _to_videos(path)
+    video = path / "videos" / "left.avi"
+    data = video.read_bytes()
+    video.write_bytes(data[: len(data) // 3])
+    message = _fails(path, tmp_path)
+    assert str(video) in message
