@@ -32,11 +32,12 @@ def _texture(rng, height, width):
     return (255 * image / image.max()).astype(np.uint8)
 
 
-def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=True):
+def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=True, sweep=(0.3, 0.7)):
     """Write a two-camera sequence folder; returns the true person depth (metres).
 
     Cameras 'left' (world frame) and 'right' (BASELINE to its right), focal 0.8 x width.  The
-    person is a fronto-parallel ellipse at PERSON_DEPTH moving left to right in front of a wall
+    person is a fronto-parallel ellipse at PERSON_DEPTH moving left to right (centre from
+    sweep[0] to sweep[1] x width) in front of a wall
     at WALL_DEPTH; disparities are whole pixels, so the right image is exact.
     """
     from ..capture import calibration
@@ -63,7 +64,7 @@ def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=
         cv2.imwrite(os.path.join(folder, "background", "left.png"), wall[:, :width])
         cv2.imwrite(os.path.join(folder, "background", "right.png"), wall[:, d_wall:d_wall + width])
     for i in range(n_frames):
-        cx = width * (0.3 + 0.4 * i / max(n_frames - 1, 1))
+        cx = width * (sweep[0] + (sweep[1] - sweep[0]) * i / max(n_frames - 1, 1))
         inside = ((u - cx) / (0.12 * width)) ** 2 + ((v - 0.5 * height) / (0.4 * height)) ** 2 < 1
         left = np.where(inside[..., None], person, wall)[:, :width]
         # right pixel u sees left-coordinate u + d of each layer; the person occludes the wall
