@@ -109,6 +109,7 @@ class Problem:
         self.terms = Terms(model, self.layout, self.free)
         self.coef_points = 1.0
         self.coef_rays = 1.0
+        self.part_scale = np.zeros(model.n_parts)
         n, m, n_parts, k = observations.points.shape[0], observations.ray_origins.shape[0], model.n_parts, \
             self.terms.max_act
         self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n))
@@ -145,12 +146,12 @@ class Problem:
                   t.term_a, t.term_b, t.term_c, t.part_nact)
         P, R = self._pt, self._ry
         if self.obs.points.shape[0]:
-            points_pass(self.obs.points, *common, segment, o.reject_distance, o.robust_sigma, want,
+            points_pass(self.obs.points, *common, segment, o.reject_distance, self.part_scale, want,
                         P["assign"], P["resid"], P["weight"], P["dist"], self._Hp, self._gp, sp,
                         self._no_rows if rows_p is None else rows_p)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, o.reject_distance,
-                      o.robust_sigma, want, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
+                      self.part_scale, want, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
                       self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
         return sp, sr
 
@@ -160,10 +161,20 @@ class Problem:
         Pr = weights.part_weights(sr[:, 0]) if o.part_weighting else (sr[:, 0] > 0).astype(float)
         return Pp * self.coef_points, Pr * self.coef_rays, Pp, Pr
 
+    def robust_scales(self, x):
+        """Per part: sigma * the field's gradient at a lone primitive's skin, 2 sqrt(d_T) / l,
+        with l the part's mean radius (so r / scale ~ distance to the skin / sigma)."""
+        fr = frames(self.model, x, self.layout)
+        part = self.model.arrays.prim_part
+        mean_l = np.bincount(part, fr.prim_l.mean(axis=1), self.model.n_parts) / np.maximum(
+            np.bincount(part, minlength=self.model.n_parts), 1)
+        return self.options.robust_sigma * 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
+
     def start(self, x):
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""
         o = self.options
         self.coef_points = self.coef_rays = 1.0
+        self.part_scale = self.robust_scales(x) if o.robust_sigma > 0 else np.zeros(self.model.n_parts)
         sp, sr = self._run(x, True, True)
         _, _, Pp, Pr = self._scales(sp, sr)
         if o.type_normalisation:

@@ -206,11 +206,14 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
 
 
 @njit(cache=True, nogil=True)
-def robust(resid, gradnorm, sigma):
-    """Cauchy loss on the geometric distance r / |grad f|: (rho, IRLS weight); sigma <= 0: L2."""
-    if sigma <= 0.0:
+def robust(resid, scale):
+    """Cauchy loss rho = c^2 log(1 + r^2 / c^2) and its IRLS weight; scale c <= 0: plain r^2.
+
+    c = (part's skin gradient) * sigma (Problem.start) turns a geometric scale sigma into
+    field units, so a point about sigma off the skin is down-weighted by half."""
+    if scale <= 0.0:
         return resid * resid, 1.0
-    s2 = (gradnorm * sigma) ** 2 + 1e-300
+    s2 = scale * scale
     z = resid * resid / s2
     return s2 * math.log1p(z), 1.0 / (1.0 + z)
 
@@ -233,7 +236,7 @@ def _accumulate(bp, resid, wt, rho, J, nact, H, g, stats):
 @njit(cache=True, nogil=True)
 def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
                 w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
-                segment, reject, sigma, want, assign, resid, weight, dist, H, g, stats, rows):
+                segment, reject, part_scale, want, assign, resid, weight, dist, H, g, stats, rows):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
@@ -266,7 +269,7 @@ def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_rea
         r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
                                 w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
                                 want or store, e, G, Y, Wslot, J)
-        rho, wt = robust(r, gn, sigma)
+        rho, wt = robust(r, part_scale[bp])
         resid[o] = r
         weight[o] = wt
         if store:
@@ -282,7 +285,7 @@ def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_rea
 @njit(cache=True, nogil=True)
 def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
               w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
-              segment, reject, sigma, want, assign, tray, resid, weight, dist, H, g, stats, rows):
+              segment, reject, part_scale, want, assign, tray, resid, weight, dist, H, g, stats, rows):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
     call (the field maximum along the ray, started from tray / the closest primitive)."""
     maxp = 1
@@ -317,7 +320,7 @@ def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_re
         r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
                                 w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
                                 want or store, e, G, Y, Wslot, J)
-        rho, wt = robust(r, gn, sigma)
+        rho, wt = robust(r, part_scale[bp])
         resid[o] = r
         weight[o] = wt
         if store:

@@ -1,0 +1,220 @@
+"""Levenberg-Marquardt (§3.2) over the weighted normal equations of problem.Problem.
+
+The loop (`levenberg_marquardt`) is kept apart from its small numba helpers, scipy `_lsq`
+style: `update_scaling` (Moré 1978 diagonal scaling D = max over iterations of
+sqrt(diag J^T P J)), `damped_step` (solve (H + mu D^2) dx = -g on the parameters not held
+at a bound, then project onto the bounds: joint limits, positive radii), `gain_ratio` and
+`update_damping` (Nielsen's rule), and `termination`.
+
+A trial step is judged with the current segmentation and weights (so the gain ratio
+compares like with like; silhouette points X* are re-estimated); once a step is accepted,
+segmentation (§3.6), X* (§3.4) and the §3.7 weights are recomputed at the new state.
+"""
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numba import njit
+
+from ..progress import call as report
+from .problem import Observations, Options, Problem, make_observations
+
+
+class Status(IntEnum):
+    """Why the solver stopped (never an exception)."""
+
+    NO_OBSERVATIONS = -1  # nothing usable (empty, all NaN, or all rejected): start state returned
+    MAX_ITERATIONS = 0  # iteration limit reached (not converged)
+    GRADIENT = 1  # converged: scaled gradient <= gtol
+    COST = 2  # converged: relative cost decrease <= ftol
+    STEP = 3  # converged: relative step <= xtol (or no step lowers the cost any more)
+
+
+@dataclass
+class Result:
+    x: np.ndarray  # full state vector
+    status: Status
+    cost: float
+    initial_cost: float
+    iterations: int
+    evaluations: int
+    free: np.ndarray  # state indices that were optimised
+    dropped_points: int = 0  # NaN/inf input rows
+    dropped_rays: int = 0
+    rejected_points: int = 0  # far from every body part at the solution
+    rejected_rays: int = 0
+    evaluation: object = None  # problem.Evaluation at x (segmentation, residuals, ...)
+    history: list = field(default_factory=list)  # cost after each accepted step
+
+    @property
+    def converged(self):
+        return self.status > 0
+
+    @property
+    def message(self):
+        return {Status.NO_OBSERVATIONS: "no usable observations", Status.MAX_ITERATIONS: "iteration limit",
+                Status.GRADIENT: "converged (gradient)", Status.COST: "converged (cost)",
+                Status.STEP: "converged (step)"}[self.status]
+
+
+@njit(cache=True, nogil=True)
+def update_scaling(D, H):
+    """Moré's scaling: D_j = max(D_j, sqrt(H_jj)) (never shrinks), floored for unused columns."""
+    for j in range(D.shape[0]):
+        D[j] = max(D[j], np.sqrt(max(H[j, j], 0.0)))
+    floor = 1e-12 * max(1e-300, D.max())
+    for j in range(D.shape[0]):
+        if D[j] < floor:
+            D[j] = floor
+
+
+@njit(cache=True, nogil=True)
+def damped_step(H, g, D, mu, x, lo, hi):
+    """(H + mu D^2) dx = -g with parameters at a bound that the gradient pushes outwards
+    held fixed; returns (projected step, predicted cost reduction)."""
+    n = g.shape[0]
+    free = np.ones(n, np.bool_)
+    for j in range(n):
+        if (x[j] <= lo[j] and g[j] > 0.0) or (x[j] >= hi[j] and g[j] < 0.0):
+            free[j] = False
+    idx = np.flatnonzero(free)
+    m = idx.shape[0]
+    dx = np.zeros(n)
+    if m == 0:
+        return dx, 0.0
+    A = np.empty((m, m))
+    b = np.empty(m)
+    for a in range(m):
+        ia = idx[a]
+        b[a] = -g[ia]
+        for c in range(m):
+            A[a, c] = H[ia, idx[c]]
+        A[a, a] += mu * D[ia] * D[ia]
+    sol = np.linalg.solve(A, b)
+    for a in range(m):
+        dx[idx[a]] = sol[a]
+    for j in range(n):  # project onto the bounds
+        xn = min(max(x[j] + dx[j], lo[j]), hi[j])
+        dx[j] = xn - x[j]
+    pred = 0.0
+    for a in range(n):
+        s = g[a] * dx[a]
+        for c in range(n):
+            s += 0.5 * dx[a] * H[a, c] * dx[c]
+        pred -= s
+    return dx, pred
+
+
+@njit(cache=True, nogil=True)
+def gain_ratio(actual, predicted):
+    if predicted <= 0.0:
+        return -1.0 if actual <= 0.0 else 1.0
+    return actual / predicted
+
+
+@njit(cache=True, nogil=True)
+def update_damping(mu, nu, rho):
+    """Nielsen (1999): shrink mu smoothly after a good step, grow geometrically after a bad one."""
+    if rho > 0.0:
+        return mu * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
+    return mu * nu, 2.0 * nu
+
+
+def scaled_gradient(g, D, cost):
+    """max_j |g_j| / (D_j |r|_P): the cosine-like gradient measure of MINPACK."""
+    if g.size == 0:
+        return 0.0
+    return float(np.max(np.abs(g) / D) / np.sqrt(max(2.0 * cost, 1e-300)))
+
+
+def termination(actual, cost, dx, x, options):
+    """Status after an accepted step, or None to continue."""
+    if abs(actual) <= options.ftol * max(cost, 1e-300):
+        return Status.COST
+    if np.linalg.norm(dx) <= options.xtol * (options.xtol + np.linalg.norm(x)):
+        return Status.STEP
+    return None
+
+
+def levenberg_marquardt(problem, x0, progress=None):
+    """Minimise problem's cost from full state x0 over problem.free; returns a Result."""
+    o = problem.options
+    layout = problem.layout
+    x = np.clip(layout.check(x0).copy(), layout.lower, layout.upper)
+    free = problem.free
+    lo, hi = layout.lower[free], layout.upper[free]
+    obs = problem.obs
+
+    def result(status, xr, ev, cost0, it, nev, history):
+        rej_p = int((ev.point_part < 0).sum()) if ev is not None else obs.points.shape[0]
+        rej_r = int((ev.ray_part < 0).sum()) if ev is not None else obs.ray_origins.shape[0]
+        return Result(x=xr, status=status, cost=ev.cost if ev is not None else 0.0, initial_cost=cost0,
+                      iterations=it, evaluations=nev, free=free, dropped_points=obs.dropped_points,
+                      dropped_rays=obs.dropped_rays, rejected_points=rej_p, rejected_rays=rej_r,
+                      evaluation=ev, history=history)
+
+    if obs.n == 0 or free.size == 0:
+        return result(Status.NO_OBSERVATIONS, np.array(x0, float, copy=True), None, 0.0, 0, 0, [])
+    problem.start(x)
+    ev = problem.evaluate(x)
+    nev = 1
+    if ev.n_used == 0:
+        return result(Status.NO_OBSERVATIONS, np.array(x0, float, copy=True), ev, 0.0, 0, nev, [])
+    cost0 = ev.cost
+    D = np.zeros(free.size)
+    update_scaling(D, ev.H)
+    mu, nu = o.mu0, 2.0
+    history = [ev.cost]
+    status = Status.MAX_ITERATIONS
+    it = 0
+    while it < o.max_iterations:
+        if scaled_gradient(ev.g, D, ev.cost) <= o.gtol:
+            status = Status.GRADIENT
+            break
+        it += 1
+        xf = x[free]
+        dx, pred = damped_step(ev.H, ev.g, D, mu, xf, lo, hi)
+        if not np.any(dx):
+            status = Status.STEP
+            break
+        xt = x.copy()
+        xt[free] = xf + dx
+        # trial cost with this iteration's segmentation and §3.7 weights (a consistent model)
+        evt = problem.evaluate(xt, want=False, segment=False)
+        nev += 1
+        actual = ev.cost - evt.cost
+        rho = gain_ratio(actual, pred)
+        mu, nu = update_damping(mu, nu, rho)
+        if rho > 0.0:
+            # accepted: re-segment, re-weight, re-estimate X* and the normal equations there
+            x, cost_before = xt, ev.cost
+            ev = problem.evaluate(x)
+            nev += 1
+            if ev.n_used == 0:
+                status = Status.NO_OBSERVATIONS
+                break
+            update_scaling(D, ev.H)
+            history.append(ev.cost)
+            stop = termination(actual, cost_before, dx, xf, o)
+            report(progress, it / o.max_iterations, f"cost {ev.cost:.4g}")
+            if stop is not None:
+                status = stop
+                break
+        elif np.linalg.norm(dx) <= o.xtol * (o.xtol + np.linalg.norm(xf)) or mu > 1e16:
+            status = Status.STEP  # no decrease even with a tiny step: at the minimum
+            break
+    return result(status, x, ev, cost0, it, nev, history)
+
+
+def solve(model, observations, state, free="pose", options=None, progress=None):
+    """Fit `model` to one frame's observations from full state `state`.
+
+    observations: an Observations (make_observations) or an [n, 3] array of points.
+    free: "pose" (tracking), "fit" (pose + skeleton + shape), or any StateLayout.select input.
+    Returns a Result; never raises for bad data (status NO_OBSERVATIONS / MAX_ITERATIONS).
+    """
+    if not isinstance(observations, Observations):
+        observations = make_observations(points=observations)
+    problem = Problem(model, observations, free, options or Options())
+    return levenberg_marquardt(problem, state, progress)
