@@ -48,19 +48,29 @@ def new_action(name, replace=True):
 
 
 def _slot_for(action, id_owner):
-    """The action's slot for `id_owner` (an ID such as an Object), created when missing."""
-    slot = None
+    """The slot of `action` that `id_owner` (an ID such as an Object) should use: the one it
+    already uses, else one with the identifier it used last (what Blender itself picks, e.g.
+    for a copied action), else the one named after it, else the only suitable one, else a
+    new one."""
     anim = id_owner.animation_data
     if anim is not None and anim.action == action and anim.action_slot is not None:
         return anim.action_slot
-    for candidate in action.slots:
-        if candidate.target_id_type in ("UNSPECIFIED", id_owner.id_type) and \
-                candidate.name_display == id_owner.name:
-            slot = candidate
-            break
-    if slot is None:
-        slot = action.slots.new(id_owner.id_type, id_owner.name)
-    return slot
+    suitable = [s for s in action.slots if s.target_id_type in ("UNSPECIFIED", id_owner.id_type)]
+    wanted = []
+    if anim is not None:
+        if anim.action_slot is not None:
+            wanted.append(anim.action_slot.identifier)
+        wanted.append(getattr(anim, "last_slot_identifier", ""))
+    for identifier in wanted:
+        for slot in suitable:
+            if identifier and slot.identifier == identifier:
+                return slot
+    for slot in suitable:
+        if slot.name_display == id_owner.name:
+            return slot
+    if len(suitable) == 1:
+        return suitable[0]
+    return action.slots.new(id_owner.id_type, id_owner.name)
 
 
 def assign_action(id_owner, action):

@@ -282,3 +282,63 @@ def export_animation(filepath, armature_obj, meshes=(), frame_range=None, scene=
     if fmt == "FBX":
         return export_fbx(filepath, armature_obj, meshes, frame_range, scene, **options)
     return export_bvh(filepath, armature_obj, frame_range, scene, **options)
+
+
+# --------------------------------------------------------------------------- re-import
+
+#: Importer options that invert the export options above (used by `import_armature`).
+GLTF_IMPORT_OPTIONS = dict(bone_heuristic='BLENDER', disable_bone_shape=True, guess_original_bind_pose=True)
+#: FBX: keys at the exported frames (``anim_offset=0``), bone axes as exported; keep childless
+#: bones (the importer's leaf heuristic would drop a real end bone such as a forearm; leaf
+#: bones are not exported by default, see FBX_OPTIONS).
+FBX_IMPORT_OPTIONS = dict(use_anim=True, anim_offset=0.0, ignore_leaf_bones=False,
+                          automatic_bone_orientation=False, primary_bone_axis='Y', secondary_bone_axis='X',
+                          global_scale=1.0,
+                          use_manual_orientation=False, use_custom_props=False)
+#: BVH: Y-up file, frame i of the file at frame_start + i, no fps scaling.
+BVH_IMPORT_OPTIONS = dict(target='ARMATURE', global_scale=1.0, use_fps_scale=False, rotate_mode='NATIVE',
+                          axis_forward='-Z', axis_up='Y', update_scene_fps=False, update_scene_duration=False)
+
+
+def import_armature(filepath, frame_start=1, **options):
+    """Import `filepath` (.glb/.gltf/.fbx/.bvh) with Blender's importer into the current
+    scene, with options inverting this module's export options; returns the new armature
+    objects.  BVH files carry no frame numbers: their first frame goes to `frame_start`."""
+    fmt = FORMATS.get(Path(filepath).suffix.lower())
+    if fmt is None:
+        raise InputError(f"import: unknown format {Path(filepath).suffix!r}", path=str(filepath))
+    before = set(bpy.data.objects)
+    if fmt == "GLTF":
+        op, opts = bpy.ops.import_scene.gltf, dict(GLTF_IMPORT_OPTIONS)
+    elif fmt == "FBX":
+        op, opts = bpy.ops.import_scene.fbx, dict(FBX_IMPORT_OPTIONS)
+    else:
+        op, opts = bpy.ops.import_anim.bvh, dict(BVH_IMPORT_OPTIONS, frame_start=int(frame_start))
+    opts.update(options)
+    try:
+        result = op(filepath=str(filepath), **opts)
+    except RuntimeError as err:
+        raise InputError(f"import of {filepath} failed: {err}", path=str(filepath)) from err
+    if 'FINISHED' not in result:
+        raise InputError(f"import of {filepath} failed ({result})", path=str(filepath))
+    return [o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE']
+
+
+def match_bones(names, armature_obj, leaf_suffixes=("_end", "_leaf")):
+    """{original name: bone name in `armature_obj`} for the bones of `names` found there.
+
+    Exact names first; exporters that rename (FBX/glTF may replace characters such as ``.``
+    or spaces) are matched by a normalised name.  Bones the exporters add at chain ends
+    (``<name>_end`` FBX leaf bones) are never matched to an original bone."""
+    def norm(name):
+        return "".join(ch for ch in name.lower() if ch.isalnum())
+
+    bones = [b.name for b in armature_obj.data.bones if not b.name.endswith(leaf_suffixes)]
+    by_norm = {norm(b): b for b in bones}
+    out = {}
+    for name in names:
+        if name in armature_obj.data.bones:
+            out[name] = name
+        elif norm(name) in by_norm:
+            out[name] = by_norm[norm(name)]
+    return out
