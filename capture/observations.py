@@ -343,11 +343,10 @@ def default_cache_dir(seq):
 
 def extractor(seq, params):
     """The sequence's `Extractor` for `params` (built once, kept on the sequence)."""
-    memo = seq.__dict__.setdefault("_extractors", {})
     key = params.key()
-    if key not in memo:
-        memo[key] = Extractor(seq, params)
-    return memo[key]
+    if key not in seq._extractors:
+        seq._extractors[key] = Extractor(seq, params)
+    return seq._extractors[key]
 
 
 def frame_observations(seq, i, params=None, cache=True, cache_dir=None):

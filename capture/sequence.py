@@ -117,6 +117,7 @@ class Sequence:
     init_path: str = None
     params_path: str = None
     _open_videos: dict = field(default_factory=dict, repr=False)
+    _extractors: dict = field(default_factory=dict, repr=False)   # observations.extractor's memo
 
     @property
     def cameras(self):

@@ -20,8 +20,9 @@ SUBJECT = [
 ]
 
 
-def surface_distance(points):
-    """Distance of points (N, 3) to the subject's surface (union of capsules; exact outside)."""
+def surface_distance(points, signed=False):
+    """Distance of points (N, 3) to the subject's surface (union of capsules; exact outside,
+    negative inside when `signed`)."""
     points = np.asarray(points, float)
     best = np.full(len(points), np.inf)
     for a, b, r in SUBJECT:
@@ -30,12 +31,13 @@ def surface_distance(points):
         s = np.clip((points - a) @ ab / max(ab @ ab, 1e-12), 0, 1) if ab @ ab > 0 else np.zeros(len(points))
         d = np.linalg.norm(points - (a + s[:, None] * ab), axis=1) - r
         best = np.minimum(best, d)
-    return np.abs(best)
+    return best if signed else np.abs(best)
 
 
 def _material(bpy, name, scale, colour_a, colour_b, detail=8.0):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if mat.node_tree is None:         # Blender < 5 (use_nodes is deprecated in 5.0)
+        mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     nodes.clear()
     coords = nodes.new("ShaderNodeTexCoord")

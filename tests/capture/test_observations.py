@@ -125,7 +125,8 @@ def test_depth_camera_frames_become_points(synthetic_seq):
 
 def test_points_command_writes_ply_and_rays(synthetic_seq, tmp_path):
     path, depth = synthetic_seq
-    (path / "capture.toml").write_text("volume = [[-1.5, -1.5, 2.0], [1.5, 1.5, 4.0]]\ntarget_points = 2000\n")
+    (path / "capture.toml").write_text("volume = [[-1.5, -1.5, 2.0], [1.5, 1.5, 4.0]]\n"
+                                       "target_points = 2000\n")
     out = tmp_path / "out"
     args = argparse.Namespace(sequence=str(path), out=str(out), frames="2:5", quiet=True)
     assert commands.points_main(args) == 0

@@ -59,3 +59,36 @@ def test_rectified_pair_reprojects_exactly():
     np.testing.assert_allclose(pair.reproject(u, v, d), X, atol=1e-9)
     assert pair.parameters["minDisparity"] <= d.min() and d.max() < (pair.parameters["minDisparity"]
                                                                        + pair.parameters["numDisparities"])
+
+
+def test_real_chessboard_pairs_reconstruct_the_board_plane(opencv_data, tmp_path):
+    """Real input end to end: calibrate, then stereo points on each board lie on the board's plane
+    (its pose from solvePnP on the left image), through distortion, rectification and SGBM."""
+    from metaball_mocap.capture import calibrate, observations, sequence
+
+    rig = calibrate.calibrate(os.path.join(opencv_data, "stereo_calib.xml"), calibrate.Board())
+    calibration.save(rig, tmp_path / "calibration.toml")
+    board, planes = calibrate.Board(), []
+    for k, view in enumerate((1, 3, 6, 8)):
+        for cam in ("left", "right"):
+            image = cv2.imread(os.path.join(opencv_data, f"{cam}{view:02d}.jpg"))
+            obj, corners, _ = calibrate.detect(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), board)
+            mask = np.zeros(image.shape[:2], np.uint8)
+            cv2.fillConvexPoly(mask, cv2.convexHull(corners.astype(np.int32)), 255)
+            for kind, picture in (("images", image), ("masks", mask)):
+                os.makedirs(tmp_path / kind / cam, exist_ok=True)
+                cv2.imwrite(str(tmp_path / kind / cam / f"{k:06d}.png"), picture)
+            if cam == "left":          # world frame = left camera
+                _, rvec, tvec = cv2.solvePnP(obj, corners, rig["left"].K, rig["left"].dist)
+                normal = cv2.Rodrigues(rvec)[0][:, 2]
+                planes.append((normal, float(normal @ tvec.ravel())))
+    seq = sequence.open(tmp_path)
+    params = observations.Params(depth_range=[0.2, 2.0], floor="none", target_points=20000)
+    medians = []
+    for k, (normal, offset) in enumerate(planes):
+        obs = observations.frame_observations(seq, k, params, cache=False)
+        distance = np.abs(obs.points @ normal - offset)
+        medians.append(float(np.median(distance)))
+        assert len(obs.points) > 10000 and medians[-1] < 0.01
+    print("board plane median distances (mm):", [round(1000 * m, 1) for m in medians])
+    assert np.median(medians) < 0.003

@@ -1,0 +1,81 @@
+"""A Cycles render of a figure with known geometry: foreground points and silhouette rays."""
+
+import os
+
+import numpy as np
+import pytest
+
+from metaball_mocap.capture import calibration, observations, sequence
+
+pytestmark = pytest.mark.blender
+DISTANCE = 3.0          # metres from the cameras to the subject
+BASELINE = 0.5
+VOLUME = [[-2.0, -2.0, -0.5], [2.0, 3.5, 2.5]]     # includes part of the floor and the wall
+
+
+def _scene():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("blender_scene", os.path.join(os.path.dirname(__file__),
+                                                                                "blender_scene.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """SEQ with one frame of the figure and a clean plate per camera, rendered with Cycles."""
+    bpy = pytest.importorskip("bpy")
+    scene_module = _scene()
+    seq_dir = tmp_path_factory.mktemp("rendered") / "seq"
+    cameras = {}
+    for subject in (False, True):
+        for camera in scene_module.build(bpy, baseline=BASELINE, distance=DISTANCE, subject=subject):
+            path = (seq_dir / "images" / camera.name / "000000.png" if subject
+                    else seq_dir / "background" / f"{camera.name}.png")
+            scene_module.render(bpy, camera, path)
+            cameras[camera.name] = scene_module.opencv_camera(camera, bpy.context.scene)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    rig = calibration.Rig([calibration.Camera(name, size, K, np.zeros(5), R, t)
+                           for name, (K, R, t, size) in cameras.items()])
+    calibration.save(rig, seq_dir / "calibration.toml")
+    return seq_dir, scene_module
+
+
+def test_foreground_points_lie_on_the_subject(rendered):
+    seq_dir, scene_module = rendered
+    seq = sequence.open(seq_dir)
+    params = observations.Params(volume=VOLUME)
+    obs = observations.frame_observations(seq, 0, params, cache=False)
+    distance = scene_module.surface_distance(obs.points)
+    median, within = float(np.median(distance)), float(np.mean(distance < 0.03))
+    print(f"rendered scene: {len(obs.points)} points, median distance to the surface {1000 * median:.1f} mm "
+          f"({100 * median / DISTANCE:.2f} % of {DISTANCE} m), {100 * within:.1f} % within 3 cm, "
+          f"worst {1000 * distance.max():.0f} mm")
+    assert len(obs.points) == params.target_points and obs.flags == []
+    assert median <= 0.01 * DISTANCE
+    assert within >= 0.95
+    # the floor was found (z = 0) and removed, the wall (y = 3) dropped by the background model
+    floor = observations.extractor(seq, params).floor
+    assert floor is not None and floor.normal[2] > 0.999 and abs(floor.offset) < 0.01
+    assert obs.points[:, 2].min() > params.floor_margin - 0.005 and obs.points[:, 1].max() < 1.0
+
+
+def test_silhouette_rays_touch_the_subject(rendered):
+    seq_dir, scene_module = rendered
+    seq = sequence.open(seq_dir)
+    obs = observations.frame_observations(seq, 0, observations.Params(volume=VOLUME), cache=False)
+    s = np.linspace(DISTANCE - 1.0, DISTANCE + 1.5, 1500)
+    for cam, rays in obs.rays.items():
+        assert len(rays) >= 150
+        camera = seq.rig[cam]
+        np.testing.assert_allclose(rays.origins, np.repeat(camera.center[None], len(rays), axis=0))
+        samples = rays.origins[:, None] + s[None, :, None] * rays.directions[:, None]
+        closest = scene_module.surface_distance(samples.reshape(-1, 3), signed=True).reshape(len(rays), -1)
+        gap = closest.min(axis=1)            # ~0 for a ray tangent to the body (Eq. 16)
+        footprint = DISTANCE / camera.K[0, 0]                      # one pixel at the subject
+        print(f"{cam}: {len(rays)} rays, median |gap| {1000 * np.median(np.abs(gap)):.1f} mm "
+              f"(pixel {1000 * footprint:.1f} mm)")
+        assert np.median(np.abs(gap)) < 1.5 * footprint
+        assert np.mean(np.abs(gap) < 3 * footprint) > 0.9
