@@ -102,7 +102,8 @@ def objects_of(kind, scene=None):
 
 
 def _data_blocks_of(obj):
-    """Data-blocks `obj` brings with it: its data, actions, background images/clips."""
+    """Data-blocks `obj` brings with it: its data, actions, background images/clips, and
+    the add-on's (tagged) node groups and materials of its modifiers."""
     blocks = []
     if obj.data is not None:
         blocks.append(obj.data)
@@ -110,6 +111,14 @@ def _data_blocks_of(obj):
         anim = getattr(owner, "animation_data", None)
         if anim is not None and anim.action is not None:
             blocks.append(anim.action)
+    for mod in obj.modifiers:
+        group = getattr(mod, "node_group", None)
+        if group is not None and group.get(TAG):
+            blocks.append(group)
+            for node in group.nodes:       # e.g. the points' material in a Set Material node
+                mat = getattr(node.inputs.get("Material"), "default_value", None) if node.inputs else None
+                if mat is not None and mat.get(TAG):
+                    blocks.append(mat)
     if obj.type == 'CAMERA':
         for bg in obj.data.background_images:
             for block in (bg.image, bg.clip):
@@ -134,8 +143,11 @@ def _pool_of(block):
 
 def _remove_if_unused(block):
     """Remove `block` from bpy.data when nothing (but a fake user) uses it any more."""
-    pool = _pool_of(block)
-    if pool is None or block.users > (1 if block.use_fake_user else 0):
+    try:
+        pool = _pool_of(block)
+        if pool is None or block.users > (1 if block.use_fake_user else 0):
+            return False
+    except ReferenceError:          # already removed
         return False
     pool.remove(block)
     return True
@@ -160,14 +172,13 @@ def remove_objects(objects, scene=None):
         blocks.extend(_data_blocks_of(obj))
         bpy.data.objects.remove(obj, do_unlink=True)
         removed += 1
-    # Extra blocks of removed data: modifiers' node groups are not tracked; materials are.
-    seen = set()
+    # Data-blocks in dependency order (data, actions, node groups, materials), each once
+    # (deduplicated while they all still exist): remove the ones nothing uses any more.
+    unique = {}
     for block in blocks:
-        key = (type(block).__name__, block.name)
-        if key in seen:
-            continue
-        seen.add(key)
-        materials = list(getattr(block, "materials", []) or [])
+        unique.setdefault(block.as_pointer(), block)
+    for block in unique.values():
+        materials = list(getattr(block, "materials", None) or [])
         if _remove_if_unused(block):
             for mat in materials:
                 if mat is not None and mat.get(TAG):
