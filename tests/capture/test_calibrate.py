@@ -80,3 +80,22 @@ def test_charuco_calibration(tmp_path, rng):
     assert rig.metadata["error"] < 0.5
     np.testing.assert_allclose(rig["right"].center, [0.2, 0, 0], atol=0.01)
     np.testing.assert_allclose(rig["left"].K[0, 0], 600, rtol=0.02)
+
+
+def test_three_camera_rig(tmp_path, rng):
+    """Every camera is calibrated against the first (the world frame)."""
+    board = calibrate.Board(7, 5, 0.04, "DICT_5X5_100", 0.03)
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    centres = {"a": [0, 0, 0], "b": [0.2, 0, 0], "c": [-0.15, 0.05, 0]}
+    cameras = []
+    for yaw, centre in zip((0.0, -0.1, 0.08), centres.values(), strict=True):
+        R = cv2.Rodrigues(np.array([0, yaw, 0]))[0]
+        cameras.append((K, R, -R @ np.array(centre)))
+    for v, pictures in enumerate(_charuco_views(board, cameras, 16, rng)):
+        for name, picture in zip(centres, pictures, strict=True):
+            os.makedirs(tmp_path / name, exist_ok=True)
+            cv2.imwrite(str(tmp_path / name / f"{v:02d}.png"), picture)
+    rig = calibrate.calibrate(str(tmp_path), board, names=list(centres))
+    assert rig.names == ["a", "b", "c"] and rig.metadata["error"] < 0.5
+    for name, centre in centres.items():
+        np.testing.assert_allclose(rig[name].center, centre, atol=0.01)

@@ -129,3 +129,13 @@ def test_truncated_video(synthetic_seq, tmp_path):
     video.write_bytes(data[: len(data) // 3])
     message = _fails(path, tmp_path)
     assert str(video) in message
+
+
+def test_video_sequence_gives_points(synthetic_seq):
+    from metaball_mocap.bench.capture_bench import VOLUME
+    from metaball_mocap.capture import observations
+
+    path, depth = synthetic_seq
+    _to_videos(path)
+    obs = observations.frame_observations(sequence.open(path), 3, observations.Params(volume=VOLUME))
+    assert len(obs.points) > 1000 and np.mean(np.abs(obs.points[:, 2] - depth) < 0.03) > 0.95
