@@ -83,7 +83,7 @@ class Observations:
     sources: list                      # e.g. ["left-right", "depth:kinect"]
     rays: dict                         # camera name -> silhouette.Rays (Eq. 16)
     flags: list = field(default_factory=list)   # e.g. "no_points", "no_silhouettes"
-    normals: np.ndarray = None         # (N, 3) or None (not estimated)
+    normals: np.ndarray = None         # (N, 3) unit, facing the camera; NaN where unknown (edges)
 
     @property
     def empty(self):
@@ -211,31 +211,26 @@ class Extractor:
             if cam in used or cam in seq.masks or cam in self.backgrounds:
                 images[cam] = seq.image(cam, i)
                 masks[cam] = self.person_mask(cam, images[cam], i)
-        points, colours, sources = [], [], []
-        for k, pair in enumerate(self.pairs):
-            X, rgb = self._pair_points(pair, images[pair.left.name], images[pair.right.name],
-                                       masks[pair.left.name])
-            points.append(X)
-            colours.append(rgb)
-            sources.append(np.full(len(X), k, np.int16))
-        for k, cam in enumerate(seq.depths, start=len(self.pairs)):
-            X, rgb = self._depth_points(cam, i, images[cam], masks[cam])
-            points.append(X)
-            colours.append(rgb)
-            sources.append(np.full(len(X), k, np.int16))
-        points = np.concatenate(points) if points else np.zeros((0, 3))
-        colours = np.concatenate(colours) if colours else np.zeros((0, 3), np.uint8)
-        sources = np.concatenate(sources) if sources else np.zeros(0, np.int16)
+        parts = []             # (points, colours, normals) of each source
+        for pair in self.pairs:
+            parts.append(self._pair_points(pair, images[pair.left.name], images[pair.right.name],
+                                           masks[pair.left.name]))
+        for cam in seq.depths:
+            parts.append(self._depth_points(cam, i, images[cam], masks[cam]))
+        points = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
+        colours = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
+        normals = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 3))
+        sources = np.concatenate([np.full(len(p[0]), k, np.int16) for k, p in enumerate(parts)]
+                                 or [np.zeros(0, np.int16)])
         keep = foreground.inside_volume(points, params.volume)
         floor = self.floor
         if floor is None and params.floor == "auto" and not self.backgrounds and len(points):
             floor = foreground.detect_floor(points, self._up(), seed=params.seed)
         keep &= foreground.above_floor(points, floor, params.floor_margin)
-        points, colours, sources = points[keep], colours[keep], sources[keep]
-        if len(points) > params.target_points:
+        if keep.sum() > params.target_points:
             rng = np.random.default_rng((params.seed, i))
-            pick = np.sort(rng.choice(len(points), params.target_points, replace=False))
-            points, colours, sources = points[pick], colours[pick], sources[pick]
+            keep = np.sort(rng.choice(np.flatnonzero(keep), params.target_points, replace=False))
+        points, colours, normals, sources = points[keep], colours[keep], normals[keep], sources[keep]
         rays = {cam: silhouette_rays(seq.rig[cam], m, params.rays_per_camera)
                 for cam, m in masks.items() if m is not None}
         flags = []
@@ -248,10 +243,11 @@ class Extractor:
         if not self.backgrounds and not seq.masks:
             flags.append("no_background_model")
         return Observations(frame=i, points=points.astype(np.float64), colours=colours.astype(np.uint8),
-                            source_pair=sources, sources=list(self.sources), rays=rays, flags=flags)
+                            source_pair=sources, sources=list(self.sources), rays=rays, flags=flags,
+                            normals=normals.astype(np.float64))
 
     def _pair_points(self, pair, left, right, mask):
-        """Foreground world points and RGB colours of one stereo pair in one frame."""
+        """Foreground world points, RGB colours and normals of one stereo pair in one frame."""
         left_rect, right_rect = pair.rectify(left, right)
         if mask is None:
             mask_rect = np.ones(left_rect.shape[:2], bool)
@@ -263,14 +259,20 @@ class Extractor:
             mask_rect = mask_rect > 0
         rows = np.flatnonzero(mask_rect.any(axis=1))
         if len(rows) == 0:
-            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3))
         d = self._cropped_disparity(pair, left_rect, right_rect, mask_rect, rows)
         valid = mask_rect & np.isfinite(d)
         background = self.background_disparity.get(pair.name)
         if background is not None:      # the person stands in front of the static scene
             valid &= ~(background + self.params.background_disparity >= d)
+        d = np.where(valid, d, np.nan)
         v, u = np.nonzero(valid)
-        return pair.reproject(u, v, d[v, u]), left_rect[v, u, ::-1]
+
+        def sample(uu, vv):
+            return pair.reproject(uu, vv, _lookup(d, uu, vv))
+
+        points = sample(u, v)
+        return points, left_rect[v, u, ::-1], grid_normals(sample, u, v, points, pair.left.center)
 
     @staticmethod
     def _cropped_disparity(pair, left_rect, right_rect, mask_rect, rows):
@@ -292,7 +294,7 @@ class Extractor:
         return d
 
     def _depth_points(self, cam, i, image, mask):
-        """World points of a depth camera's frame (16-bit mm in `cam`'s intrinsics)."""
+        """World points, colours and normals of a depth camera's frame (16-bit mm, `cam`'s intrinsics)."""
         camera = self.seq.rig[cam]
         depth = self.seq.depth(cam, i)
         if cam not in self._pixels:        # undistorted normalised coordinates of every pixel
@@ -302,11 +304,43 @@ class Extractor:
         valid = depth > 0
         if mask is not None:
             valid &= mask
+        z_map = np.where(valid, depth, np.nan)
+        pixels = self._pixels[cam]
         v, u = np.nonzero(valid)
-        z = depth[v, u].astype(np.float64)
-        xy = self._pixels[cam][v, u]
-        X_cam = np.column_stack([xy * z[:, None], z])
-        return (X_cam - camera.t) @ camera.R, image[v, u, ::-1]
+
+        def sample(uu, vv):
+            z = _lookup(z_map, uu, vv).astype(np.float64)[:, None]
+            inside = np.clip(uu, 0, z_map.shape[1] - 1), np.clip(vv, 0, z_map.shape[0] - 1)
+            X_cam = np.column_stack([pixels[inside[1], inside[0]] * z, z])
+            return (X_cam - camera.t) @ camera.R
+
+        points = sample(u, v)
+        return points, image[v, u, ::-1], grid_normals(sample, u, v, points, camera.center)
+
+
+def _lookup(image, u, v):
+    """image[v, u], NaN outside the image."""
+    h, w = image.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.full(len(u), np.nan, np.float32)
+    out[inside] = image[v[inside], u[inside]]
+    return out
+
+
+def grid_normals(sample, u, v, points, viewpoint, step=2):
+    """Unit surface normals at pixels (u, v) of a point image, facing `viewpoint`.
+
+    `sample(u, v)` gives the points (N, 3) of any pixels (NaN where there is none); the normal
+    is the cross product of the central differences along the row and the column, `step`
+    pixels apart; NaN where a neighbour is missing (e.g. on the silhouette).
+    """
+    du = sample(u + step, v) - sample(u - step, v)
+    dv = sample(u, v + step) - sample(u, v - step)
+    n = np.cross(du, dv)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n[np.einsum("ij,ij->i", n, viewpoint - points) < 0] *= -1
+    return n
 
 
 def background_frames(n_frames, count):

@@ -148,3 +148,20 @@ def opencv_camera(camera, scene):
     R = R_c2w.T
     t = -R @ M[:3, 3]
     return K, R, t, (w, h)
+
+
+def surface_normal(points):
+    """Outward unit normal of the closest primitive of the subject at points (N, 3)."""
+    points = np.asarray(points, float)
+    best = np.full(len(points), np.inf)
+    normal = np.zeros_like(points)
+    for a, b, r in SUBJECT:
+        a, b = np.array(a), np.array(b)
+        ab = b - a
+        s = np.clip((points - a) @ ab / (ab @ ab), 0, 1) if ab @ ab > 0 else np.zeros(len(points))
+        offset = points - (a + s[:, None] * ab)
+        length = np.linalg.norm(offset, axis=1)
+        closer = length - r < best
+        best[closer] = length[closer] - r
+        normal[closer] = offset[closer] / length[closer, None]
+    return normal

@@ -60,6 +60,12 @@ def test_foreground_points_lie_on_the_subject(rendered):
     floor = observations.extractor(seq, params).floor
     assert floor is not None and floor.normal[2] > 0.999 and abs(floor.offset) < 0.01
     assert obs.points[:, 2].min() > params.floor_margin - 0.005 and obs.points[:, 1].max() < 1.0
+    # normals from the disparity image against the true ones
+    known = np.all(np.isfinite(obs.normals), axis=1)
+    cosine = np.einsum("ij,ij->i", obs.normals[known], scene_module.surface_normal(obs.points[known]))
+    angle = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
+    print(f"normals: {100 * known.mean():.0f} % estimated, median error {np.median(angle):.1f} deg")
+    assert known.mean() > 0.8 and np.median(angle) < 25
 
 
 def test_silhouette_rays_touch_the_subject(rendered):
