@@ -24,10 +24,16 @@ EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 
 
 def is_layered(action=None):
-    """True when actions are layered (slots + channelbags): Blender 4.4 and later."""
+    """True when actions are layered (slots + channelbags): Blender 4.4 and later.
+
+    4.2/4.3 expose experimental, differently shaped layer APIs (``channels(handle)``, no
+    ``channelbag(slot)``), so the version is checked as well as the attributes.
+    """
+    if bpy.app.version < (4, 4, 0):
+        return False
     if action is not None:
         return hasattr(action, "layers") and hasattr(action, "slots")
-    return bpy.app.version >= (4, 4, 0) and "layers" in bpy.types.Action.bl_rna.properties
+    return "layers" in bpy.types.Action.bl_rna.properties
 
 
 def _interpolation_value(name):
@@ -45,6 +51,11 @@ def new_action(name, replace=True):
     if old is not None and replace:
         bpy.data.actions.remove(old)
     return bpy.data.actions.new(name)
+
+
+def _slot_name(slot):
+    """A slot's name without its ID-type prefix (``name_display``, 4.4+)."""
+    return getattr(slot, "name_display", None) or getattr(slot, "name", "")
 
 
 def _slot_for(action, id_owner):
@@ -66,7 +77,7 @@ def _slot_for(action, id_owner):
             if identifier and slot.identifier == identifier:
                 return slot
     for slot in suitable:
-        if slot.name_display == id_owner.name:
+        if _slot_name(slot) == id_owner.name:
             return slot
     if len(suitable) == 1:
         return suitable[0]
@@ -124,7 +135,7 @@ def fcurves_of(action, obj=None):
         if anim is not None and anim.action == action and anim.action_slot is not None:
             slots = [anim.action_slot]
         else:
-            named = [s for s in slots if s.name_display == obj.name]
+            named = [s for s in slots if _slot_name(s) == obj.name]
             slots = named or slots
     curves = []
     for slot in slots:
@@ -135,29 +146,45 @@ def fcurves_of(action, obj=None):
 
 
 class _CurveWriter:
-    """Creates F-curves in `action` for `id_owner` on either API."""
+    """Creates (or reuses) F-curves in `action` for `id_owner` on either API.
+
+    An existing curve of the same path/index is reused with its keys cleared (4.4's
+    channelbag collections have no ``remove``); groups are passed to ``fcurves.new`` where
+    it accepts them (legacy ``action_group``, 5.0 ``group_name``), else set afterwards
+    (4.4/4.5: ``channelbag.groups`` + ``fcurve.group``).
+    """
 
     def __init__(self, action, id_owner):
         self.action = action
         if is_layered(action):
             slot = assign_action(id_owner, action)
             self.bag = channelbag(action, slot, ensure=True)
+            params = self.bag.fcurves.bl_rna.functions["new"].parameters
+            self.group_kw = "group_name" if "group_name" in params else None
         else:
             assign_action(id_owner, action)
             self.bag = None
+            self.group_kw = "action_group"
+
+    def _group(self, name):
+        groups = self.bag.groups
+        return groups.get(name) or groups.new(name)
 
     def new(self, data_path, index, group):
-        if self.bag is not None:
-            curves = self.bag.fcurves
-            old = curves.find(data_path, index=index)
-            if old is not None:
-                curves.remove(old)
-            return curves.new(data_path, index=index, group_name=group)
-        curves = self.action.fcurves
-        old = curves.find(data_path, index=index)
-        if old is not None:
-            curves.remove(old)
-        return curves.new(data_path, index=index, action_group=group)
+        curves = self.bag.fcurves if self.bag is not None else self.action.fcurves
+        curve = curves.find(data_path, index=index)
+        if curve is not None:
+            curve.keyframe_points.clear()
+            return curve
+        if self.group_kw is not None:
+            return curves.new(data_path, index=index, **{self.group_kw: group})
+        curve = curves.new(data_path, index=index)
+        if group:
+            try:
+                curve.group = self._group(group)
+            except (AttributeError, TypeError, RuntimeError):
+                pass            # ungrouped: cosmetic only
+        return curve
 
 
 def write_fcurve(fcurve, frames, values, interpolation="LINEAR"):
