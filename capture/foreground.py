@@ -40,8 +40,11 @@ def difference_mask(image, background, threshold=30, min_area=0.001):
     (fraction of the image) are dropped.
     """
     diff = cv2.absdiff(image, background)
-    if diff.ndim == 3:
-        diff = diff.max(axis=2)
+    if diff.ndim == 3:                        # largest channel difference (cv2: numpy's max is slow here)
+        channels = cv2.split(diff)
+        diff = channels[0]
+        for c in channels[1:]:
+            diff = cv2.max(diff, c)
     mask = (diff > threshold).astype(np.uint8)
     k = max(3, int(round(image.shape[1] / 320)) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))

@@ -211,7 +211,7 @@ class Extractor:
             if cam in used or cam in seq.masks or cam in self.backgrounds:
                 images[cam] = seq.image(cam, i)
                 masks[cam] = self.person_mask(cam, images[cam], i)
-        parts = []             # (points, colours, normals) of each source
+        parts = []             # (points, colours, normals-of-indices function) of each source
         for pair in self.pairs:
             parts.append(self._pair_points(pair, images[pair.left.name], images[pair.right.name],
                                            masks[pair.left.name]))
@@ -219,7 +219,6 @@ class Extractor:
             parts.append(self._depth_points(cam, i, images[cam], masks[cam]))
         points = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
         colours = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
-        normals = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 3))
         sources = np.concatenate([np.full(len(p[0]), k, np.int16) for k, p in enumerate(parts)]
                                  or [np.zeros(0, np.int16)])
         keep = foreground.inside_volume(points, params.volume)
@@ -230,7 +229,13 @@ class Extractor:
         if keep.sum() > params.target_points:
             rng = np.random.default_rng((params.seed, i))
             keep = np.sort(rng.choice(np.flatnonzero(keep), params.target_points, replace=False))
-        points, colours, normals, sources = points[keep], colours[keep], normals[keep], sources[keep]
+        points, colours, sources = points[keep], colours[keep], sources[keep]
+        starts = np.cumsum([0] + [len(p[0]) for p in parts])
+        index = np.flatnonzero(keep) if keep.dtype == bool else keep
+        normals = np.zeros((len(points), 3))      # only for the points kept: the costly part
+        for k, part in enumerate(parts):
+            mine = sources == k
+            normals[mine] = part[2](index[mine] - starts[k])
         rays = {cam: silhouette_rays(seq.rig[cam], m, params.rays_per_camera)
                 for cam, m in masks.items() if m is not None}
         flags = []
@@ -259,7 +264,7 @@ class Extractor:
             mask_rect = mask_rect > 0
         rows = np.flatnonzero(mask_rect.any(axis=1))
         if len(rows) == 0:
-            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3))
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), lambda idx: np.zeros((0, 3))
         d = self._cropped_disparity(pair, left_rect, right_rect, mask_rect, rows)
         valid = mask_rect & np.isfinite(d)
         background = self.background_disparity.get(pair.name)
@@ -272,7 +277,8 @@ class Extractor:
             return pair.reproject(uu, vv, _lookup(d, uu, vv))
 
         points = sample(u, v)
-        return points, left_rect[v, u, ::-1], grid_normals(sample, u, v, points, pair.left.center)
+        return (points, left_rect[v, u, ::-1],
+                lambda idx: grid_normals(sample, u[idx], v[idx], points[idx], pair.left.center))
 
     @staticmethod
     def _cropped_disparity(pair, left_rect, right_rect, mask_rect, rows):
@@ -315,7 +321,8 @@ class Extractor:
             return (X_cam - camera.t) @ camera.R
 
         points = sample(u, v)
-        return points, image[v, u, ::-1], grid_normals(sample, u, v, points, camera.center)
+        return (points, image[v, u, ::-1],
+                lambda idx: grid_normals(sample, u[idx], v[idx], points[idx], camera.center))
 
 
 def _lookup(image, u, v):
