@@ -166,9 +166,16 @@ def _posed(armature_obj):
         data.pose_position = old
 
 
+def _object_mode():
+    """Leave edit/pose/... mode: exporters and the BVH copy need object mode."""
+    if bpy.context.mode != 'OBJECT' and bpy.context.view_layer.objects.active is not None:
+        bpy.ops.object.mode_set(mode='OBJECT')
+
+
 @contextmanager
 def _exporting(armature_obj, meshes, scene, start, end):
-    """Posed armature, scene range start..end, exactly armature + meshes selected."""
+    """Object mode, posed armature, scene range start..end, exactly armature + meshes selected."""
+    _object_mode()
     with _posed(armature_obj), _scene_range(scene, start, end):
         with _selected([armature_obj, *meshes], armature_obj):
             yield
@@ -203,6 +210,7 @@ def export_fbx(filepath, armature_obj, meshes=(), frame_range=None, scene=None, 
 def _world_copy(armature_obj, scene):
     """A temporary copy of `armature_obj` whose rest pose is in Y-up world coordinates
     (the object's world matrix and Z_UP_TO_Y_UP applied to its bones), same animation."""
+    _object_mode()
     W = Z_UP_TO_Y_UP @ armature_obj.matrix_world
     scale = W.to_scale()
     if max(scale) - min(scale) > 1e-6 * max(scale):

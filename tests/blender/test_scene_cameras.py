@@ -128,3 +128,21 @@ def test_bad_cameras_are_input_errors(blender):
         cameras.camera_from_opencv(cam)
     with pytest.raises(InputError):
         cameras.camera_from_opencv(SimpleNamespace(name="x", size=(10, 10)))
+
+
+def test_background_movie_clip(blender, tmp_path):
+    bpy = blender
+    cv2 = pytest.importorskip("cv2")
+    from metaball_mocap.scene import cameras, collection
+
+    path = tmp_path / "left.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25, (16, 12))
+    for i in range(5):
+        writer.write(np.full((12, 16, 3), 40 * i, np.uint8))
+    writer.release()
+    cam = opencv_camera("left", 16, 12, 20.0, 20.0, 8.0, 6.0, np.random.default_rng(0))
+    obj = cameras.camera_from_opencv(cam, background=path)
+    bg = obj.data.background_images[0]
+    assert bg.source == 'MOVIE_CLIP' and bg.clip.frame_duration == 5 and tuple(bg.clip.size) == (16, 12)
+    collection.clear_kind("cameras")
+    assert len(bpy.data.movieclips) == 0

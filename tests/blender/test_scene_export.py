@@ -149,3 +149,15 @@ def test_export_rejects_unknown_format(blender, tmp_path):
     obj, _ = build_rig(blender)
     with pytest.raises(InputError):
         export.export_animation(tmp_path / "rig.obj", obj)
+
+
+def test_export_from_pose_mode(blender, tmp_path):
+    bpy = blender
+    from metaball_mocap.scene import export
+
+    obj, _ = build_rig(bpy)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode='POSE')
+    for name in ("rig.bvh", "rig.fbx", "rig.glb"):
+        assert export.export_animation(tmp_path / name, obj).stat().st_size > 0
+    assert bpy.context.mode == 'OBJECT'
