@@ -1,0 +1,195 @@
+"""Tracking a sequence frame by frame (§3.1 "Tracking", §3.5), with lost-track handling.
+
+At each frame the pose parameters (root + joint angles) are fitted to that frame's
+observations, starting from the previous result.  Following §3.5 and the refinement the
+paper leaves as future work, the frame is solved twice: from the smoothed constant-velocity
+prediction over the previous n = 5 frames (solver/prediction.py) and from the unpredicted
+state (the previous result); the solution with the smaller residual is kept.
+
+Each frame gets a status:
+- ``tracked``: the kept solution explains the data as well as the sequence so far does;
+- ``recovered``: it did not, and a restart (from perturbed previous / predicted states)
+  found a solution that does;
+- ``lost``: nothing explained the data; the best state found is kept (never NaN).  A frame
+  with no observations at all is *bridged* by the prediction (status ``lost``, `bridged`).
+
+Lost frames do not enter the prediction history, so the next frame is predicted from the
+last good ones.  `Tracker` is step-wise (the Blender operator drives it frame by frame and
+can `reset` it to a pose the artist corrected, the paper's interactive correction);
+`track` runs a whole list of frames.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import Cancelled
+from ..progress import call
+from . import lm
+from .prediction import HISTORY, constant_velocity
+from .problem import Options
+from .state import StateLayout
+
+TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
+
+
+@dataclass
+class TrackOptions:
+    solver: Options = field(default_factory=Options)
+    history: int = HISTORY                # n of §3.5
+    use_prediction: bool = True           # solve from the prediction too and keep the better
+    # A frame is lost when its median inlier distance to the model exceeds both max_distance
+    # and distance_factor times the sequence's typical one, or its inlier ratio falls below
+    # min_inlier_ratio times the typical one ("typical" = median over the good frames so far).
+    max_distance: float = 0.04            # m
+    distance_factor: float = 1.5
+    min_inlier_ratio: float = 0.6
+    restarts: int = 6                     # recovery attempts of a lost frame
+    restart_angle: float = 0.35           # rad: perturbation of the joint angles in a restart
+    restart_translation: float = 0.05     # m: perturbation of the root position in a restart
+    seed: int = 0
+
+
+@dataclass
+class FrameTrack:
+    """The tracking result of one frame."""
+
+    index: int
+    state: np.ndarray
+    status: str
+    start: str = "previous"          # which start won: "previous", "predicted", "restart <k>", "bridged"
+    bridged: bool = False            # no observations: the state is the prediction
+    distance: float = 0.0            # m, median radial distance of the inliers to the model
+    inlier_ratio: float = 0.0        # observations used / observations given
+    score: float = 0.0               # mean capped squared distance over all observations (m^2)
+    cost: float = 0.0                # the LM's weighted cost
+    iterations: int = 0
+    solver_status: str = ""
+    n_points: int = 0
+    n_rays: int = 0
+    seconds: float = 0.0
+
+
+def frame_score(result, reject_distance):
+    """(score, median inlier distance, inlier ratio) of an LM result, comparable across start
+    states: distances are geometric (metres), rejected observations count as `reject_distance`."""
+    ev = result.evaluation
+    if ev is None:
+        return np.inf, np.inf, 0.0
+    d = np.concatenate([ev.stats["point_distance"], ev.stats["ray_distance"]])
+    used = np.concatenate([ev.point_part, ev.ray_part]) >= 0
+    if d.size == 0:
+        return np.inf, np.inf, 0.0
+    capped = np.minimum(np.abs(d), reject_distance)
+    capped[~used] = reject_distance
+    inlier = np.abs(d[used])
+    median = float(np.median(inlier)) if inlier.size else np.inf
+    return float(np.mean(capped ** 2)), median, float(used.mean())
+
+
+class Tracker:
+    """Step-wise tracker of one sequence (pose parameters only)."""
+
+    def __init__(self, model, start_state, options=None):
+        self.model = model
+        self.layout = StateLayout(model)
+        self.options = options or TrackOptions()
+        self.pose = self.layout.select("pose")
+        self.rng = np.random.default_rng(self.options.seed)
+        self.reset(start_state)
+
+    def reset(self, state):
+        """Restart from `state` (e.g. a pose corrected by hand): it becomes the whole history."""
+        self.history = [self.layout.check(np.array(state, float, copy=True))]
+        self.inlier_ratios = []
+        self.distances = []
+
+    @property
+    def state(self):
+        return self.history[-1]
+
+    def predicted(self):
+        o = self.options
+        if not o.use_prediction or len(self.history) < 2:
+            return self.state.copy()
+        return constant_velocity(self.history, o.history, self.layout.lower, self.layout.upper)
+
+    def _solve(self, observations, start, label):
+        result = lm.solve(self.model, observations, start, "pose", self.options.solver)
+        x = result.x if np.all(np.isfinite(result.x)) else start
+        score, distance, ratio = frame_score(result, self.options.solver.reject_distance)
+        return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label)
+
+    def _good(self, c):
+        o = self.options
+        ratio = np.median(self.inlier_ratios) if self.inlier_ratios else 1.0
+        distance = np.median(self.distances) if self.distances else 0.0
+        return (c["distance"] <= max(o.max_distance, o.distance_factor * distance)
+                and c["ratio"] >= o.min_inlier_ratio * ratio)
+
+    def _restart_states(self, predicted):
+        o = self.options
+        n_pose = self.layout.n_pose
+        for k in range(o.restarts):
+            base = (self.state if k % 2 == 0 else predicted).copy()
+            base[6:n_pose] += self.rng.uniform(-o.restart_angle, o.restart_angle, n_pose - 6)
+            base[0:3] += self.rng.uniform(-o.restart_translation, o.restart_translation, 3)
+            yield np.clip(base, self.layout.lower, self.layout.upper), f"restart {k + 1}"
+
+    def step(self, index, observations):
+        """Track frame `index` (solver Observations, or None for no data); returns a FrameTrack."""
+        t0 = time.perf_counter()
+        predicted = self.predicted()
+        n_points = 0 if observations is None else observations.points.shape[0]
+        n_rays = 0 if observations is None else observations.ray_origins.shape[0]
+        if observations is None or observations.n == 0:
+            return FrameTrack(index, predicted, LOST, "bridged", bridged=True, n_points=n_points,
+                              n_rays=n_rays, solver_status="no observations",
+                              seconds=time.perf_counter() - t0)
+        candidates = [self._solve(observations, self.state, "previous")]
+        if self.options.use_prediction and len(self.history) >= 2:
+            candidates.append(self._solve(observations, predicted, "predicted"))
+        best = min(candidates, key=lambda c: c["score"])
+        status = TRACKED
+        if best["result"].status == lm.Status.NO_OBSERVATIONS:
+            # every observation is far from the model: nothing to fit, bridge with the prediction
+            return FrameTrack(index, predicted, LOST, "bridged", bridged=True, n_points=n_points,
+                              n_rays=n_rays, inlier_ratio=0.0, solver_status=best["result"].message,
+                              seconds=time.perf_counter() - t0)
+        if not self._good(best):
+            for start, label in self._restart_states(predicted):
+                c = self._solve(observations, start, label)
+                if c["score"] < best["score"]:
+                    best = c
+                if self._good(best):
+                    break
+            status = RECOVERED if self._good(best) else LOST
+        result = best["result"]
+        track = FrameTrack(index, best["x"], status, best["label"], distance=best["distance"],
+                           inlier_ratio=best["ratio"], score=best["score"], cost=result.cost,
+                           iterations=result.iterations, solver_status=result.message, n_points=n_points,
+                           n_rays=n_rays, seconds=time.perf_counter() - t0)
+        if status != LOST:
+            self.history = (self.history + [best["x"]])[-max(self.options.history, 2):]
+            self.inlier_ratios.append(best["ratio"])
+            self.distances.append(best["distance"])
+        return track
+
+
+def track(model, frames, start_state, options=None, progress=None):
+    """Track `frames`, a list of (index, solver Observations or None), from `start_state`.
+
+    Returns the list of FrameTrack.  If `progress` raises `Cancelled`, the exception carries
+    the frames tracked so far in `err.results` (nothing computed is lost)."""
+    tracker = Tracker(model, start_state, options)
+    results = []
+    for k, (index, observations) in enumerate(frames):
+        try:
+            call(progress, k / max(len(frames), 1), f"frame {index}")
+        except Cancelled as err:
+            err.results = results
+            raise
+        results.append(tracker.step(index, observations))
+    call(progress, 1.0, f"{len(results)} frames")
+    return results

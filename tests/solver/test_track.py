@@ -1,0 +1,101 @@
+"""Tracking a sequence (§3.1, §3.5): prediction, statuses, bridging, cancellation."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.errors import Cancelled
+from metaball_mocap.solver import body, kinematics, synthetic, track
+from metaball_mocap.solver.problem import make_observations
+from metaball_mocap.solver.state import StateLayout
+
+FPS = 25.0
+LIMB_JOINTS = ["l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow", "r_wrist",
+               "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle"]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return body.default_body("tracking")
+
+
+def walk(model, n, speed=1.0):
+    """A walk along -Y (towards the cameras) with legs crossing and arms swinging."""
+    layout = StateLayout(model)
+    x0 = layout.default_state()
+    states = []
+    for f in range(n):
+        t, w = f / FPS, 2 * np.pi
+        x = x0.copy()
+        x[layout.index("pelvis.ty")] -= speed * t
+        for side, phase in (("l", 0.0), ("r", np.pi)):
+            x[layout.index(f"{side}_hip.rx")] = 0.45 * np.sin(w * t + phase)
+            x[layout.index(f"{side}_knee.rx")] = 0.35 * (1 - np.cos(w * t + phase))
+            x[layout.index(f"{side}_shoulder.rx")] = -0.4 * np.sin(w * t + phase)
+            x[layout.index(f"{side}_elbow.rz")] = 0.3 * (1 + np.sin(w * t))
+        states.append(np.clip(x, layout.lower, layout.upper))
+    return states
+
+
+def observations(model, state, rng, n=1500, outliers=300):
+    """Stereo-like points: the skin seen from two cameras 3.5 m in front, 5 mm noise, outliers."""
+    centre = state[:3]
+    cams = [centre + np.array([dx, -3.5, 0.2]) for dx in (-0.3, 0.3)]
+    P = [synthetic.surface_points(model, state, n // 2, rng, noise=0.005, camera=c) for c in cams]
+    P.append(synthetic.outliers(outliers, rng, centre))
+    return make_observations(points=np.concatenate(P))
+
+
+def limb_error(model, state, truth):
+    names = list(model.named_joint_names)
+    idx = [names.index(j) for j in LIMB_JOINTS]
+    d = kinematics.named_joint_positions(model, state) - kinematics.named_joint_positions(model, truth)
+    return np.linalg.norm(d[idx], axis=1).mean()
+
+
+def test_walk_is_tracked_within_a_centimetre_and_prediction_is_used(model):
+    rng = np.random.default_rng(0)
+    truth = walk(model, 12)
+    frames = [(i, observations(model, x, rng)) for i, x in enumerate(truth)]
+    results = track.track(model, frames, truth[0])
+    assert [r.status for r in results] == [track.TRACKED] * 12
+    errors = [limb_error(model, r.state, x) for r, x in zip(results, truth, strict=True)]
+    assert max(errors) < 0.01, errors
+    assert any(r.start == "predicted" for r in results)
+
+
+def test_a_frame_without_data_is_bridged_by_the_prediction(model):
+    rng = np.random.default_rng(1)
+    truth = walk(model, 8)
+    frames = [(i, observations(model, x, rng)) for i, x in enumerate(truth)]
+    frames[6] = (6, make_observations(points=np.full((5, 3), np.nan)))
+    results = track.track(model, frames, truth[0])
+    bridged = results[6]
+    assert bridged.bridged and bridged.status == track.LOST and np.all(np.isfinite(bridged.state))
+    # the prediction carries the walk on: better than standing still at frame 5's pose
+    assert limb_error(model, bridged.state, truth[6]) < limb_error(model, results[5].state, truth[6])
+    assert results[7].status == track.TRACKED and limb_error(model, results[7].state, truth[7]) < 0.01
+
+
+def test_garbage_frame_is_lost_not_nan_and_tracking_resumes(model):
+    rng = np.random.default_rng(2)
+    truth = walk(model, 8)
+    frames = [(i, observations(model, x, rng)) for i, x in enumerate(truth)]
+    frames[5] = (5, make_observations(points=synthetic.outliers(2000, rng, truth[5][:3])))
+    results = track.track(model, frames, truth[0], track.TrackOptions(restarts=2))
+    assert results[5].status == track.LOST and np.all(np.isfinite(results[5].state))
+    assert results[6].status in (track.TRACKED, track.RECOVERED)
+    assert limb_error(model, results[7].state, truth[7]) < 0.01
+
+
+def test_cancel_keeps_the_frames_already_tracked(model):
+    rng = np.random.default_rng(3)
+    truth = walk(model, 4)
+    frames = [(i, observations(model, x, rng, n=600, outliers=0)) for i, x in enumerate(truth)]
+
+    def progress(fraction, message):
+        if fraction >= 0.5:
+            raise Cancelled("cancelled by the user")
+
+    with pytest.raises(Cancelled) as err:
+        track.track(model, frames, truth[0], progress=progress)
+    assert [r.index for r in err.value.results] == [0, 1]
