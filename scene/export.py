@@ -82,6 +82,45 @@ def joint_positions(armature_obj, frames, bones=None, which="head", scene=None):
     return out, names
 
 
+def bake_pose(armature_obj, frames, action_name=None, scene=None, target=None):
+    """Bake `armature_obj`'s *visual* pose (constraints, drivers, NLA included) at `frames`
+    into a plain keyframed action: quaternion rotation, location and scale per bone, written
+    in bulk.  The action is assigned to `target` (default: the armature itself; a copy of
+    the armature with the same bone names works too).  Returns the action.
+    """
+    scene = scene if scene is not None else bpy.context.scene
+    frames = [int(f) for f in frames]
+    bones = list(armature_obj.pose.bones)
+    loc = np.empty((len(frames), len(bones), 3))
+    rot = np.empty((len(frames), len(bones), 4))
+    size = np.empty((len(frames), len(bones), 3))
+    current = scene.frame_current
+    try:
+        for i, frame in enumerate(frames):
+            scene.frame_set(frame)
+            for j, pb in enumerate(bones):
+                basis = armature_obj.convert_space(pose_bone=pb, matrix=pb.matrix, from_space='POSE',
+                                                   to_space='LOCAL')
+                t, q, sc = basis.decompose()
+                loc[i, j], rot[i, j], size[i, j] = t, q, sc
+    finally:
+        scene.frame_set(current)
+    target = target if target is not None else armature_obj
+    channels = {}
+    for j, pb in enumerate(bones):
+        path = pb.path_from_id()
+        q = animation.continuous_quaternions(rot[:, j])
+        for k in range(4):
+            channels[(f"{path}.rotation_quaternion", k, pb.name)] = q[:, k]
+        for k in range(3):
+            channels[(f"{path}.location", k, pb.name)] = loc[:, j, k]
+            channels[(f"{path}.scale", k, pb.name)] = size[:, j, k]
+        target.pose.bones[pb.name].rotation_mode = 'QUATERNION'
+    action = animation.new_action(action_name or f"{armature_obj.name} Baked")
+    animation.write_channels(target, action, channels, frames)
+    return action
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -207,9 +246,12 @@ def export_fbx(filepath, armature_obj, meshes=(), frame_range=None, scene=None, 
         return _run(bpy.ops.export_scene.fbx, filepath, **opts)
 
 
-def _world_copy(armature_obj, scene):
+def _world_copy(armature_obj, scene, start, end):
     """A temporary copy of `armature_obj` whose rest pose is in Y-up world coordinates
-    (the object's world matrix and Z_UP_TO_Y_UP applied to its bones), same animation."""
+    (the object's world matrix and Z_UP_TO_Y_UP applied to its bones), animated by the
+    original's visual pose baked at start..end (`bake_pose`; constraints and drivers of the
+    copy are removed, so world-space constraint targets cannot disturb it).
+    Returns (copy, baked action)."""
     _object_mode()
     W = Z_UP_TO_Y_UP @ armature_obj.matrix_world
     scale = W.to_scale()
@@ -218,20 +260,13 @@ def _world_copy(armature_obj, scene):
     data = armature_obj.data.copy()
     copy = armature_obj.copy()
     copy.data = data
+    copy.animation_data_clear()
+    data.animation_data_clear()
+    for owner in (copy, *copy.pose.bones):
+        for con in list(owner.constraints):
+            owner.constraints.remove(con)
     copy.matrix_world = Matrix.Identity(4)
     scene.collection.objects.link(copy)
-    own_action = None
-    anim = armature_obj.animation_data
-    if anim is not None and anim.action is not None:
-        action = anim.action
-        if abs(scale[0] - 1.0) > 1e-9:      # bone-local translations scale with the rest pose
-            action = own_action = anim.action.copy()
-        animation.assign_action(copy, action)
-        if own_action is not None:
-            for fc in animation.fcurves_of(action, copy):
-                if fc.data_path.endswith(".location"):
-                    frames, values = animation.read_fcurve(fc)
-                    animation.write_fcurve(fc, frames, values * scale[0])
     view_layer = bpy.context.view_layer
     with _selected([copy], copy, view_layer):
         bpy.ops.object.mode_set(mode='EDIT')
@@ -253,7 +288,15 @@ def _world_copy(armature_obj, scene):
                 data.edit_bones[name].use_connect = True
         finally:
             bpy.ops.object.mode_set(mode='OBJECT')
-    return copy, own_action
+    # The pose relative to the rest pose is unchanged by a rigid change of the rest pose;
+    # bone-local translations scale with it.
+    action = bake_pose(armature_obj, range(start, end + 1), f"{armature_obj.name} BVH", scene, target=copy)
+    if abs(scale[0] - 1.0) > 1e-9:
+        for fc in animation.fcurves_of(action, copy):
+            if fc.data_path.endswith(".location"):
+                frames, values = animation.read_fcurve(fc)
+                animation.write_fcurve(fc, frames, values * scale[0])
+    return copy, action
 
 
 def export_bvh(filepath, armature_obj, frame_range=None, scene=None, **options):
@@ -266,7 +309,7 @@ def export_bvh(filepath, armature_obj, frame_range=None, scene=None, **options):
     if len(roots) != 1:
         raise InputError(f"BVH export: armature {armature_obj.name!r} needs exactly one root bone, "
                          f"has {[b.name for b in roots]}")
-    copy, own_action = _world_copy(armature_obj, scene)
+    copy, baked = _world_copy(armature_obj, scene, start, end)
     try:
         opts = dict(BVH_OPTIONS, frame_start=start, frame_end=end, **options)
         with _exporting(copy, (), scene, start, end):
@@ -275,8 +318,7 @@ def export_bvh(filepath, armature_obj, frame_range=None, scene=None, **options):
         data = copy.data
         bpy.data.objects.remove(copy, do_unlink=True)
         bpy.data.armatures.remove(data)
-        if own_action is not None:
-            bpy.data.actions.remove(own_action)
+        bpy.data.actions.remove(baked)
 
 
 def export_animation(filepath, armature_obj, meshes=(), frame_range=None, scene=None, **options):

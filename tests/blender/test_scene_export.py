@@ -161,3 +161,31 @@ def test_export_from_pose_mode(blender, tmp_path):
     for name in ("rig.bvh", "rig.fbx", "rig.glb"):
         assert export.export_animation(tmp_path / name, obj).stat().st_size > 0
     assert bpy.context.mode == 'OBJECT'
+
+
+def test_constrained_pose_is_baked(blender, tmp_path):
+    """A bone driven by a world-space constraint exports as it looks (visual pose)."""
+    bpy = blender
+    from metaball_mocap.scene import export
+
+    obj, _ = build_rig(bpy)
+    target = bpy.data.objects["UserEmpty"]
+    target.location = (2.0, 1.0, 3.0)
+    track = obj.pose.bones["neck"].constraints.new('DAMPED_TRACK')
+    track.target = target
+    names = [b[0] for b in BONES]
+    reference, _ = export.joint_positions(obj, FRAMES, ["neck"], which="tail")
+    heads, _ = export.joint_positions(obj, FRAMES)
+    for filename in ("c.bvh", "c.fbx", "c.glb"):
+        export.export_animation(tmp_path / filename, obj)
+    errors = {}
+    for filename in ("c.bvh", "c.fbx", "c.glb"):
+        wipe(bpy)
+        imported = export.import_armature(tmp_path / filename, frame_start=FRAMES[0])[0]
+        matched = export.match_bones(names, imported)
+        got, _ = export.joint_positions(imported, FRAMES, [matched[n] for n in names])
+        errors[filename] = 1000 * np.linalg.norm(got - heads, axis=2).max()
+        if filename.endswith(".bvh"):        # BVH: tails come from End Site, checks the neck's direction
+            tail, _ = export.joint_positions(imported, FRAMES, ["neck"], which="tail")
+            errors["c.bvh tail"] = 1000 * np.linalg.norm(tail - reference, axis=2).max()
+    assert all(err < TOL_MM for err in errors.values()), errors
