@@ -9,9 +9,10 @@ read joint positions back.
   (``bake_anim_step=1``) and never simplified (``bake_anim_simplify_factor=0``).
 * BVH: ``bpy.ops.export_anim.bvh`` writes armature-space data only and has no axis option,
   so it runs on a temporary copy of the armature whose rest pose is transformed by the
-  object's world matrix and by the Z-up -> Y-up conversion; the animation is shared (it is
-  relative to the rest pose), root location curves are scaled by the object's scale.  The
-  file is thus Y-up, in world coordinates, with one ROOT (the root bone).
+  object's world matrix and by the Z-up -> Y-up conversion, animated by the original's
+  visual pose baked into plain keys (`bake_pose`; bone-local values survive a rigid change
+  of the rest pose, locations are scaled by a uniform object scale).  The file is thus
+  Y-up, in world coordinates, with one ROOT (the root bone).
 
 Selection and the active object are set to the exported objects and restored afterwards;
 the scene's frame range is set to the export range for the FBX exporter and restored.
