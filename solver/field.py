@@ -23,7 +23,7 @@ D_SKIN = math.log(2.0) / 2.0  # d at which a lone primitive's field is T
 SQRT_D_SKIN = math.sqrt(D_SKIN)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def local_scaled(Rw, cw, lw, i, X0, X1, X2, y):
     """y = R_i^T (X - c_i) / L_i (Eq. 6 coordinates); returns (d_i, |X - c_i|^2)."""
     dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
@@ -33,7 +33,7 @@ def local_scaled(Rw, cw, lw, i, X0, X1, X2, y):
     return y[0] * y[0] + y[1] * y[1] + y[2] * y[2], dx * dx + dy * dy + dz * dz
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y):
     """§3.6: (part, radial distance) of the primitive whose skin is closest to X.
 

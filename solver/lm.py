@@ -20,6 +20,8 @@ from numba import njit
 from ..progress import call as report
 from .problem import Observations, Options, Problem, make_observations
 
+DEBUG = False
+
 
 class Status(IntEnum):
     """Why the solver stopped (never an exception)."""
@@ -59,20 +61,22 @@ class Result:
 
 
 @njit(cache=True, nogil=True)
-def update_scaling(D, H):
-    """Moré's scaling: D_j = max(D_j, sqrt(H_jj)) (never shrinks), floored for unused columns."""
+def update_scaling(D, H, floor_fraction):
+    """Moré's scaling: D_j = max(D_j, sqrt(H_jj)) (never shrinks), floored at floor_fraction *
+    max D so that parameters the data barely see (a limb far from its points) stay damped."""
     for j in range(D.shape[0]):
         D[j] = max(D[j], np.sqrt(max(H[j, j], 0.0)))
-    floor = 1e-12 * max(1e-300, D.max())
+    floor = floor_fraction * max(1e-300, D.max())
     for j in range(D.shape[0]):
         if D[j] < floor:
             D[j] = floor
 
 
 @njit(cache=True, nogil=True)
-def damped_step(H, g, D, mu, x, lo, hi):
+def damped_step(H, g, D, mu, x, lo, hi, limit):
     """(H + mu D^2) dx = -g with parameters at a bound that the gradient pushes outwards
-    held fixed; returns (projected step, predicted cost reduction)."""
+    held fixed, shortened so that no |dx_j| exceeds limit_j, projected onto the bounds;
+    returns (step, predicted cost reduction)."""
     n = g.shape[0]
     free = np.ones(n, np.bool_)
     for j in range(n):
@@ -92,9 +96,13 @@ def damped_step(H, g, D, mu, x, lo, hi):
             A[a, c] = H[ia, idx[c]]
         A[a, a] += mu * D[ia] * D[ia]
     sol = np.linalg.solve(A, b)
+    shrink = 1.0
     for a in range(m):
         dx[idx[a]] = sol[a]
-    for j in range(n):  # project onto the bounds
+        if abs(sol[a]) * shrink > limit[idx[a]]:
+            shrink = limit[idx[a]] / abs(sol[a])
+    for j in range(n):  # shorten, then project onto the bounds
+        dx[j] *= shrink
         xn = min(max(x[j] + dx[j], lo[j]), hi[j])
         dx[j] = xn - x[j]
     pred = 0.0
@@ -121,6 +129,18 @@ def update_damping(mu, nu, rho):
     return mu * nu, 2.0 * nu
 
 
+def step_limits(layout, options):
+    """Largest change per iteration of each state entry (a crude trust region)."""
+    lim = np.full(layout.size, np.inf)
+    s = layout.slices
+    lim[:3] = options.max_step_translation
+    lim[3:s["joints"].stop] = options.max_step_angle
+    lim[s["skeleton"]] = options.max_step_relative * layout.model.skeleton
+    lim[s["radii"]] = options.max_step_relative * layout.model.radii.ravel()
+    lim[s["shape"]] = options.max_step_relative
+    return lim
+
+
 def scaled_gradient(g, D, cost):
     """max_j |g_j| / (D_j |r|_P): the cosine-like gradient measure of MINPACK."""
     if g.size == 0:
@@ -128,22 +148,25 @@ def scaled_gradient(g, D, cost):
     return float(np.max(np.abs(g) / D) / np.sqrt(max(2.0 * cost, 1e-300)))
 
 
-def termination(actual, cost, dx, x, options):
+def termination(actual, cost, dx, x, ftol, xtol):
     """Status after an accepted step, or None to continue."""
-    if abs(actual) <= options.ftol * max(cost, 1e-300):
+    if abs(actual) <= ftol * max(cost, 1e-300):
         return Status.COST
-    if np.linalg.norm(dx) <= options.xtol * (options.xtol + np.linalg.norm(x)):
+    if np.linalg.norm(dx) <= xtol * (xtol + np.linalg.norm(x)):
         return Status.STEP
     return None
 
 
-def levenberg_marquardt(problem, x0, progress=None):
+def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=None):
     """Minimise problem's cost from full state x0 over problem.free; returns a Result."""
     o = problem.options
+    max_iterations = o.max_iterations if max_iterations is None else max_iterations
+    ftol = o.ftol if ftol is None else ftol
     layout = problem.layout
     x = np.clip(layout.check(x0).copy(), layout.lower, layout.upper)
     free = problem.free
     lo, hi = layout.lower[free], layout.upper[free]
+    limit = step_limits(layout, o)[free]
     obs = problem.obs
 
     def result(status, xr, ev, cost0, it, nev, history):
@@ -163,18 +186,18 @@ def levenberg_marquardt(problem, x0, progress=None):
         return result(Status.NO_OBSERVATIONS, np.array(x0, float, copy=True), ev, 0.0, 0, nev, [])
     cost0 = ev.cost
     D = np.zeros(free.size)
-    update_scaling(D, ev.H)
+    update_scaling(D, ev.H, o.damping_floor)
     mu, nu = o.mu0, 2.0
     history = [ev.cost]
     status = Status.MAX_ITERATIONS
     it = 0
-    while it < o.max_iterations:
+    while it < max_iterations:
         if scaled_gradient(ev.g, D, ev.cost) <= o.gtol:
             status = Status.GRADIENT
             break
         it += 1
         xf = x[free]
-        dx, pred = damped_step(ev.H, ev.g, D, mu, xf, lo, hi)
+        dx, pred = damped_step(ev.H, ev.g, D, mu, xf, lo, hi, limit)
         if not np.any(dx):
             status = Status.STEP
             break
@@ -185,6 +208,9 @@ def levenberg_marquardt(problem, x0, progress=None):
         nev += 1
         actual = ev.cost - evt.cost
         rho = gain_ratio(actual, pred)
+        if DEBUG:
+            print(it, f"{ev.cost:.4f} pred {pred:.3g} act {actual:.3g} rho {rho:.3f} mu {mu:.3g} "
+                  f"|dx| {np.abs(dx).max():.3g}")
         mu, nu = update_damping(mu, nu, rho)
         if rho > 0.0:
             # accepted: re-segment, re-weight, re-estimate X* and the normal equations there
@@ -194,10 +220,10 @@ def levenberg_marquardt(problem, x0, progress=None):
             if ev.n_used == 0:
                 status = Status.NO_OBSERVATIONS
                 break
-            update_scaling(D, ev.H)
+            update_scaling(D, ev.H, o.damping_floor)
             history.append(ev.cost)
-            stop = termination(actual, cost_before, dx, xf, o)
-            report(progress, it / o.max_iterations, f"cost {ev.cost:.4g}")
+            stop = termination(actual, cost_before, dx, xf, ftol, o.xtol)
+            report(progress, it / max(1, max_iterations), f"cost {ev.cost:.4g}")
             if stop is not None:
                 status = stop
                 break
@@ -216,5 +242,22 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     """
     if not isinstance(observations, Observations):
         observations = make_observations(points=observations)
-    problem = Problem(model, observations, free, options or Options())
-    return levenberg_marquardt(problem, state, progress)
+    options = options or Options()
+    problem = Problem(model, observations, free, options)
+    iterations = evaluations = 0
+    for sigma, reject in options.coarse_schedule if options.coarse_iterations > 0 else ():
+        # coarse stages: metric residuals (distance to the closest primitive) with a wide,
+        # then narrower robust scale reach limbs that start too far from their points for
+        # the short-range field of Eq. 15 to see them
+        problem.mode, problem.coarse_sigma, problem.reject = 1, sigma, reject
+        coarse = levenberg_marquardt(problem, state, None, options.coarse_iterations, options.coarse_ftol)
+        if coarse.status == Status.NO_OBSERVATIONS:
+            return coarse
+        state = coarse.x
+        iterations += coarse.iterations
+        evaluations += coarse.evaluations
+    problem.mode, problem.reject = 0, options.reject_distance
+    result = levenberg_marquardt(problem, state, progress)
+    result.iterations += iterations
+    result.evaluations += evaluations
+    return result

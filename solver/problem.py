@@ -34,6 +34,15 @@ class Options:
     xtol: float = 1e-6  # relative step
     gtol: float = 1e-8  # max |gradient| (scaled, see lm.py)
     mu0: float = 1e-3  # initial damping relative to the scaled diagonal
+    # coarse stages (metric residuals, lm.solve) before Eq. 15/16: (Cauchy scale, rejection
+    # distance) in m per stage, each run for up to coarse_iterations; () = none
+    coarse_schedule: tuple = ((0.10, 0.5), (0.03, 0.2))
+    coarse_iterations: int = 30
+    coarse_ftol: float = 1e-3
+    damping_floor: float = 1e-3  # Moré scaling floor, fraction of the largest scale
+    max_step_angle: float = 0.25  # rad per iteration
+    max_step_translation: float = 0.1  # m per iteration
+    max_step_relative: float = 0.25  # skeleton / radii / shape: fraction per iteration
 
 
 @dataclass
@@ -110,6 +119,9 @@ class Problem:
         self.coef_points = 1.0
         self.coef_rays = 1.0
         self.part_scale = np.zeros(model.n_parts)
+        self.mode = 0  # 0: Eq. 15/16 residuals; 1: coarse radial-distance residuals (lm.solve)
+        self.coarse_sigma = 0.03
+        self.reject = self.options.reject_distance
         n, m, n_parts, k = observations.points.shape[0], observations.ray_origins.shape[0], model.n_parts, \
             self.terms.max_act
         self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n))
@@ -146,12 +158,12 @@ class Problem:
                   t.term_a, t.term_b, t.term_c, t.part_nact)
         P, R = self._pt, self._ry
         if self.obs.points.shape[0]:
-            points_pass(self.obs.points, *common, segment, o.reject_distance, self.part_scale, want,
+            points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
                         P["assign"], P["resid"], P["weight"], P["dist"], self._Hp, self._gp, sp,
                         self._no_rows if rows_p is None else rows_p)
         if self.obs.ray_origins.shape[0]:
-            rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, o.reject_distance,
-                      self.part_scale, want, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
+            rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
+                      self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
                       self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
         return sp, sr
 
@@ -174,7 +186,12 @@ class Problem:
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""
         o = self.options
         self.coef_points = self.coef_rays = 1.0
-        self.part_scale = self.robust_scales(x) if o.robust_sigma > 0 else np.zeros(self.model.n_parts)
+        if self.mode == 1:
+            self.part_scale = np.full(self.model.n_parts, self.coarse_sigma)
+        elif o.robust_sigma > 0:
+            self.part_scale = self.robust_scales(x)
+        else:
+            self.part_scale = np.zeros(self.model.n_parts)
         sp, sr = self._run(x, True, True)
         _, _, Pp, Pr = self._scales(sp, sr)
         if o.type_normalisation:

@@ -25,10 +25,11 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import closest_part, local_scaled, ray_closest_part, ray_field_maximum
+from .field import SQRT_D_SKIN, closest_part, local_scaled, ray_closest_part, ray_field_maximum
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
+D_CUTOFF = 40.0  # exp(-2 d) < 2e-35 beyond: taken as 0 (avoids slow denormals, changes nothing)
 
 
 class Terms:
@@ -120,8 +121,11 @@ class Terms:
 @njit(cache=True, nogil=True)
 def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
                     w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
-                    want_row, e, G, Y, Wslot, J):
-    """Residual r (Eq. 15/16), |grad_X f| of the part at X, and (want_row) the compact row J."""
+                    want_row, e, G, Y, Wslot, J, y, mode):
+    """Residual r (Eq. 15/16), |grad_X r| at X, and (want_row) the compact row J.
+
+    mode 1 (coarse stage, see lm.solve) replaces Eq. 15 by the radial distance to the part's
+    closest primitive, a metric residual with a long reach; its row has pose/skeleton terms only."""
     lo, hi = part_ptr[bp], part_ptr[bp + 1]
     n_slots = 0
     for q in range(hi - lo):
@@ -132,12 +136,11 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
         Wslot[s, 0] = 0.0
         Wslot[s, 1] = 0.0
         Wslot[s, 2] = 0.0
-    y = np.empty(3)
     f = 0.0
     for q in range(hi - lo):
         i = part_prims[lo + q]
         d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
-        ei = math.exp(-2.0 * d)  # Eq. 7 with w_i = 1
+        ei = math.exp(-2.0 * d) if d < D_CUTOFF else 0.0  # Eq. 7 with w_i = 1
         e[q] = ei
         g0, g1, g2 = 2.0 * y[0] / lw[i, 0], 2.0 * y[1] / lw[i, 1], 2.0 * y[2] / lw[i, 2]
         Y[q, 0] = y[0]
@@ -150,6 +153,8 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
             Wslot[s, r] += ei * Gr
         f += ei
     resid = f - 0.5  # Eq. 15: T = 1/2
+    if mode == 1:
+        resid = _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wslot, n_slots)
     W0 = 0.0
     W1 = 0.0
     W2 = 0.0
@@ -157,7 +162,7 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
         W0 += Wslot[s, 0]
         W1 += Wslot[s, 1]
         W2 += Wslot[s, 2]
-    gradnorm = 2.0 * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X f| = 2 |sum e_i G_i|
+    gradnorm = 2.0 * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W|
     if not want_row:
         return resid, gradnorm
     for c in range(nact):
@@ -190,6 +195,8 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
                 val = 2.0 * (w[k, 0] * M0 + w[k, 1] * M1 + w[k, 2] * M2)
             else:
                 val = 2.0 * (tdir[k, 0] * M0 + tdir[k, 1] * M1 + tdir[k, 2] * M2)
+        elif mode == 1:
+            val = 0.0
         else:
             q = term_a[t]
             i = part_prims[lo + q]
@@ -206,23 +213,60 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
 
 
 @njit(cache=True, nogil=True)
+def _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wslot, n_slots):
+    """Radial distance to the part's closest lone primitive skin (field.py); sets Wslot so
+    that grad_X r = -2 W as for Eq. 15 (the DoF terms of observation_row then apply)."""
+    best = np.inf
+    qb = 0
+    for q in range(hi - lo):
+        i = part_prims[lo + q]
+        d = Y[q, 0] * Y[q, 0] + Y[q, 1] * Y[q, 1] + Y[q, 2] * Y[q, 2]
+        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        dist = n * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+        if dist < best:
+            best = dist
+            qb = q
+    i = part_prims[lo + qb]
+    d = max(Y[qb, 0] * Y[qb, 0] + Y[qb, 1] * Y[qb, 1] + Y[qb, 2] * Y[qb, 2], 1e-300)
+    dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+    n = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-300)
+    a = (1.0 - SQRT_D_SKIN / math.sqrt(d)) / n
+    b = 0.5 * n * SQRT_D_SKIN * d ** -1.5
+    for s in range(n_slots):
+        Wslot[s, 0] = 0.0
+        Wslot[s, 1] = 0.0
+        Wslot[s, 2] = 0.0
+    s = prim_slot[i]
+    Wslot[s, 0] = -0.5 * (a * dx + b * G[qb, 0])
+    Wslot[s, 1] = -0.5 * (a * dy + b * G[qb, 1])
+    Wslot[s, 2] = -0.5 * (a * dz + b * G[qb, 2])
+    return best
+
+
+@njit(cache=True, nogil=True)
 def robust(resid, scale):
-    """Cauchy loss rho = c^2 log(1 + r^2 / c^2) and its IRLS weight; scale c <= 0: plain r^2.
+    """Cauchy loss rho = c^2 log(1 + z), z = r^2 / c^2: returns (rho, gradient weight rho',
+    curvature weight).  The curvature weight is the exact second derivative of rho along r,
+    rho' + 2 z rho'' = (1 - z) / (1 + z)^2, floored at rho' / 10 to stay positive (Triggs et
+    al. 2000; plain IRLS uses rho' and overestimates the curvature, which halves every step).
+    scale c <= 0: plain r^2.
 
     c = (part's skin gradient) * sigma (Problem.start) turns a geometric scale sigma into
     field units, so a point about sigma off the skin is down-weighted by half."""
     if scale <= 0.0:
-        return resid * resid, 1.0
+        return resid * resid, 1.0, 1.0
     s2 = scale * scale
     z = resid * resid / s2
-    return s2 * math.log1p(z), 1.0 / (1.0 + z)
+    wg = 1.0 / (1.0 + z)
+    return s2 * math.log1p(z), wg, max((1.0 - z) * wg * wg, 0.1 * wg)
 
 
 @njit(cache=True, nogil=True)
-def _accumulate(bp, resid, wt, rho, J, nact, H, g, stats):
+def _accumulate(bp, resid, wt, wh, rho, J, nact, H, g, stats):
     for a in range(nact):
-        ja = wt * J[a]
-        g[bp, a] += ja * resid
+        g[bp, a] += wt * J[a] * resid
+        ja = wh * J[a]
         for b in range(a, nact):
             H[bp, a, b] += ja * J[b]
     s = 0.0
@@ -236,7 +280,7 @@ def _accumulate(bp, resid, wt, rho, J, nact, H, g, stats):
 @njit(cache=True, nogil=True)
 def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
                 w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
-                segment, reject, part_scale, want, assign, resid, weight, dist, H, g, stats, rows):
+                segment, reject, part_scale, want, mode, assign, resid, weight, dist, H, g, stats, rows):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
@@ -250,6 +294,7 @@ def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_rea
     J = np.zeros(max(1, H.shape[1]))
     y = np.empty(3)
     store = rows.shape[0] == X.shape[0]
+    need_row = want or store
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if segment:
@@ -268,15 +313,15 @@ def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_rea
         nact = part_nact[bp]
         r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
                                 w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
-                                want or store, e, G, Y, Wslot, J)
-        rho, wt = robust(r, part_scale[bp])
+                                need_row, e, G, Y, Wslot, J, y, mode)
+        rho, wt, wh = robust(r, part_scale[bp])
         resid[o] = r
         weight[o] = wt
         if store:
             for a in range(nact):
                 rows[o, a] = J[a]
         if want:
-            _accumulate(bp, r, wt, rho, J, nact, H, g, stats)
+            _accumulate(bp, r, wt, wh, rho, J, nact, H, g, stats)
         else:
             stats[bp, 0] += 1.0
             stats[bp, 1] += rho
@@ -285,7 +330,7 @@ def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_rea
 @njit(cache=True, nogil=True)
 def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
               w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
-              segment, reject, part_scale, want, assign, tray, resid, weight, dist, H, g, stats, rows):
+              segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, H, g, stats, rows):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
     call (the field maximum along the ray, started from tray / the closest primitive)."""
     maxp = 1
@@ -295,9 +340,11 @@ def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_re
     G = np.empty((maxp, 3))
     Y = np.empty((maxp, 3))
     coef = np.empty((maxp, 3))
+    y = np.empty(3)
     Wslot = np.empty((16, 3))
     J = np.zeros(max(1, H.shape[1]))
     store = rows.shape[0] == O.shape[0]
+    need_row = want or store
     for o in range(O.shape[0]):
         if segment:
             bp, dd, t0 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o])
@@ -319,15 +366,15 @@ def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_re
         nact = part_nact[bp]
         r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
                                 w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
-                                want or store, e, G, Y, Wslot, J)
-        rho, wt = robust(r, part_scale[bp])
+                                need_row, e, G, Y, Wslot, J, y, mode)
+        rho, wt, wh = robust(r, part_scale[bp])
         resid[o] = r
         weight[o] = wt
         if store:
             for a in range(nact):
                 rows[o, a] = J[a]
         if want:
-            _accumulate(bp, r, wt, rho, J, nact, H, g, stats)
+            _accumulate(bp, r, wt, wh, rho, J, nact, H, g, stats)
         else:
             stats[bp, 0] += 1.0
             stats[bp, 1] += rho

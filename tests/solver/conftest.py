@@ -1,0 +1,56 @@
+"""Shared fixtures of the solver tests: the default models, a known pose and synthetic data."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.solver import body, synthetic
+from metaball_mocap.solver.state import StateLayout
+
+# A known, non-trivial pose (radians): arms lowered and bent, legs flexed, trunk turned.
+KNOWN_POSE = {
+    "pelvis.rz": 0.3, "spine1.rx": 0.1, "head.rz": 0.3,
+    "l_shoulder.ry": 1.0, "l_shoulder.rz": -0.4, "l_shoulder.rx": 0.3, "l_elbow.rz": -0.9, "l_wrist.rz": -0.3,
+    "r_shoulder.ry": -0.9, "r_shoulder.rz": 0.3, "r_shoulder.rx": -0.2, "r_elbow.rz": 0.7, "r_wrist.ry": 0.2,
+    "l_hip.rx": -0.4, "l_knee.rx": 0.6, "l_ankle.rx": 0.2, "r_hip.rx": 0.15, "r_knee.rx": 0.3,
+}
+
+
+@pytest.fixture(scope="session")
+def tracking_model():
+    return body.default_body("tracking")
+
+
+@pytest.fixture(scope="session")
+def shape_model():
+    return body.default_body("shape")
+
+
+def known_state(model):
+    layout = StateLayout(model)
+    x = layout.default_state()
+    for name, value in KNOWN_POSE.items():
+        x[layout.index(name)] = value
+    return x
+
+
+@pytest.fixture(scope="session")
+def known(tracking_model):
+    return known_state(tracking_model)
+
+
+@pytest.fixture(scope="session")
+def recovery_data(tracking_model, known):
+    """4,000 observations: 3,200 skin points with 5 mm noise + 800 outliers (20 %)."""
+    rng = np.random.default_rng(1)
+    skin = synthetic.surface_points(tracking_model, known, 3200, rng, noise=0.005)
+    junk = synthetic.outliers(800, rng, known[:3])
+    return np.vstack([skin, junk])
+
+
+def perturb(model, x, rng, degrees, metres):
+    """Every joint angle by up to +-degrees, the root position by up to +-metres, within limits."""
+    layout = StateLayout(model)
+    y = x.copy()
+    y[3:model.n_dof] += np.deg2rad(rng.uniform(-degrees, degrees, model.n_dof - 3))
+    y[:3] += rng.uniform(-metres, metres, 3)
+    return np.clip(y, layout.lower, layout.upper)
