@@ -172,7 +172,7 @@ class Extractor:
             left, right = (self.backgrounds.get(c.name) for c in (pair.left, pair.right))
             if left is None or right is None:
                 continue
-            d = pair.disparity(*pair.rectify(left, right))
+            d = pair.disparity(*pair.rectify(left, right), pad=pair.search_end)
             self.background_disparity[pair.name] = d
             v, u = np.nonzero(np.isfinite(d))
             points.append(pair.reproject(u, v, d[v, u]))
@@ -286,17 +286,21 @@ class Extractor:
 
         Rows are independent after rectification, and left pixel x matches right pixels
         x - d with d in [minDisparity, minDisparity + numDisparities), so the crop keeps
-        every match of the masked pixels.
+        every match of the masked pixels.  SGBM gives no disparity in the first
+        minDisparity + numDisparities columns of its input: when the mask comes that close
+        to the image's left edge, the crop is padded on the left instead.
         """
         h, w = mask_rect.shape
         cols = np.flatnonzero(mask_rect.any(axis=0))
         p = pair.parameters
         margin = p["blockSize"] + 2
         y0, y1 = max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)
-        x0 = max(0, cols[0] - p["minDisparity"] - p["numDisparities"] - margin)
+        x0 = cols[0] - pair.search_end - margin
         x1 = min(w, cols[-1] + 1 + margin)
+        pad = max(0, -x0)
+        x0 = max(0, x0)
         d = np.full((h, w), np.nan, np.float32)
-        d[y0:y1, x0:x1] = pair.disparity(left_rect[y0:y1, x0:x1], right_rect[y0:y1, x0:x1])
+        d[y0:y1, x0:x1] = pair.disparity(left_rect[y0:y1, x0:x1], right_rect[y0:y1, x0:x1], pad)
         return d
 
     def _depth_points(self, cam, i, image, mask):

@@ -101,8 +101,18 @@ class Pair:
         """An image of the left camera (e.g. a mask) -> rectified left frame."""
         return cv2.remap(image, self.maps[0], self.maps[1], interpolation)
 
-    def disparity(self, left_rect, right_rect):
-        return compute_disparity(self.matcher, left_rect, right_rect)
+    @property
+    def search_end(self):
+        """minDisparity + numDisparities: SGBM leaves that many first columns without disparity."""
+        return self.parameters["minDisparity"] + self.parameters["numDisparities"]
+
+    def disparity(self, left_rect, right_rect, pad=0):
+        """Disparity of the rectified left image (NaN where invalid).  `pad` black columns added
+        on the left give disparities to as many of the first columns (matches stay in the image)."""
+        if pad:
+            left_rect, right_rect = (cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+                                     for a in (left_rect, right_rect))
+        return compute_disparity(self.matcher, left_rect, right_rect)[:, pad:]
 
     def reproject(self, u, v, d):
         """Rectified-left pixels (u, v) with disparities d -> world points (N, 3), via Q."""

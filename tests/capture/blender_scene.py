@@ -20,10 +20,10 @@ SUBJECT = [
 ]
 
 
-def surface_distance(points, signed=False):
+def surface_distance(points, signed=False, offset=(0, 0, 0)):
     """Distance of points (N, 3) to the subject's surface (union of capsules; exact outside,
-    negative inside when `signed`)."""
-    points = np.asarray(points, float)
+    negative inside when `signed`), the subject moved by `offset`."""
+    points = np.asarray(points, float) - offset
     best = np.full(len(points), np.inf)
     for a, b, r in SUBJECT:
         a, b = np.array(a), np.array(b)
@@ -79,7 +79,10 @@ def _capsule(bpy, a, b, r, material):
 
 
 def build(bpy, width=480, height=360, baseline=0.5, distance=3.0, samples=16, subject=True):
-    """Reset Blender and build the scene; returns the two camera objects (left, right)."""
+    """Reset Blender and build the scene; returns the two camera objects (left, right).
+
+    The subject's parts are parented to an empty, ``bpy.data.objects["subject"]``: move it to
+    move the figure."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
@@ -104,8 +107,10 @@ def build(bpy, width=480, height=360, baseline=0.5, distance=3.0, samples=16, su
     bpy.ops.mesh.primitive_plane_add(size=10, location=(0, WALL_Y, 2.5), rotation=(np.pi / 2, 0, 0))
     bpy.context.active_object.data.materials.append(wall_mat)
     if subject:
+        root = bpy.data.objects.new("subject", None)
+        scene.collection.objects.link(root)
         for a, b, r in SUBJECT:
-            _capsule(bpy, a, b, r, body_mat)
+            _capsule(bpy, a, b, r, body_mat).parent = root
 
     cameras = []
     for name, x, yaw in (("left", -baseline / 2, -3.0), ("right", baseline / 2, 3.0)):
@@ -150,9 +155,9 @@ def opencv_camera(camera, scene):
     return K, R, t, (w, h)
 
 
-def surface_normal(points):
-    """Outward unit normal of the closest primitive of the subject at points (N, 3)."""
-    points = np.asarray(points, float)
+def surface_normal(points, offset=(0, 0, 0)):
+    """Outward unit normal of the closest primitive of the subject (moved by `offset`) at points (N, 3)."""
+    points = np.asarray(points, float) - offset
     best = np.full(len(points), np.inf)
     normal = np.zeros_like(points)
     for a, b, r in SUBJECT:

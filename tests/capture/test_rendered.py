@@ -1,6 +1,7 @@
 """A Cycles render of a figure with known geometry: foreground points and silhouette rays."""
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -23,34 +24,48 @@ def _scene():
     return module
 
 
+OFFSETS = [(x, 0.0, 0.0) for x in np.linspace(-1.2, 1.25, 8)]    # the figure walks left to right
+FRAME = 3                                                          # near the middle
+
+
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    """SEQ with one frame of the figure and a clean plate per camera, rendered with Cycles."""
+    """Two sequences of the same Cycles renders: `plate` (8 frames and a clean plate per camera)
+    and `median` (the 8 frames only, so the background model is their median)."""
     bpy = pytest.importorskip("bpy")
     scene_module = _scene()
-    seq_dir = tmp_path_factory.mktemp("rendered") / "seq"
+    root = tmp_path_factory.mktemp("rendered")
+    plate, median = root / "plate", root / "median"
     cameras = {}
-    for subject in (False, True):
-        for camera in scene_module.build(bpy, baseline=BASELINE, distance=DISTANCE, subject=subject):
-            path = (seq_dir / "images" / camera.name / "000000.png" if subject
-                    else seq_dir / "background" / f"{camera.name}.png")
-            scene_module.render(bpy, camera, path)
-            cameras[camera.name] = scene_module.opencv_camera(camera, bpy.context.scene)
+    for camera in scene_module.build(bpy, baseline=BASELINE, distance=DISTANCE, subject=False):
+        scene_module.render(bpy, camera, plate / "background" / f"{camera.name}.png")
+    for i, offset in enumerate(OFFSETS):
+        if i == 0:
+            scene_module.build(bpy, baseline=BASELINE, distance=DISTANCE, subject=True)
+        bpy.data.objects["subject"].location = offset
+        for name in ("left", "right"):
+            camera = bpy.data.objects[name]
+            scene_module.render(bpy, camera, plate / "images" / name / f"{i:06d}.png")
+            cameras[name] = scene_module.opencv_camera(camera, bpy.context.scene)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     rig = calibration.Rig([calibration.Camera(name, size, K, np.zeros(5), R, t)
                            for name, (K, R, t, size) in cameras.items()])
-    calibration.save(rig, seq_dir / "calibration.toml")
-    return seq_dir, scene_module
+    calibration.save(rig, plate / "calibration.toml")
+    shutil.copytree(plate, median, ignore=shutil.ignore_patterns("background"))
+    return {"plate": plate, "median": median}, scene_module
 
 
-def test_foreground_points_lie_on_the_subject(rendered):
-    seq_dir, scene_module = rendered
-    seq = sequence.open(seq_dir)
+@pytest.mark.parametrize("background", ["plate", "median"])
+def test_foreground_points_lie_on_the_subject(rendered, background):
+    folders, scene_module = rendered
+    seq = sequence.open(folders[background])
+    assert (background == "plate") == bool(seq.backgrounds)
     params = observations.Params(volume=VOLUME)
-    obs = observations.frame_observations(seq, 0, params, cache=False)
-    distance = scene_module.surface_distance(obs.points)
+    obs = observations.frame_observations(seq, FRAME, params, cache=False)
+    offset = OFFSETS[FRAME]
+    distance = scene_module.surface_distance(obs.points, offset=offset)
     median, within = float(np.median(distance)), float(np.mean(distance < 0.03))
-    print(f"rendered scene: {len(obs.points)} points, median distance to the surface {1000 * median:.1f} mm "
+    print(f"rendered scene ({background} background): {len(obs.points)} points, median distance to the surface {1000 * median:.1f} mm "
           f"({100 * median / DISTANCE:.2f} % of {DISTANCE} m), {100 * within:.1f} % within 3 cm, "
           f"worst {1000 * distance.max():.0f} mm")
     assert len(obs.points) == params.target_points and obs.flags == []
@@ -62,23 +77,25 @@ def test_foreground_points_lie_on_the_subject(rendered):
     assert obs.points[:, 2].min() > params.floor_margin - 0.005 and obs.points[:, 1].max() < 1.0
     # normals from the disparity image against the true ones
     known = np.all(np.isfinite(obs.normals), axis=1)
-    cosine = np.einsum("ij,ij->i", obs.normals[known], scene_module.surface_normal(obs.points[known]))
+    cosine = np.einsum("ij,ij->i", obs.normals[known],
+                       scene_module.surface_normal(obs.points[known], offset=offset))
     angle = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
     print(f"normals: {100 * known.mean():.0f} % estimated, median error {np.median(angle):.1f} deg")
     assert known.mean() > 0.8 and np.median(angle) < 25
 
 
 def test_silhouette_rays_touch_the_subject(rendered):
-    seq_dir, scene_module = rendered
-    seq = sequence.open(seq_dir)
-    obs = observations.frame_observations(seq, 0, observations.Params(volume=VOLUME), cache=False)
+    folders, scene_module = rendered
+    seq = sequence.open(folders["plate"])
+    obs = observations.frame_observations(seq, FRAME, observations.Params(volume=VOLUME), cache=False)
     s = np.linspace(DISTANCE - 1.0, DISTANCE + 1.5, 1500)
     for cam, rays in obs.rays.items():
         assert len(rays) >= 150
         camera = seq.rig[cam]
         np.testing.assert_allclose(rays.origins, np.repeat(camera.center[None], len(rays), axis=0))
         samples = rays.origins[:, None] + s[None, :, None] * rays.directions[:, None]
-        closest = scene_module.surface_distance(samples.reshape(-1, 3), signed=True).reshape(len(rays), -1)
+        closest = scene_module.surface_distance(samples.reshape(-1, 3), signed=True, offset=OFFSETS[FRAME])
+        closest = closest.reshape(len(rays), -1)
         gap = closest.min(axis=1)            # ~0 for a ray tangent to the body (Eq. 16)
         footprint = DISTANCE / camera.K[0, 0]                      # one pixel at the subject
         print(f"{cam}: {len(rays)} rays, median |gap| {1000 * np.median(np.abs(gap)):.1f} mm "
