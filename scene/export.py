@@ -182,6 +182,13 @@ def _export_range(armature_obj, frame_range):
     return animation.frame_range(anim.action, armature_obj)
 
 
+def supported_options(op, options):
+    """`options` restricted to the properties operator `op` has in this Blender version
+    (exporter options come and go between 4.2 and 5.0; our defaults must not break)."""
+    known = set(op.get_rna_type().properties.keys())
+    return {k: v for k, v in options.items() if k in known}
+
+
 def _run(op, filepath, **options):
     """Run an exporter operator; a failure becomes an InputError naming the file."""
     Path(filepath).parent.mkdir(parents=True, exist_ok=True)
@@ -231,7 +238,8 @@ def export_gltf(filepath, armature_obj, meshes=(), frame_range=None, scene=None,
     scene = scene if scene is not None else bpy.context.scene
     start, end = _export_range(armature_obj, frame_range)
     fmt = 'GLTF_SEPARATE' if str(filepath).lower().endswith(".gltf") else 'GLB'
-    opts = dict(GLTF_OPTIONS, export_format=fmt, use_selection=True, **options)
+    opts = dict(supported_options(bpy.ops.export_scene.gltf, GLTF_OPTIONS), export_format=fmt,
+                use_selection=True, **options)
     with _exporting(armature_obj, meshes, scene, start, end):
         return _run(bpy.ops.export_scene.gltf, filepath, **opts)
 
@@ -242,7 +250,7 @@ def export_fbx(filepath, armature_obj, meshes=(), frame_range=None, scene=None, 
     _check_armature(armature_obj)
     scene = scene if scene is not None else bpy.context.scene
     start, end = _export_range(armature_obj, frame_range)
-    opts = dict(FBX_OPTIONS, use_selection=True, **options)
+    opts = dict(supported_options(bpy.ops.export_scene.fbx, FBX_OPTIONS), use_selection=True, **options)
     with _exporting(armature_obj, meshes, scene, start, end):
         return _run(bpy.ops.export_scene.fbx, filepath, **opts)
 
@@ -312,7 +320,8 @@ def export_bvh(filepath, armature_obj, frame_range=None, scene=None, **options):
                          f"has {[b.name for b in roots]}")
     copy, baked = _world_copy(armature_obj, scene, start, end)
     try:
-        opts = dict(BVH_OPTIONS, frame_start=start, frame_end=end, **options)
+        opts = dict(supported_options(bpy.ops.export_anim.bvh, BVH_OPTIONS), frame_start=start, frame_end=end,
+                    **options)
         with _exporting(copy, (), scene, start, end):
             return _run(bpy.ops.export_anim.bvh, filepath, **opts)
     finally:
@@ -365,6 +374,7 @@ def import_armature(filepath, frame_start=1, **options):
         op, opts = bpy.ops.import_scene.fbx, dict(FBX_IMPORT_OPTIONS)
     else:
         op, opts = bpy.ops.import_anim.bvh, dict(BVH_IMPORT_OPTIONS, frame_start=int(frame_start))
+    opts = supported_options(op, opts)
     opts.update(options)
     try:
         result = op(filepath=str(filepath), **opts)
