@@ -44,13 +44,26 @@ def _interpolation_value(name):
 # --------------------------------------------------------------------------- actions / slots
 
 
-def new_action(name, replace=True):
-    """A new, empty action called exactly `name` (an existing one of that name is removed
-    first when `replace`, so the name is never suffixed ``.001``)."""
+#: Custom property marking actions this module created (only those are ever replaced).
+TAG = "metaball_mocap"
+
+
+def new_action(name, replace=True, owner=None):
+    """A new, empty action called `name`, tagged as the add-on's.
+
+    With `replace`, an existing action of that name is removed first (so re-running keeps
+    the name, no ``.001``) — but only if the add-on made it and nothing except `owner`
+    uses it; a user's action of the same name is left alone (the new one gets a suffix).
+    """
     old = bpy.data.actions.get(name)
-    if old is not None and replace:
-        bpy.data.actions.remove(old)
-    return bpy.data.actions.new(name)
+    if old is not None and replace and old.get(TAG):
+        anim = getattr(owner, "animation_data", None)
+        own_use = 1 if anim is not None and anim.action == old else 0
+        if old.users - (1 if old.use_fake_user else 0) <= own_use:
+            bpy.data.actions.remove(old)
+    action = bpy.data.actions.new(name)
+    action[TAG] = True
+    return action
 
 
 def _slot_name(slot):
@@ -317,7 +330,7 @@ def write_pose_keyframes(armature_obj, frames, bone_rotations, root_locations=No
         path = pose_bones[root].path_from_id()
         for i in range(3):
             channels[(f"{path}.location", i, root)] = locs[:, i]
-    action = new_action(action_name or f"{armature_obj.name} Action", replace=replace)
+    action = new_action(action_name or f"{armature_obj.name} Action", replace=replace, owner=armature_obj)
     write_channels(armature_obj, action, channels, frames, interpolation)
     return action
 

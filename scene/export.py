@@ -117,7 +117,7 @@ def bake_pose(armature_obj, frames, action_name=None, scene=None, target=None):
             channels[(f"{path}.location", k, pb.name)] = loc[:, j, k]
             channels[(f"{path}.scale", k, pb.name)] = size[:, j, k]
         target.pose.bones[pb.name].rotation_mode = 'QUATERNION'
-    action = animation.new_action(action_name or f"{armature_obj.name} Baked")
+    action = animation.new_action(action_name or f"{armature_obj.name} Baked", owner=target)
     animation.write_channels(target, action, channels, frames)
     return action
 

@@ -78,6 +78,23 @@ def test_rewriting_replaces_the_action(blender):
     assert set(animation.keyframe_counts(action, obj)) == {('pose.bones["child"].rotation_quaternion', i)
                                                            for i in range(4)}
     assert set(animation.keyframe_counts(action, obj).values()) == {3}
+    assert action.get(animation.TAG)
+
+
+def test_a_users_action_of_the_same_name_is_kept(blender):
+    bpy = blender
+    from metaball_mocap.scene import animation
+
+    obj = make_armature(bpy)
+    user = bpy.data.actions.new("Take")                      # not made by the add-on
+    user.use_fake_user = True
+    action = animation.write_pose_keyframes(obj, range(1, 4), {"root": quats(3)}, action_name="Take")
+    assert action != user and user.name == "Take" and action.name == "Take.001"
+    # Our own action in use by another object is kept as well.
+    other = make_armature(bpy, "Other")
+    mine = animation.write_pose_keyframes(other, range(1, 4), {"root": quats(3)}, action_name="Mine")
+    again = animation.write_pose_keyframes(obj, range(1, 4), {"root": quats(3)}, action_name="Mine")
+    assert other.animation_data.action == mine and again != mine
 
 
 def test_bad_input_is_reported(blender):
@@ -188,7 +205,7 @@ def test_legacy_path_uses_action_fcurves(blender, monkeypatch):
     owner = LegacyOwner(obj)
     made = []
 
-    def new_action(name, replace=True):
+    def new_action(name, replace=True, owner=None):
         made.append(FakeLegacyAction(name))
         return made[-1]
 
