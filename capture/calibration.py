@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ..errors import CalibrationError
+from .files import write_atomic
 
 _DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 
@@ -245,6 +246,8 @@ def _toml_value(value):
         value = value.tolist()
     if isinstance(value, (list, tuple)):
         return "[ " + ", ".join(_toml_value(v) for v in value) + ",]"
+    if isinstance(value, dict):      # e.g. a nested metadata table, written inline
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
     raise TypeError(f"cannot write {type(value).__name__} to TOML")
 
 
@@ -267,16 +270,7 @@ def save(rig, path):
     lines.append("[metadata]")
     for key, value in rig.metadata.items():
         lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
-    _write_atomic(path, "\n".join(lines) + "\n")
-
-
-def _write_atomic(path, text):
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    write_atomic(path, "\n".join(lines) + "\n")
 
 
 # ----------------------------------------------------------------------------- OpenCV YAML

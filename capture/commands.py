@@ -40,6 +40,7 @@ def points_main(args):
     import os
 
     from . import observations, sequence
+    from .files import write_atomic
 
     seq = sequence.open(args.sequence)
     frames = parse_frames(args.frames, len(seq))
@@ -54,8 +55,8 @@ def points_main(args):
         rays = {cam: {"origin": r.origins[0].tolist() if len(r) else None,
                       "directions": r.directions.round(7).tolist(), "pixels": r.pixels.tolist()}
                 for cam, r in obs.rays.items()}
-        with open(os.path.join(args.out, "rays", f"{obs.frame:06d}.json"), "w", encoding="utf-8") as f:
-            json.dump({"frame": obs.frame, "flags": obs.flags, "cameras": rays}, f)
+        write_atomic(os.path.join(args.out, "rays", f"{obs.frame:06d}.json"),
+                     json.dumps({"frame": obs.frame, "flags": obs.flags, "cameras": rays}))
         counts.append(len(obs.points))
         if obs.empty:
             empty.append(obs.frame)

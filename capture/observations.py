@@ -23,6 +23,7 @@ import numpy as np
 from ..errors import InputError
 from ..progress import call
 from . import foreground, stereo
+from .files import write_atomic
 from .silhouette import Rays, silhouette_rays
 
 CACHE_VERSION = 1
@@ -68,6 +69,25 @@ class Params:
                              f"known: {', '.join(sorted(known))}", path=where)
         return cls(**data)
 
+    def __post_init__(self):
+        def bad(name, expected):
+            raise InputError(f"capture parameter {name} = {getattr(self, name)!r}: expected {expected}")
+
+        if self.background not in ("auto", "none"):
+            bad("background", '"auto" or "none"')
+        plane = isinstance(self.floor, (list, tuple)) and len(self.floor) == 4
+        if not (plane or self.floor in ("auto", "none")):
+            bad("floor", '"auto", "none" or [a, b, c, d]')
+        if self.volume is not None and np.shape(self.volume) != (2, 3):
+            bad("volume", "[[x0, y0, z0], [x1, y1, z1]]")
+        if self.depth_range is not None and (np.shape(self.depth_range) != (2,) or
+                                             not 0 < self.depth_range[0] < self.depth_range[1]):
+            bad("depth_range", "[near, far] with 0 < near < far")
+        if self.pairs is not None and any(np.shape(p) != (2,) for p in self.pairs):
+            bad("pairs", '[["left", "right"], ...]')
+        if self.target_points < 1 or self.rays_per_camera < 1:
+            bad("target_points" if self.target_points < 1 else "rays_per_camera", "a positive count")
+
     def key(self):
         return json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
 
@@ -99,7 +119,7 @@ class Observations:
         for k, r in enumerate(self.rays.values()):
             arrays[f"ray{k}_origins"], arrays[f"ray{k}_directions"] = r.origins, r.directions
             arrays[f"ray{k}_pixels"] = r.pixels
-        _atomic(path, lambda f: np.savez(f, **arrays))
+        write_atomic(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
     def load(cls, path):
@@ -110,18 +130,6 @@ class Observations:
                        source_pair=z["source_pair"], sources=[str(s) for s in z["sources"]], rays=rays,
                        flags=[str(s) for s in z["flags"]],
                        normals=z["normals"] if "normals" in z.files else None)
-
-
-def _atomic(path, write):
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.{os.getpid()}.tmp"
-    try:
-        with io.open(tmp, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 # ----------------------------------------------------------------------------- the extractor
@@ -445,7 +453,7 @@ def write_ply(path, points, colours):
     header = ("ply\nformat binary_little_endian 1.0\ncomment metaball_mocap capture, world frame, metres\n"
               f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
               "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    _atomic(path, lambda f: (f.write(header.encode("ascii")), f.write(vertex.tobytes())))
+    write_atomic(path, header.encode("ascii") + vertex.tobytes())
 
 
 def read_ply(path):

@@ -13,7 +13,8 @@ def _rig(rng):
         K = np.array([[800 + 50 * rng.random(), 0, 320 + rng.random()], [0, 805.5, 240.25], [0, 0, 1]])
         dist = rng.normal(0, 0.05, 4 if fisheye else 5)
         cameras.append(calibration.Camera(f"cam_{k}", (640, 480), K, dist, R, rng.normal(0, 1, 3), fisheye))
-    return calibration.Rig(cameras, {"adjusted": False, "error": 0.3, "fps": 25.0})
+    return calibration.Rig(cameras, {"adjusted": False, "error": 0.3, "fps": 25.0,
+                                     "board": {"size": [9, 6], "name": "a \"quoted\" board"}})
 
 
 def _same(a, b):

@@ -10,6 +10,7 @@ import pytest
 from metaball_mocap.bench import capture_bench
 from metaball_mocap.bench.capture_bench import VOLUME
 from metaball_mocap.capture import commands, observations, sequence
+from metaball_mocap.errors import InputError
 
 PARAMS = observations.Params(volume=VOLUME)
 
@@ -152,3 +153,17 @@ def test_frame_ranges():
     assert list(commands.parse_frames("-2:", 5)) == [3, 4]
     with pytest.raises(Exception, match="selects no frame"):
         commands.parse_frames("7:9", 5)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("volume = [1, 2]", "volume"),
+    ("floor = 'maybe'", "floor"),
+    ("depth_range = [5.0, 1.0]", "depth_range"),
+    ("pairs = [['left']]", "pairs"),
+])
+def test_bad_parameter_values(synthetic_seq, text, match):
+    path, _ = synthetic_seq
+    (path / "capture.toml").write_text(text + "\n")
+    with pytest.raises(InputError, match=match):
+        observations.frame_observations(sequence.open(path), 0)
+    assert not (path / ".cache").exists()

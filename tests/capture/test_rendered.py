@@ -65,7 +65,8 @@ def test_foreground_points_lie_on_the_subject(rendered, background):
     offset = OFFSETS[FRAME]
     distance = scene_module.surface_distance(obs.points, offset=offset)
     median, within = float(np.median(distance)), float(np.mean(distance < 0.03))
-    print(f"rendered scene ({background} background): {len(obs.points)} points, median distance to the surface {1000 * median:.1f} mm "
+    print(f"rendered scene ({background} background): {len(obs.points)} points, "
+          f"median distance to the surface {1000 * median:.1f} mm "
           f"({100 * median / DISTANCE:.2f} % of {DISTANCE} m), {100 * within:.1f} % within 3 cm, "
           f"worst {1000 * distance.max():.0f} mm")
     assert len(obs.points) == params.target_points and obs.flags == []
