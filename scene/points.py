@@ -207,7 +207,12 @@ def _metaball_mocap_points_frame_change(scene, depsgraph=None):
         source = _SOURCES.get(obj.session_uid)
         if source is None or obj.type != 'MESH':
             continue
-        points, colours = _points_and_colours(_fetch(source, frame))
+        try:
+            points, colours = _points_and_colours(_fetch(source, frame))
+        except Exception as err:        # a broken source must not fail every frame change
+            print(f"Metaball Mocap: point preview {obj.name!r} stopped at frame {frame}: {err}")
+            _SOURCES.pop(obj.session_uid, None)
+            continue
         write_points(obj.data, points, colours)
 
 

@@ -129,3 +129,21 @@ def test_bad_points_are_input_errors(blender):
 
     with pytest.raises(InputError):
         points.show_points("Bad", {1: np.zeros((4, 2))})
+
+
+def test_a_failing_source_stops_following(blender, capsys):
+    bpy = blender
+    from metaball_mocap.scene import points
+
+    def source(frame):
+        if frame > 2:
+            raise ValueError("no such frame on disk")
+        return np.zeros((frame, 3))
+
+    bpy.context.scene.frame_set(1)
+    obj = points.show_points("Cloud", source)
+    bpy.context.scene.frame_set(2)
+    assert len(obj.data.vertices) == 2
+    bpy.context.scene.frame_set(3)
+    assert not points.is_following(obj) and len(obj.data.vertices) == 2
+    assert "stopped at frame 3" in capsys.readouterr().out
