@@ -93,6 +93,14 @@ def _rot_y(a):
     return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
 
 
+def sole_height(model, x, step=0.01):
+    """Lowest z of the skin at state x (the soles, for standing poses)."""
+    from .isosurface import skin_mesh
+
+    V = skin_mesh(model, x, step)[0]
+    return float(V[:, 2].min())
+
+
 def rest_geometry(model, state):
     """Rest-pose named joints {name: xyz} and bone lengths {(parent, child): m} of a body."""
     layout = StateLayout(model)
@@ -100,6 +108,7 @@ def rest_geometry(model, state):
     x[:layout.n_pose] = 0.0
     x[:6] = model.default_root
     P = named_joint_positions(model, x, layout)
+    P[:, 2] -= sole_height(model, x)            # the floor (z = 0) under the rest-pose soles
     rest = dict(zip(model.named_joint_names, P, strict=True))
     lengths = {e: float(np.linalg.norm(rest[e[1]] - rest[e[0]])) for e in EDGES}
     return rest, lengths
@@ -139,11 +148,11 @@ def _leg_directions(alpha, kappa, yaw_rot, abduct=0.0):
     return yaw_rot @ thigh, yaw_rot @ shin
 
 
-def walk_targets(rest, lengths, times, yaw=np.radians(75), speed=0.8, period=1.1, start=None):
+def walk_targets(rest, lengths, times, yaw_deg=75.0, speed=0.8, period=1.1, start=None):
     """Named-joint targets of a procedural walk at `times` (s), facing `yaw` from -Y."""
     ankle_h = rest["l_ankle"][2]
     out = []
-    heading = _rot_z(yaw)
+    heading = _rot_z(np.radians(yaw_deg))
     forward = heading @ np.array([0.0, -1.0, 0.0])
     total = speed * (times[-1] - times[0]) if len(times) > 1 else 0.0
     origin = -0.5 * total * forward if start is None else np.asarray(start, float)
@@ -184,9 +193,9 @@ def walk_targets(rest, lengths, times, yaw=np.radians(75), speed=0.8, period=1.1
     return out
 
 
-def arms_targets(rest, lengths, times, yaw=np.radians(-15)):
+def arms_targets(rest, lengths, times, yaw_deg=-15.0):
     """Standing, both arms sweeping, elbows bending, torso bending (cf. Fig. 10)."""
-    heading = _rot_z(yaw)
+    heading = _rot_z(np.radians(yaw_deg))
     out = []
     pelvis = np.array([0.0, 0.0, rest["pelvis"][2] - 0.01])
     for t in times:
@@ -199,7 +208,8 @@ def arms_targets(rest, lengths, times, yaw=np.radians(-15)):
         for s, sgn, ph in (("l", 1.0, 0.0), ("r", -1.0, 1.9)):
             theta = np.radians(65) + np.radians(55) * np.sin(2 * np.pi * t / 2.3 + ph)   # elevation
             psi = np.radians(35) + np.radians(40) * np.sin(2 * np.pi * t / 3.1 + 0.7 * ph)  # forward
-            upper = np.array([sgn * np.sin(theta) * np.cos(psi), -np.sin(theta) * np.sin(psi), -np.cos(theta)])
+            upper = np.array([sgn * np.sin(theta) * np.cos(psi), -np.sin(theta) * np.sin(psi),
+                              -np.cos(theta)])
             kappa = np.radians(20) + np.radians(45) * (1 + np.sin(2 * np.pi * t / 1.7 + ph)) / 2
             g = _unit([0.0, -1.0, 0.6])
             perp = g - (g @ upper) * upper
@@ -254,7 +264,7 @@ def cmu_joint_positions(bvh, times):
     return (1 - w) * out[a] + w * out[b], names
 
 
-def cmu_targets(rest, lengths, times, path=CMU_BVH, yaw=np.radians(60)):
+def cmu_targets(rest, lengths, times, path=CMU_BVH, yaw_deg=60.0):
     """Named-joint targets from a CMU BVH: bone directions of the recording with the model's
     bone lengths; the root trajectory scaled by the leg-length ratio, centred over `times`
     horizontally and put on the floor (lowest ankle at the model's ankle height)."""
@@ -264,9 +274,10 @@ def cmu_targets(rest, lengths, times, path=CMU_BVH, yaw=np.radians(60)):
     rest_cmu = cmu_joint_positions_rest(b)
     leg_cmu = np.mean([np.linalg.norm(rest_cmu[f"{s}_ankle"] - rest_cmu[f"{s}_knee"])
                        + np.linalg.norm(rest_cmu[f"{s}_knee"] - rest_cmu[f"{s}_hip"]) for s in "lr"])
-    leg_model = np.mean([lengths[(f"{s}_hip", f"{s}_knee")] + lengths[(f"{s}_knee", f"{s}_ankle")] for s in "lr"])
+    leg_model = np.mean([lengths[(f"{s}_hip", f"{s}_knee")] + lengths[(f"{s}_knee", f"{s}_ankle")]
+                         for s in "lr"])
     scale = leg_model / leg_cmu
-    Q = _rot_z(yaw)
+    Q = _rot_z(np.radians(yaw_deg))
     P = P @ Q.T
     pelvis = P[:, idx["pelvis"]] * scale
     centre = pelvis[:, :2].mean(axis=0)
@@ -280,7 +291,7 @@ def cmu_targets(rest, lengths, times, path=CMU_BVH, yaw=np.radians(60)):
         for n in T:
             T[n] = T[n] + [0.0, 0.0, dz]
     info = {"bvh": os.path.abspath(path), "bvh_fps": b.fps, "bvh_frames": b.n_frames, "root_scale": scale,
-            "yaw_deg": float(np.degrees(yaw))}
+            "yaw_deg": float(yaw_deg)}
     return out, info
 
 
@@ -305,7 +316,8 @@ def parse_motion(spec):
     """'walk' | 'arms' | 'fast' | 'cmu' | 'cmu:PATH.bvh' | 'fast:PATH.bvh' -> (name, bvh path or None)."""
     name, _, path = str(spec).partition(":")
     if name not in MOTIONS:
-        raise InputError(f"unknown motion {spec!r}; known: {', '.join(MOTIONS)} (cmu:PATH.bvh for a BVH file)")
+        raise InputError(f"unknown motion {spec!r}; known: {', '.join(MOTIONS)} "
+                         "(cmu:PATH.bvh for a BVH file)")
     if name in ("cmu", "fast"):
         path = path or CMU_BVH
         if not os.path.exists(path):
