@@ -153,8 +153,8 @@ class Extractor:
             self.pairs.append(stereo.rectify_pair(rig[a], rig[b], depth_range, params.block_size))
         self.sources = [p.name for p in self.pairs] + [f"depth:{cam}" for cam in seq.depths]
         self.backgrounds = self._background_images()
-        self.background_disparity = {}
-        self.floor = self._floor()
+        self.background_disparity, background_points = self._background_stereo()
+        self.floor = self._floor(background_points)
         self._pixels = {}
 
     # -- background model
@@ -173,23 +173,21 @@ class Extractor:
                 backgrounds[cam] = foreground.median_background([seq.image(cam, i) for i in frames])
         return backgrounds
 
-    def _background_points(self):
-        """Stereo of the background images: per-pair disparity (kept) and world points (for the floor)."""
-        points = []
+    def _background_stereo(self):
+        """Stereo of the background images: {pair name: disparity}, and all their world points."""
+        disparities, points = {}, []
         for pair in self.pairs:
             left, right = (self.backgrounds.get(c.name) for c in (pair.left, pair.right))
             if left is None or right is None:
                 continue
-            d = pair.disparity(*pair.rectify(left, right), pad=pair.search_end)
-            self.background_disparity[pair.name] = d
+            d = disparities[pair.name] = pair.disparity(*pair.rectify(left, right), pad=pair.search_end)
             v, u = np.nonzero(np.isfinite(d))
             points.append(pair.reproject(u, v, d[v, u]))
-        return np.concatenate(points) if points else np.zeros((0, 3))
+        return disparities, (np.concatenate(points) if points else np.zeros((0, 3)))
 
-    def _floor(self):
-        """The floor plane: given, or RANSAC in the background's points (None: no floor removal)."""
+    def _floor(self, points):
+        """The floor plane: given, or RANSAC in the background's `points` (None: no floor removal)."""
         floor = self.params.floor
-        points = self._background_points()
         if isinstance(floor, (list, tuple)):
             n = np.asarray(floor[:3], float)
             scale = np.linalg.norm(n) * (1.0 if n @ self._up() > 0 else -1.0)    # normal up

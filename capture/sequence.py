@@ -253,13 +253,12 @@ def _load_calibration(path):
 
 
 def _first_image_size(path):
-    """Size of the 'left' camera's first frame (OpenCV YAML files do not store it)."""
-    for folder in (os.path.join(path, "images", "left"),):
-        files = _files(folder, IMAGE_EXTENSIONS)
-        if files:
-            image = read_image(files[0])
-            return image.shape[1], image.shape[0]
-    return None
+    """Size of the 'left' camera's first frame (OpenCV YAML files do not store it), or None."""
+    files = _files(os.path.join(path, "images", "left"), IMAGE_EXTENSIONS)
+    if not files:
+        return None
+    image = read_image(files[0])
+    return image.shape[1], image.shape[0]
 
 
 def _check_no_stray_cameras(folder, names, calibration_path, videos=False):
