@@ -153,8 +153,12 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
             Wslot[s, r] += ei * Gr
         f += ei
     resid = f - 0.5  # Eq. 15: T = 1/2
+    qbest = -1
+    cn = 0.0
+    cd = 1.0
     if mode == 1:
-        resid = _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wslot, n_slots)
+        resid, qbest, cn, cd = _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wslot,
+                                                n_slots)
     W0 = 0.0
     W1 = 0.0
     W2 = 0.0
@@ -195,8 +199,18 @@ def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, pa
                 val = 2.0 * (w[k, 0] * M0 + w[k, 1] * M1 + w[k, 2] * M2)
             else:
                 val = 2.0 * (tdir[k, 0] * M0 + tdir[k, 1] * M1 + tdir[k, 2] * M2)
-        elif mode == 1:
+        elif mode == 1:  # coarse residual: only the closest primitive qbest matters
+            q = term_a[t]
             val = 0.0
+            if q == qbest:
+                i = part_prims[lo + q]
+                sl = prim_slot[i]
+                if kind == SKEL_PRIM:
+                    val = 2.0 * (Wslot[sl, 0] * c1w[i, 0] + Wslot[sl, 1] * c1w[i, 1] + Wslot[sl, 2] * c1w[i, 2])
+                else:  # dr/dl_a = -n sqrt(d_T) d^-1.5 y_a^2 / l_a, times dl_a/dL_a or dl_a/ds_k
+                    ax = term_b[t]
+                    val = -cn * SQRT_D_SKIN * cd ** -1.5 * Y[q, ax] * Y[q, ax]
+                    val /= radii[i, ax] if kind == RADIUS else shape[term_c[t]]
         else:
             q = term_a[t]
             i = part_prims[lo + q]
@@ -241,7 +255,7 @@ def _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wsl
     Wslot[s, 0] = -0.5 * (a * dx + b * G[qb, 0])
     Wslot[s, 1] = -0.5 * (a * dy + b * G[qb, 1])
     Wslot[s, 2] = -0.5 * (a * dz + b * G[qb, 2])
-    return best
+    return best, qb, n, d
 
 
 @njit(cache=True, nogil=True)

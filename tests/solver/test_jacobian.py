@@ -1,0 +1,67 @@
+"""Analytic Jacobians (residuals.py) against central finite differences, per parameter class."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.solver import kinematics
+from metaball_mocap.solver.problem import Options, Problem, make_observations
+from metaball_mocap.solver.state import StateLayout
+
+
+def _problem(model, seed, mode=0, rays=True):
+    rng = np.random.default_rng(seed)
+    layout = StateLayout(model)
+    x = layout.default_state()
+    x[3:model.n_dof] += rng.uniform(-0.3, 0.3, model.n_dof - 3)
+    x[layout.slices["skeleton"]] *= rng.uniform(0.9, 1.1, len(model.skeleton_names))
+    x[layout.slices["shape"]] *= rng.uniform(0.8, 1.2, len(model.shape_names))
+    x = np.clip(x, layout.lower, layout.upper)
+    fr = kinematics.frames(model, x, layout)
+    idx = rng.integers(0, model.n_primitives, 400)
+    X = fr.prim_c[idx] + rng.normal(0, 0.04, (400, 3))
+    k = rng.integers(0, model.n_primitives, 60)
+    O = fr.prim_c[k] + np.array([0.0, -2.5, 0.3]) + rng.normal(0, 0.03, (60, 3))
+    U = fr.prim_c[k] + rng.normal(0, 0.03, (60, 3)) - O
+    obs = make_observations(X, O, U) if rays else make_observations(X)
+    problem = Problem(model, obs, free="all", options=Options(reject_distance=1.0))
+    problem.mode = mode
+    return problem, x
+
+
+def max_relative_errors(problem, x, h=1e-6):
+    """Per parameter class: max over columns of max|J - J_fd| / max|J_fd| (central differences,
+    segmentation held fixed; silhouette points X* re-maximised at every perturbed state)."""
+    r, J, parts = problem.rows(x)
+    Jfd = np.zeros_like(J)
+    for c, i in enumerate(problem.free):
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        Jfd[:, c] = (problem.rows(xp, segment=False)[0] - problem.rows(xm, segment=False)[0]) / (2 * h)
+    scale = np.abs(Jfd).max(axis=0)
+    err = np.abs(J - Jfd).max(axis=0) / np.maximum(scale, 1e-300)
+    out = {}
+    for name, sl in problem.layout.slices.items():
+        cols = np.isin(problem.free, np.arange(sl.start, sl.stop)) & (scale > 1e-6)
+        out[name] = (float(err[cols].max()), int(cols.sum()))
+    return out, int((parts >= 0).sum())
+
+
+@pytest.mark.parametrize("level", ["tracking", "shape"])
+def test_jacobian_matches_central_differences(level, tracking_model, shape_model):
+    model = tracking_model if level == "tracking" else shape_model
+    problem, x = _problem(model, seed=3)
+    errors, used = max_relative_errors(problem, x)
+    assert used > 300
+    for name, (err, n_cols) in errors.items():
+        assert n_cols > 0, f"no column of class {name} is observed"
+        assert err <= 1e-5, f"{level}: {name} Jacobian max relative error {err:.2e}"
+
+
+def test_coarse_stage_pose_jacobian(tracking_model):
+    """The coarse metric residual of points (lm.solve's first stages) has exact rows too (its
+    ray rows hold X* fixed, an approximation the coarse stages tolerate)."""
+    problem, x = _problem(tracking_model, seed=4, mode=1, rays=False)
+    errors, _ = max_relative_errors(problem, x)
+    for name in problem.layout.slices:
+        assert errors[name][0] <= 1e-5, (name, errors[name])
