@@ -32,13 +32,14 @@ def _texture(rng, height, width):
     return (255 * image / image.max()).astype(np.uint8)
 
 
-def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=True, sweep=(0.3, 0.7)):
-    """Write a two-camera sequence folder; returns the true person depth (metres).
+def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=True, sweep=(0.3, 0.7),
+                       n_cameras=2):
+    """Write a sequence folder; returns the true person depth (metres).
 
-    Cameras 'left' (world frame) and 'right' (BASELINE to its right), focal 0.8 x width.  The
-    person is a fronto-parallel ellipse at PERSON_DEPTH moving left to right (centre from
-    sweep[0] to sweep[1] x width) in front of a wall
-    at WALL_DEPTH; disparities are whole pixels, so the right image is exact.
+    Cameras 'left' (world frame), 'right', 'right2', ... each BASELINE to the right of the
+    previous one, focal 0.8 x width.  The person is a fronto-parallel ellipse at PERSON_DEPTH
+    moving left to right (centre from sweep[0] to sweep[1] x width) in front of a wall at
+    WALL_DEPTH; disparities are whole pixels, so every image is exact.
     """
     from ..capture import calibration
 
@@ -47,32 +48,31 @@ def synthetic_sequence(folder, width=768, height=288, n_frames=8, seed=0, plate=
     d_wall = int(round(f * BASELINE / WALL_DEPTH))
     d_person = int(round(f * BASELINE / PERSON_DEPTH))
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
-    rig = calibration.Rig([
-        calibration.Camera("left", (width, height), K, np.zeros(5), np.eye(3), np.zeros(3)),
-        calibration.Camera("right", (width, height), K.copy(), np.zeros(5), np.eye(3),
-                           np.array([-BASELINE, 0, 0])),
-    ], {"fps": 25.0})
+    names = ["left", "right"] + [f"right{k}" for k in range(2, n_cameras)]
+    rig = calibration.Rig([calibration.Camera(name, (width, height), K.copy(), np.zeros(5), np.eye(3),
+                                              np.array([-k * BASELINE, 0, 0]))
+                           for k, name in enumerate(names)], {"fps": 25.0})
     calibration.save(rig, os.path.join(folder, "calibration.toml"))
-    margin = d_person + 8
+    margin = (n_cameras - 1) * d_person + 8
     wall = _texture(rng, height, width + margin)
     person = _texture(rng, height, width + margin)
     v, u = np.mgrid[0:height, 0:width + margin]
-    for cam in ("left", "right"):
-        os.makedirs(os.path.join(folder, "images", cam), exist_ok=True)
+    for name in names:
+        os.makedirs(os.path.join(folder, "images", name), exist_ok=True)
     if plate:
         os.makedirs(os.path.join(folder, "background"), exist_ok=True)
-        cv2.imwrite(os.path.join(folder, "background", "left.png"), wall[:, :width])
-        cv2.imwrite(os.path.join(folder, "background", "right.png"), wall[:, d_wall:d_wall + width])
+        for k, name in enumerate(names):
+            plate_image = wall[:, k * d_wall:k * d_wall + width]
+            cv2.imwrite(os.path.join(folder, "background", f"{name}.png"), plate_image)
     for i in range(n_frames):
         cx = width * (sweep[0] + (sweep[1] - sweep[0]) * i / max(n_frames - 1, 1))
         inside = ((u - cx) / (0.12 * width)) ** 2 + ((v - 0.5 * height) / (0.4 * height)) ** 2 < 1
-        left = np.where(inside[..., None], person, wall)[:, :width]
-        # right pixel u sees left-coordinate u + d of each layer; the person occludes the wall
-        shifted = np.roll(inside, -d_person, axis=1)[:, :width]
-        right = np.where(shifted[..., None], person[:, d_person:d_person + width],
-                         wall[:, d_wall:d_wall + width])
-        cv2.imwrite(os.path.join(folder, "images", "left", f"{i:06d}.png"), left)
-        cv2.imwrite(os.path.join(folder, "images", "right", f"{i:06d}.png"), right)
+        for k, name in enumerate(names):
+            # pixel u of camera k sees left-coordinate u + k d of each layer; the person occludes the wall
+            dp, dw = k * d_person, k * d_wall
+            shifted = np.roll(inside, -dp, axis=1)[:, :width]
+            image = np.where(shifted[..., None], person[:, dp:dp + width], wall[:, dw:dw + width])
+            cv2.imwrite(os.path.join(folder, "images", name, f"{i:06d}.png"), image)
     return f * BASELINE / d_person
 
 

@@ -167,3 +167,15 @@ def test_bad_parameter_values(synthetic_seq, text, match):
     with pytest.raises(InputError, match=match):
         observations.frame_observations(sequence.open(path), 0)
     assert not (path / ".cache").exists()
+
+
+def test_three_cameras_merge_three_pairs(tmp_path):
+    depth = capture_bench.synthetic_sequence(str(tmp_path), 320, 240, 4, n_cameras=3)
+    seq = sequence.open(tmp_path)
+    obs = observations.frame_observations(seq, 1, PARAMS, cache=False)
+    assert obs.sources == ["left-right", "left-right2", "right-right2"]
+    for k in range(3):
+        mine = obs.source_pair == k
+        assert mine.sum() > 300, obs.sources[k]
+        assert np.mean(_depth_error(obs, depth)[mine] < 0.03) > 0.95, obs.sources[k]
+    assert set(obs.rays) == {"left", "right", "right2"}

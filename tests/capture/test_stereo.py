@@ -2,6 +2,7 @@ import os
 
 import cv2
 import numpy as np
+import pytest
 
 from metaball_mocap.capture import calibration, stereo
 
@@ -92,3 +93,25 @@ def test_real_chessboard_pairs_reconstruct_the_board_plane(opencv_data, tmp_path
         assert len(obs.points) > 10000 and medians[-1] < 0.01
     print("board plane median distances (mm):", [round(1000 * m, 1) for m in medians])
     assert np.median(medians) < 0.003
+
+
+@pytest.mark.parametrize("fisheye", [False, True])
+def test_rectification_maps_follow_the_distorted_cameras(fisheye):
+    left, right = _camera("l", [0, 0, 0], 3), _camera("r", [0.4, 0.02, 0.05], -4)
+    for camera, dist in ((left, [-0.2, 0.05, 0.001, -0.001, 0.0]), (right, [-0.15, 0.03, 0.0, 0.002, 0.0])):
+        camera.dist = np.array(dist[:4] if fisheye else dist)
+        camera.fisheye = fisheye
+    pair = stereo.rectify_pair(left, right, depth_range=(1.5, 5))
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(-0.8, 0.8, 50), rng.uniform(-0.6, 0.6, 50), rng.uniform(2, 4, 50)])
+    f, cx, cy = pair.Q[2, 3], -pair.Q[0, 3], -pair.Q[1, 3]
+    Xr = (X - left.center) @ pair.to_world
+    u, v = f * Xr[:, 0] / Xr[:, 2] + cx, f * Xr[:, 1] / Xr[:, 2] + cy
+    d = f * np.linalg.norm(right.center - left.center) / Xr[:, 2]
+    for camera, (mx, my), uu in ((left, pair.maps[:2], u), (right, pair.maps[2:], u - d)):
+        map_x, map_y = cv2.convertMaps(mx, my, cv2.CV_32FC1)
+        r, c = np.round(v).astype(int), np.round(uu).astype(int)
+        ok = (r >= 0) & (r < 480) & (c >= 0) & (c < 640)
+        assert ok.sum() > 30
+        original = np.column_stack([map_x[r[ok], c[ok]], map_y[r[ok], c[ok]]])
+        np.testing.assert_allclose(original, camera.project(X[ok]), atol=1.0)
