@@ -387,8 +387,12 @@ def fit_sequence(model, observations, states, options=None, progress=None):
         D_s = np.maximum(D_s, np.sqrt(np.maximum(np.diag(Cd), 0)))
         floor = o.solver.damping_floor * max(D_p.max(), D_s.max() if n_s else 0, 1e-300)
         Dp2, Ds2 = np.maximum(D_p, floor) ** 2, np.maximum(D_s, floor) ** 2
-        diag_k, lower_k, B_k, g_k = _super_blocks(A_f, [b[1] for b in blocks], g_f, rcp, Dp2, mu, G, n)
-        dx_k, ds = solve_block_arrow(diag_k, lower_k, B_k, Cd + np.diag(mu * Ds2), g_k, gs)
+        # parameters at a bound that the gradient pushes outwards are held fixed this iteration
+        held_p = [((seq.X[f] <= lo_p) & (g_f[f] > 0)) | ((seq.X[f] >= hi_p) & (g_f[f] < 0)) for f in range(F)]
+        held_s = ((seq.s <= lo_s) & (gs > 0)) | ((seq.s >= hi_s) & (gs < 0))
+        A_h, B_h, g_h, C_h, gs_h, rcp_h = _hold(A_f, [b[1] for b in blocks], g_f, Cd, gs, rcp, held_p, held_s)
+        diag_k, lower_k, B_k, g_k = _super_blocks(A_h, B_h, g_h, rcp_h, Dp2, mu, G, n)
+        dx_k, ds = solve_block_arrow(diag_k, lower_k, B_k, C_h + np.diag(mu * Ds2), g_k, gs_h)
         dX = np.concatenate(dx_k).reshape(F, n)
         # shorten each frame's step (and the shared step) to the per-iteration limits,
         # keeping its direction, then project onto the bounds
@@ -460,6 +464,30 @@ def _super_blocks(A_f, B_f, g_f, coupling, Dp2, mu, G, n):
         else:
             raise SolverError("pose coupling wider than the block size")
     return diag, lower, B, g
+
+
+def _hold(A_f, B_f, g_f, C, g_s, coupling, held_p, held_s):
+    """The system with held parameters removed (their rows and columns zero, unit diagonal,
+    zero gradient), so that their step is exactly zero."""
+    A_h, B_h, g_h = [], [], []
+    for f, A in enumerate(A_f):
+        h = held_p[f]
+        A = A.copy()
+        A[h, :] = 0.0
+        A[:, h] = 0.0
+        A[h, h] = 1.0
+        g = np.where(h, 0.0, g_f[f])
+        B = None if B_f[f] is None else np.where(h[:, None] | held_s[None, :], 0.0, B_f[f])
+        A_h.append(A)
+        B_h.append(B)
+        g_h.append(g)
+    C = C.copy()
+    C[held_s, :] = 0.0
+    C[:, held_s] = 0.0
+    C[held_s, held_s] = 1.0
+    coupling_h = {(f, f2): np.where(held_p[f2][:, None] | held_p[f][None, :], 0.0, block)
+                  for (f, f2), block in coupling.items()}
+    return A_h, B_h, g_h, C, np.where(held_s, 0.0, g_s), coupling_h
 
 
 def _quadratic(A_f, B_f, g_f, coupling, C, g_s, dX, ds):
