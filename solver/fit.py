@@ -27,6 +27,7 @@ means "as stiff as the data on average"):
   information about s); the other frames only refine their pose.
 """
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -391,13 +392,18 @@ def fit_sequence(model, observations, states, options=None, progress=None):
         held_p = [((seq.X[f] <= lo_p) & (g_f[f] > 0)) | ((seq.X[f] >= hi_p) & (g_f[f] < 0)) for f in range(F)]
         held_s = ((seq.s <= lo_s) & (gs > 0)) | ((seq.s >= hi_s) & (gs < 0))
         A_h, B_h, g_h, C_h, gs_h, rcp_h = _hold(A_f, [b[1] for b in blocks], g_f, Cd, gs, rcp, held_p, held_s)
-        diag_k, lower_k, B_k, g_k = _super_blocks(A_h, B_h, g_h, rcp_h, Dp2, mu, G, n)
-        dx_k, ds = solve_block_arrow(diag_k, lower_k, B_k, C_h + np.diag(mu * Ds2), g_k, gs_h)
-        dX = np.concatenate(dx_k).reshape(F, n)
-        # shorten each frame's step (and the shared step) to the per-iteration limits,
-        # keeping its direction, then project onto the bounds
-        dX = dX * np.minimum(1.0, 1.0 / np.max(np.abs(dX) / lim_p, axis=1, initial=1e-300))[:, None]
-        ds = ds * min(1.0, 1.0 / np.max(np.abs(ds) / lim_s, initial=1e-300))
+        # the damped step; damping raised until no entry moves more than its per-iteration
+        # limit (a trust region), then a uniform shortening as the last resort
+        for _ in range(12):
+            diag_k, lower_k, B_k, g_k = _super_blocks(A_h, B_h, g_h, rcp_h, Dp2, mu, G, n)
+            dx_k, ds = solve_block_arrow(diag_k, lower_k, B_k, C_h + np.diag(mu * Ds2), g_k, gs_h)
+            dX = np.concatenate(dx_k).reshape(F, n)
+            excess = max(np.max(np.abs(dX) / lim_p), np.max(np.abs(ds) / lim_s, initial=0.0))
+            if excess <= 1.0:
+                break
+            mu *= 4.0
+        if excess > 1.0:
+            dX, ds = dX / excess, ds / excess
         Xt = np.clip(seq.X + dX, lo_p, hi_p)
         st = np.clip(seq.s + ds, lo_s, hi_s)
         dX, ds = Xt - seq.X, st - seq.s
@@ -407,7 +413,6 @@ def fit_sequence(model, observations, states, options=None, progress=None):
         actual = cost - trial_cost
         rho = actual / pred if pred > 0 else (-1.0 if actual <= 0 else 1.0)
         mu, nu = update_damping(mu, nu, rho)
-        import os
         if os.environ.get("FITDEBUG"):
             print(f"it {it} cost {cost:.2f} trial {trial_cost:.2f} pred {pred:.3g} rho {rho:.3f} mu {mu:.3g} |ds| {np.abs(ds).max():.3g} |dX| {np.abs(dX).max():.3g}")
         if rho > 0:

@@ -27,7 +27,7 @@ class Options:
     lambda_rays: float = 1.0
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13
-    reject_distance: float = 0.15  # m: observations farther than this from every part are rejected
+    reject_distance: float = 0.06  # m: observations farther than this from every part are rejected
     robust_sigma: float = 0.02  # m: Cauchy scale on the geometric distance; <= 0 for plain least squares
     max_iterations: int = 50
     ftol: float = 1e-6  # relative cost change

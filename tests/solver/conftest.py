@@ -54,3 +54,9 @@ def perturb(model, x, rng, degrees, metres):
     y[3:model.n_dof] += np.deg2rad(rng.uniform(-degrees, degrees, model.n_dof - 3))
     y[:3] += rng.uniform(-metres, metres, 3)
     return np.clip(y, layout.lower, layout.upper)
+
+
+@pytest.fixture(scope="session")
+def perturbed():
+    """The `perturb` helper, as a fixture (tests cannot import conftest)."""
+    return perturb
