@@ -86,8 +86,12 @@ def _time_resolution(width, height, n_frames):
         params = observations.Params(volume=VOLUME)
         extractor = observations.extractor(seq, params)       # once per sequence, not timed per frame
         extractor.frame(0)                                    # warm-up
-        times, counts, errors = [], [], []
+        times, decode, counts, errors = [], [], [], []
         for i in range(n_frames):
+            start = time.perf_counter()
+            for cam in seq.cameras:
+                seq.image(cam, i)
+            decode.append(time.perf_counter() - start)
             start = time.perf_counter()
             obs = extractor.frame(i)
             times.append(time.perf_counter() - start)
@@ -95,7 +99,10 @@ def _time_resolution(width, height, n_frames):
             if len(obs.points):
                 errors.append(float(np.median(np.abs(obs.points[:, 2] - true_depth))))
         ms = 1000 * float(np.median(times))
+        decode_ms = 1000 * float(np.median(decode))
         return {"ms_per_frame": round(ms, 2), "frames_per_second": round(1000 / ms, 1),
+                "of_which_png_decoding_ms": round(decode_ms, 2),
+                "without_decoding_frames_per_second": round(1000 / max(ms - decode_ms, 1e-3), 1),
                 "points_per_frame": int(np.median(counts)),
                 "median_depth_error_m": round(float(np.median(errors)), 4) if errors else None,
                 "sgbm": {k: extractor.pairs[0].parameters[k] for k in ("minDisparity", "numDisparities",
@@ -105,7 +112,12 @@ def _time_resolution(width, height, n_frames):
 
 
 def run(quick=False):
-    """Median ms per frame (stereo -> foreground points, one pair) at each resolution."""
+    """Median ms per frame (stereo -> foreground points, one pair) at each resolution.
+
+    `ms_per_frame` is the whole per-frame path from the PNG files (two images, decoded) to the
+    subsampled foreground points and silhouette rays; `of_which_png_decoding_ms` is the time
+    reading the two images alone takes.  Wall-clock medians: other load on the machine shows.
+    """
     n_frames = 4 if quick else 12
     result = {"threads": cv2.getNumThreads(), "frames": n_frames}
     for width, height in RESOLUTIONS[:1] if quick else RESOLUTIONS:
