@@ -32,7 +32,7 @@ from .isosurface import skin_mesh
 
 CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0])
 SUBJECT_INDEX = 1
-BOUNCES = 1
+BOUNCES = 0
 SENSOR_MM = 36.0
 LENS_MM = 40.0
 CAMERA_HEIGHT = 1.2
@@ -288,6 +288,7 @@ def build_scene(width=640, height=480, samples=16, n_cameras=2, baseline=0.4, di
     cy.use_adaptive_sampling = True
     cy.adaptive_threshold = 0.02
     cy.use_denoising = False
+    cy.use_light_tree = False
     cy.max_bounces, cy.diffuse_bounces, cy.glossy_bounces = BOUNCES, 1, 0
     cy.transmission_bounces = cy.volume_bounces = cy.transparent_max_bounces = 0
     cy.caustics_reflective = cy.caustics_refractive = False

@@ -1,0 +1,109 @@
+"""solver.joint_fit: retargeting / initialisation from named 3-D joints."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.errors import SolverError
+from metaball_mocap.solver import joint_fit as jf
+from metaball_mocap.solver.body import default_body
+from metaball_mocap.solver.kinematics import frames, named_joint_positions
+from metaball_mocap.solver.state import StateLayout
+
+
+@pytest.fixture(scope="module")
+def model():
+    return default_body("tracking")
+
+
+def random_pose(model, seed, spread=0.5):
+    layout = StateLayout(model)
+    rng = np.random.default_rng(seed)
+    x = layout.default_state()
+    j = np.arange(6, layout.n_pose)
+    mid = 0.5 * (layout.lower[j] + layout.upper[j])
+    x[j] = mid + spread * (rng.uniform(layout.lower[j], layout.upper[j]) - mid)
+    x[j] = np.clip(x[j], layout.lower[j], layout.upper[j])
+    x[0:3] = [rng.uniform(-1, 1), rng.uniform(-1, 1), 0.9 + rng.uniform(-0.1, 0.1)]
+    x[3:6] = [rng.uniform(-np.pi, np.pi), rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)]
+    return x
+
+
+def test_jacobian_matches_finite_differences(model):
+    layout = StateLayout(model)
+    x = random_pose(model, 3)
+    X, J = jf.named_joint_jacobian(model, x, layout)
+    n = layout.slices["radii"].start
+    h = 1e-6
+    for k in range(n):
+        d = x.copy()
+        d[k] += h
+        num = (named_joint_positions(model, d, layout) - X) / h
+        assert np.allclose(J[:, :, k], num, atol=2e-5), layout.names[k]
+
+
+def test_root_angle_convention(model):
+    layout = StateLayout(model)
+    x = random_pose(model, 4)
+    fr = frames(model, x, layout)
+    R = fr.R[5]                                             # the root bone (after its 6 DoFs)
+    assert np.allclose(jf._root_rotation(x[3:6]), R, atol=1e-12)
+    assert np.allclose(jf.root_angles(R), x[3:6], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recovers_random_pose_from_all_joints(model, seed):
+    layout = StateLayout(model)
+    truth = random_pose(model, seed)
+    T = named_joint_positions(model, truth, layout)
+    x, rms = jf.fit_pose_to_joints(model, layout.default_state(), T)
+    err = np.linalg.norm(named_joint_positions(model, x, layout) - T, axis=1)
+    assert err.max() < 1e-3 and rms < 1e-3
+    assert np.all(x >= layout.lower) and np.all(x <= layout.upper)
+    assert np.allclose(x[layout.n_pose:], truth[layout.n_pose:])     # body parameters untouched
+
+
+def test_recovers_from_a_subset_dict(model):
+    layout = StateLayout(model)
+    truth = random_pose(model, 5, spread=0.3)
+    P = dict(zip(model.named_joint_names, named_joint_positions(model, truth, layout), strict=True))
+    subset = {k: P[k] for k in ("pelvis", "l_hip", "r_hip", "neck", "l_shoulder", "r_shoulder", "l_elbow",
+                                "l_wrist", "r_knee", "r_ankle")}
+    subset["head"] = None                                   # missing entries are ignored
+    x, rms = jf.fit_pose_to_joints(model, layout.default_state(), subset)
+    X = dict(zip(model.named_joint_names, named_joint_positions(model, x, layout), strict=True))
+    err = max(np.linalg.norm(X[k] - v) for k, v in subset.items() if v is not None)
+    assert err < 1e-3 and rms < 1e-3
+
+
+def test_rough_skeleton_scale(model):
+    layout = StateLayout(model)
+    truth = random_pose(model, 6, spread=0.3)
+    sk = layout.slices["skeleton"]
+    truth[sk] *= 1.08
+    T = named_joint_positions(model, truth, layout)
+    x, rms = jf.fit_pose_to_joints(model, layout.default_state(), T, free="pose+scale")
+    assert np.allclose(x[sk] / layout.default_state()[sk], 1.08, atol=5e-3)
+    assert rms < 2e-3
+    # all skeleton parameters free: exact again
+    x, rms = jf.fit_pose_to_joints(model, layout.default_state(), T, free="pose+skeleton", prior=1e-6)
+    assert rms < 2e-3
+
+
+def test_robust_loss_rejects_an_outlier(model):
+    layout = StateLayout(model)
+    truth = random_pose(model, 7, spread=0.3)
+    T = named_joint_positions(model, truth, layout)
+    T_bad = T.copy()
+    T_bad[model.named_joint_names.index("l_wrist")] += [0.4, 0.0, 0.3]
+    x, _ = jf.fit_pose_to_joints(model, layout.default_state(), T_bad, loss="soft_l1", f_scale=0.01)
+    err = np.linalg.norm(named_joint_positions(model, x, layout) - T, axis=1)
+    keep = [i for i, n in enumerate(model.named_joint_names) if n not in ("l_wrist", "l_elbow")]
+    assert np.median(err[keep]) < 0.01
+
+
+def test_errors(model):
+    layout = StateLayout(model)
+    with pytest.raises(SolverError):
+        jf.fit_pose_to_joints(model, layout.default_state(), {"nose": [0, 0, 1]})
+    with pytest.raises(SolverError):
+        jf.fit_pose_to_joints(model, layout.default_state(), {"head": None})
