@@ -375,17 +375,19 @@ def params_for(seq, params=None):
     return Params.load(seq.params_path) if seq.params_path else Params()
 
 
-def cache_key(seq, i, params):
-    """Hash of the parameters and of every input file frame `i` depends on (path, size, mtime)."""
+def cache_path(seq, i, params, cache_dir=None):
+    """``CACHE/<parameters hash>/NNNNNN-<inputs hash>.npz``: the inputs hash covers every file
+    frame `i` depends on (path, size, modification time), the background model's included."""
     files = list(seq.frame_files(i)) + sorted(seq.backgrounds.values())
     if params.background != "none" and len(seq) >= params.min_background_frames:
         for f in background_frames(len(seq), params.background_frames):
             files += seq.frame_files(f)
-    h = hashlib.sha256(f"v{CACHE_VERSION}\n{params.key()}\n{i}\n".encode())
+    h = hashlib.sha256(f"{i}\n".encode())
     for path in dict.fromkeys(files):
         st = os.stat(path)
         h.update(f"{os.path.abspath(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()[:32]
+    params_hash = hashlib.sha256(f"v{CACHE_VERSION}\n{params.key()}".encode()).hexdigest()[:16]
+    return os.path.join(cache_dir or default_cache_dir(seq), params_hash, f"{i:06d}-{h.hexdigest()[:24]}.npz")
 
 
 def default_cache_dir(seq):
@@ -406,7 +408,7 @@ def frame_observations(seq, i, params=None, cache=True, cache_dir=None):
     seq._check_frame(i)
     path = None
     if cache:
-        path = os.path.join(cache_dir or default_cache_dir(seq), f"{i:06d}-{cache_key(seq, i, params)}.npz")
+        path = cache_path(seq, i, params, cache_dir)
         if os.path.exists(path):
             try:
                 return Observations.load(path)

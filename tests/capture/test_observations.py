@@ -61,8 +61,9 @@ def test_frame_without_foreground_is_empty_with_a_flag(synthetic_seq):
 def test_cache_makes_a_rerun_instant_and_follows_the_inputs(synthetic_seq, monkeypatch):
     path, _ = synthetic_seq
     first = observations.frame_observations(sequence.open(path), 4, PARAMS)
-    cache = path / ".cache" / "observations"
-    assert len(list(cache.glob("000004-*.npz"))) == 1 and not list(cache.glob("*.tmp"))
+    entry = observations.cache_path(sequence.open(path), 4, PARAMS)
+    cache = os.path.dirname(entry)
+    assert os.path.exists(entry) and os.listdir(cache) == [os.path.basename(entry)]
 
     def no_compute(self, i):
         raise AssertionError("recomputed a cached frame")
@@ -75,17 +76,18 @@ def test_cache_makes_a_rerun_instant_and_follows_the_inputs(synthetic_seq, monke
         np.testing.assert_array_equal(again.rays[cam].directions, first.rays[cam].directions)
         np.testing.assert_array_equal(again.rays[cam].origins, first.rays[cam].origins)
     monkeypatch.undo()
-    # other parameters or a changed input file: a new key, recomputed; the stale entry is replaced
-    other = observations.frame_observations(sequence.open(path), 4, observations.Params(volume=VOLUME,
-                                                                                         target_points=100))
-    assert len(other.points) == 100
+    # other parameters: their own entry, beside the first
+    other_params = observations.Params(volume=VOLUME, target_points=100)
+    other = observations.frame_observations(sequence.open(path), 4, other_params)
+    assert len(other.points) == 100 and os.path.exists(entry)
+    assert os.path.dirname(observations.cache_path(sequence.open(path), 4, other_params)) != cache
+    # a changed input file: a new key, recomputed, and the stale entry replaced
     image = path / "images" / "left" / "000004.png"
     os.utime(image, ns=(os.stat(image).st_atime_ns, os.stat(image).st_mtime_ns + 10 ** 9))
-    key = observations.cache_key(sequence.open(path), 4, PARAMS)
-    assert not (cache / f"000004-{key}.npz").exists()
+    new_entry = observations.cache_path(sequence.open(path), 4, PARAMS)
+    assert new_entry != entry and not os.path.exists(new_entry)
     observations.frame_observations(sequence.open(path), 4, PARAMS)
-    assert (cache / f"000004-{key}.npz").exists()
-    assert len(list(cache.glob("000004-*.npz"))) == 1
+    assert os.listdir(cache) == [os.path.basename(new_entry)]
 
 
 def test_given_masks_give_silhouette_rays(synthetic_seq):
