@@ -69,9 +69,17 @@ def sgbm_parameters(width, d_min, d_max, channels=3, block_size=None):
                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
 
-def compute_disparity(matcher, left, right):
-    """SGBM disparity in pixels (float32), NaN where invalid."""
-    raw = matcher.compute(left, right)
+def compute_disparity(matcher, left, right, pad=0):
+    """SGBM disparity of the left image in pixels (float32), NaN where invalid.
+
+    SGBM leaves the first minDisparity + numDisparities columns without disparity; `pad`
+    black columns added on the left give disparities to as many of them (their matches are
+    still inside the right image).
+    """
+    if pad:
+        left, right = (cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+                       for a in (left, right))
+    raw = matcher.compute(left, right)[:, pad:]
     disparity = raw.astype(np.float32) * (1.0 / 16.0)
     disparity[raw < (matcher.getMinDisparity() * 16)] = np.nan
     return disparity
@@ -107,12 +115,8 @@ class Pair:
         return self.parameters["minDisparity"] + self.parameters["numDisparities"]
 
     def disparity(self, left_rect, right_rect, pad=0):
-        """Disparity of the rectified left image (NaN where invalid).  `pad` black columns added
-        on the left give disparities to as many of the first columns (matches stay in the image)."""
-        if pad:
-            left_rect, right_rect = (cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
-                                     for a in (left_rect, right_rect))
-        return compute_disparity(self.matcher, left_rect, right_rect)[:, pad:]
+        """Disparity of the rectified left image (NaN where invalid); `pad` as in compute_disparity."""
+        return compute_disparity(self.matcher, left_rect, right_rect, pad)
 
     def reproject(self, u, v, d):
         """Rectified-left pixels (u, v) with disparities d -> world points (N, 3), via Q."""

@@ -6,10 +6,11 @@ import pytest
 
 from metaball_mocap.capture import calibration, stereo
 
-# Measured with stereo.sgbm_parameters on the full-size pair (1282x1110, block 5, disparities 41-216):
-# 2.5 % of the pixels with a disparity are off by more than 2 px; 72 % of the known pixels get one.
-ALOE_BAD2 = 0.0251
-ALOE_DENSITY = 0.722
+# Measured with stereo.sgbm_parameters on the full-size pair (1282x1110, block 5, disparities 41-216,
+# padded on the left as the pipeline does): 2.7 % of the pixels with a disparity are off by more than
+# 2 px; 85 % of the known pixels get one (17 % bad counting the missing ones as bad).
+ALOE_BAD2 = 0.0269
+ALOE_DENSITY = 0.852
 
 
 def test_aloe_bad_2_rate(opencv_data):
@@ -21,7 +22,8 @@ def test_aloe_bad_2_rate(opencv_data):
     truth = truth.astype(np.float32)
     known = truth > 0
     params = stereo.sgbm_parameters(left.shape[1], truth[known].min(), truth[known].max())
-    disparity = stereo.compute_disparity(cv2.StereoSGBM_create(**params), left, right)
+    pad = params["minDisparity"] + params["numDisparities"]
+    disparity = stereo.compute_disparity(cv2.StereoSGBM_create(**params), left, right, pad)
     valid = known & np.isfinite(disparity)
     bad2 = float(np.mean(np.abs(disparity[valid] - truth[valid]) > 2.0))
     density = valid.sum() / known.sum()
