@@ -101,6 +101,29 @@ class Camera:
         return np.repeat(self.center[None], len(d), axis=0), d
 
 
+def blender_camera(camera, sensor_width=36.0):
+    """What a Blender camera needs to see as `camera` does (pure numbers; no bpy here).
+
+    Blender cameras look down -Z with +Y up (OpenCV: +Z, +Y down), so the camera-to-world
+    rotation gains a diag(1, -1, -1); Blender pixel centres sit at +0.5, and its lens shift is
+    in units of the larger image side.  Distortion and skew cannot be represented and fy is
+    taken equal to fx: undistort the images for exact overlays.
+    Returns ``{"lens", "sensor_width", "sensor_fit", "shift_x", "shift_y", "resolution",
+    "matrix_world"}`` (matrix_world a 4x4 nested list).
+    """
+    w, h = camera.size
+    side = max(w, h)
+    fit = "HORIZONTAL" if w >= h else "VERTICAL"
+    lens = camera.K[0, 0] * sensor_width / (w if fit == "HORIZONTAL" else h)
+    matrix = np.eye(4)
+    matrix[:3, :3] = camera.R.T @ np.diag([1.0, -1.0, -1.0])
+    matrix[:3, 3] = camera.center
+    return {"lens": float(lens), "sensor_width": float(sensor_width), "sensor_fit": fit,
+            "shift_x": float((w / 2 - 0.5 - camera.K[0, 2]) / side),
+            "shift_y": float((camera.K[1, 2] - h / 2 + 0.5) / side),
+            "resolution": (int(w), int(h)), "matrix_world": matrix.tolist()}
+
+
 @dataclass(eq=False)
 class Rig:
     """The calibrated cameras of a capture set-up, in a fixed order."""

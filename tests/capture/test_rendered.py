@@ -3,6 +3,7 @@
 import os
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -103,3 +104,31 @@ def test_silhouette_rays_touch_the_subject(rendered):
               f"(pixel {1000 * footprint:.1f} mm)")
         assert np.median(np.abs(gap)) < 1.5 * footprint
         assert np.mean(np.abs(gap) < 3 * footprint) > 0.9
+
+
+def test_blender_camera_round_trip():
+    """calibration.blender_camera builds a Blender camera that converts back to the same K, R, t."""
+    bpy = pytest.importorskip("bpy")
+    import mathutils
+
+    scene_module = _scene()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    R = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]
+    K = np.array([[700.0, 0, 300.2], [0, 700.0, 250.7], [0, 0, 1]])
+    camera = calibration.Camera("cam", (640, 480), K, np.zeros(5), R, np.array([0.2, -0.1, 3.0]))
+    values = calibration.blender_camera(camera)
+    data = bpy.data.cameras.new("cam")
+    for key in ("lens", "sensor_width", "sensor_fit", "shift_x", "shift_y"):
+        setattr(data, key, values[key])
+    obj = bpy.data.objects.new("cam", data)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.matrix_world = mathutils.Matrix(values["matrix_world"])
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y = values["resolution"]
+    scene.render.resolution_percentage = 100
+    K2, R2, t2, size = scene_module.opencv_camera(obj, scene)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    assert size == (640, 480)
+    np.testing.assert_allclose(K2, K, atol=1e-4)
+    np.testing.assert_allclose(R2, R, atol=1e-6)
+    np.testing.assert_allclose(t2, camera.t, atol=1e-6)
