@@ -83,8 +83,26 @@ class _Video:
         self.next = 0
         if self.count <= 0:
             raise InputError(f"video {path} has no frames (unreadable or truncated)", path=path)
-        last = self.read(self.count - 1)         # a cut-short file cannot decode its last frame
+        try:
+            last = self.read(self.count - 1)     # a cut-short file cannot decode its last frame
+        except InputError:
+            last = self._recount()
         self.size = (last.shape[1], last.shape[0])
+
+    def _recount(self):
+        """Decode the whole file: some containers only estimate their frame count."""
+        self.capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
+        decoded, last = 0, None
+        while True:
+            ok, frame = self.capture.read()
+            if not ok:
+                break
+            decoded, last = decoded + 1, frame
+        if last is None or decoded < self.count - 1:
+            raise InputError(f"video {self.path}: decodes {decoded} of its {self.count} frames "
+                             "(truncated or corrupt)", path=self.path)
+        self.count, self.next = decoded, decoded
+        return last
 
     def read(self, i):
         if i != self.next:

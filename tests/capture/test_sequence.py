@@ -100,10 +100,13 @@ def test_masks_must_cover_every_frame(synthetic_seq, tmp_path):
     _fails(path, tmp_path, match="1 masks files for 8 frames")
 
 
-def _to_videos(path, n_frames=8):
+VIDEO_FORMATS = [("avi", "MJPG"), ("mp4", "mp4v")]
+
+
+def _to_videos(path, n_frames=8, ext="avi", codec="MJPG"):
     os.makedirs(path / "videos")
     for cam in ("left", "right"):
-        writer = cv2.VideoWriter(str(path / "videos" / f"{cam}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25.0,
+        writer = cv2.VideoWriter(str(path / "videos" / f"{cam}.{ext}"), cv2.VideoWriter_fourcc(*codec), 25.0,
                                  (320, 240))
         for i in range(n_frames):
             writer.write(cv2.imread(str(path / "images" / cam / f"{i:06d}.png")))
@@ -121,21 +124,23 @@ def test_video_input(synthetic_seq):
     assert seq.image("right", 2).shape == frame.shape       # seeking back works
 
 
-def test_truncated_video(synthetic_seq, tmp_path):
+@pytest.mark.parametrize("ext,codec", VIDEO_FORMATS)
+def test_truncated_video(synthetic_seq, tmp_path, ext, codec):
     path, _ = synthetic_seq
-    _to_videos(path)
-    video = path / "videos" / "left.avi"
+    _to_videos(path, ext=ext, codec=codec)
+    video = path / "videos" / f"left.{ext}"
     data = video.read_bytes()
     video.write_bytes(data[: len(data) // 3])
     message = _fails(path, tmp_path)
     assert str(video) in message
 
 
-def test_video_sequence_gives_points(synthetic_seq):
+@pytest.mark.parametrize("ext,codec", VIDEO_FORMATS)
+def test_video_sequence_gives_points(synthetic_seq, ext, codec):
     from metaball_mocap.bench.capture_bench import VOLUME
     from metaball_mocap.capture import observations
 
     path, depth = synthetic_seq
-    _to_videos(path)
+    _to_videos(path, ext=ext, codec=codec)
     obs = observations.frame_observations(sequence.open(path), 3, observations.Params(volume=VOLUME))
     assert len(obs.points) > 1000 and np.mean(np.abs(obs.points[:, 2] - depth) < 0.03) > 0.95
