@@ -15,6 +15,7 @@ import json
 import os
 import struct
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 
 import cv2
@@ -416,9 +417,12 @@ def frame_observations(seq, i, params=None, cache=True, cache_dir=None):
                 pass           # unreadable cache entry: recompute and overwrite
     obs = extractor(seq, params).frame(i)
     if path is not None:
-        for old in _stale_entries(os.path.dirname(path), i):
-            os.remove(old)
-        obs.save(path)
+        try:
+            for old in _stale_entries(os.path.dirname(path), i):
+                os.remove(old)
+            obs.save(path)
+        except OSError as err:         # e.g. a read-only sequence folder: carry on uncached
+            warnings.warn(f"cannot write the observation cache {path}: {err.strerror}", stacklevel=2)
     return obs
 
 

@@ -214,8 +214,11 @@ def open(path):
         elif video_files:
             videos[cam] = video_files[0]
         else:
+            found = sorted(_camera_folders(images_dir) | {os.path.splitext(os.path.basename(p))[0]
+                                                          for p in _files(videos_dir, VIDEO_EXTENSIONS)})
             raise InputError(f"missing camera folder {folder} (or video {videos_dir}/{cam}.mp4) for camera "
-                             f"{cam!r} of {calibration_files[0]}", path=folder)
+                             f"{cam!r} of {calibration_files[0]}; found: {', '.join(found) or 'nothing'}",
+                             path=folder)
     _check_no_stray_cameras(images_dir, names, calibration_files[0])
     _check_no_stray_cameras(videos_dir, names, calibration_files[0], videos=True)
 
@@ -279,13 +282,19 @@ def _first_image_size(path):
     return image.shape[1], image.shape[0]
 
 
+def _camera_folders(folder):
+    if not os.path.isdir(folder):
+        return set()
+    return {d for d in os.listdir(folder) if os.path.isdir(os.path.join(folder, d))}
+
+
 def _check_no_stray_cameras(folder, names, calibration_path, videos=False):
     if not os.path.isdir(folder):
         return
     if videos:
         found = {os.path.splitext(os.path.basename(p))[0] for p in _files(folder, VIDEO_EXTENSIONS)}
     else:
-        found = {d for d in os.listdir(folder) if os.path.isdir(os.path.join(folder, d))}
+        found = _camera_folders(folder)
     stray = sorted(found - set(names))
     if stray:
         raise InputError(f"{folder}: camera(s) {', '.join(stray)} are not in {calibration_path} "

@@ -37,7 +37,7 @@ def test_missing_camera_folder(synthetic_seq, tmp_path):
     path, _ = synthetic_seq
     shutil.rmtree(path / "images" / "right")
     message = _fails(path, tmp_path, match="missing camera folder")
-    assert os.path.join("images", "right") in message
+    assert os.path.join("images", "right") in message and "found: left" in message
 
 
 def test_camera_names_must_match_the_calibration(synthetic_seq, tmp_path):
