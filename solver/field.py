@@ -143,6 +143,20 @@ def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
 
 
 @njit(cache=True, nogil=True)
+def part_distances(X, Rw, cw, lw, prim_part, out):
+    """out[n, bp] = radial distance of X[n] to the closest primitive of part bp."""
+    y = np.empty(3)
+    for n in range(X.shape[0]):
+        for bp in range(out.shape[1]):
+            out[n, bp] = np.inf
+        for i in range(cw.shape[0]):
+            d, n2 = local_scaled(Rw, cw, lw, i, X[n, 0], X[n, 1], X[n, 2], y)
+            dist = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+            if dist < out[n, prim_part[i]]:
+                out[n, prim_part[i]] = dist
+
+
+@njit(cache=True, nogil=True)
 def _field_kernel(Rw, cw, lw, prim_part, n_parts, X, out):
     y = np.empty(3)
     for n in range(X.shape[0]):

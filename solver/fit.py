@@ -27,7 +27,6 @@ means "as stiff as the data on average"):
   information about s); the other frames only refine their pose.
 """
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -413,8 +412,6 @@ def fit_sequence(model, observations, states, options=None, progress=None):
         actual = cost - trial_cost
         rho = actual / pred if pred > 0 else (-1.0 if actual <= 0 else 1.0)
         mu, nu = update_damping(mu, nu, rho)
-        if os.environ.get("FITDEBUG"):
-            print(f"it {it} cost {cost:.2f} trial {trial_cost:.2f} pred {pred:.3g} rho {rho:.3f} mu {mu:.3g} |ds| {np.abs(ds).max():.3g} |dX| {np.abs(dX).max():.3g}")
         if rho > 0:
             seq.X, seq.s = Xt, st
             previous = cost

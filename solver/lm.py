@@ -233,6 +233,10 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
     return result(status, x, ev, cost0, it, nev, history)
 
 
+def _held_dofs(model, names):
+    return np.array([k for k, n in enumerate(model.dof_names) if n in names], np.int64)
+
+
 def solve(model, observations, state, free="pose", options=None, progress=None):
     """Fit `model` to one frame's observations from full state `state`.
 
@@ -245,12 +249,17 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     options = options or Options()
     problem = Problem(model, observations, free, options)
     iterations = evaluations = 0
-    for sigma, reject in options.coarse_schedule if options.coarse_iterations > 0 else ():
+    schedule = options.coarse_schedule if options.coarse_iterations > 0 else ()
+    held = problem.free[np.isin(problem.free, _held_dofs(model, options.coarse_hold))]
+    held_problem = Problem(model, observations, np.setdiff1d(problem.free, held), options) if held.size else None
+    for stage, (sigma, reject) in enumerate(schedule):
         # coarse stages: metric residuals (distance to the closest primitive) with a wide,
         # then narrower robust scale reach limbs that start too far from their points for
-        # the short-range field of Eq. 15 to see them
-        problem.mode, problem.coarse_sigma, problem.reject = 1, sigma, reject
-        coarse = levenberg_marquardt(problem, state, None, options.coarse_iterations, options.coarse_ftol)
+        # the short-range field of Eq. 15 to see them; limb twists (barely observable
+        # while the limb is far off) are held until the last coarse stage
+        p = held_problem if held_problem is not None and stage < len(schedule) - 1 else problem
+        p.mode, p.coarse_sigma, p.reject = 1, sigma, reject
+        coarse = levenberg_marquardt(p, state, None, options.coarse_iterations, options.coarse_ftol)
         if coarse.status == Status.NO_OBSERVATIONS:
             return coarse
         state = coarse.x

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import weights
-from .field import SQRT_D_SKIN
+from .field import SQRT_D_SKIN, part_distances
 from .kinematics import frames
 from .residuals import Terms, points_pass, rays_pass
 from .state import StateLayout
@@ -36,8 +36,12 @@ class Options:
     mu0: float = 1e-3  # initial damping relative to the scaled diagonal
     # coarse stages (metric residuals, lm.solve) before Eq. 15/16: (Cauchy scale, rejection
     # distance) in m per stage, each run for up to coarse_iterations; () = none
-    coarse_schedule: tuple = ((0.10, 0.5), (0.03, 0.2))
+    coarse_schedule: tuple = ((0.2, 1.0), (0.1, 0.5), (0.03, 0.2))
     coarse_iterations: int = 30
+    coarse_hold: tuple = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")  # until the last stage
+    # coarse stages also pull every part towards its k nearest points (model-to-data
+    # correspondences, symmetric ICP), so a limb whose points went to a neighbour comes back
+    model_to_data: int = 0
     coarse_ftol: float = 1e-3
     damping_floor: float = 1e-3  # Moré scaling floor, fraction of the largest scale
     max_step_angle: float = 0.25  # rad per iteration
@@ -122,6 +126,7 @@ class Problem:
         self.mode = 0  # 0: Eq. 15/16 residuals; 1: coarse radial-distance residuals (lm.solve)
         self.coarse_sigma = 0.03
         self.reject = self.options.reject_distance
+        self._m2d = None
         n, m, n_parts, k = observations.points.shape[0], observations.ray_origins.shape[0], model.n_parts, \
             self.terms.max_act
         self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n))
@@ -157,6 +162,13 @@ class Problem:
                   t.part_ptr, t.part_prims, fr.w, fr.p, fr.tdir, t.term_ptr, t.term_kind, t.term_slot,
                   t.term_a, t.term_b, t.term_c, t.part_nact)
         P, R = self._pt, self._ry
+        if self.mode == 1 and self.options.model_to_data > 0 and self.obs.points.shape[0]:
+            if segment or self._m2d is None:
+                self._m2d = self._model_to_data(fr)
+            Xm, am = self._m2d
+            n = Xm.shape[0]
+            points_pass(Xm, *common, False, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
+                        np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows)
         if self.obs.points.shape[0]:
             points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
                         P["assign"], P["resid"], P["weight"], P["dist"], self._Hp, self._gp, sp,
@@ -166,6 +178,16 @@ class Problem:
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
                       self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
         return sp, sr
+
+    def _model_to_data(self, fr):
+        """For every part, its k nearest stereo points (radial distance), forced to that part."""
+        k = min(self.options.model_to_data, self.obs.points.shape[0])
+        D = np.empty((self.obs.points.shape[0], self.model.n_parts))
+        part_distances(self.obs.points, fr.prim_R, fr.prim_c, fr.prim_l, self.model.arrays.prim_part, D)
+        near = np.argpartition(D, k - 1, axis=0)[:k]  # [k, n_parts]
+        X = np.ascontiguousarray(self.obs.points[near.T.ravel()])
+        parts = np.repeat(np.arange(self.model.n_parts, dtype=np.int64), k)
+        return X, parts
 
     def _scales(self, sp, sr):
         o = self.options

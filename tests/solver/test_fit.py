@@ -1,0 +1,127 @@
+"""The global fit over all frames (§3.1): block-arrow Schur solve, skeleton recovery,
+temporal smoothness, most informative frames."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.solver import body, fit, kinematics, lm, synthetic
+from metaball_mocap.solver.problem import make_observations
+from metaball_mocap.solver.state import StateLayout
+
+LIMBS = ("upper_arm_length", "lower_arm_length", "thigh_length", "shin_length")
+
+
+def test_block_arrow_schur_solve_matches_a_dense_solve_with_frame_couplings():
+    rng = np.random.default_rng(0)
+    F, n, ns = 7, 4, 3
+    N = F * n + ns
+    M = rng.normal(size=(N, N))
+    H = M @ M.T + N * np.eye(N)
+    for f in range(F):
+        for f2 in range(F):
+            if abs(f - f2) > 2:
+                H[f * n:(f + 1) * n, f2 * n:(f2 + 1) * n] = 0.0
+    g = rng.normal(size=N)
+    A = [H[f * n:(f + 1) * n, f * n:(f + 1) * n] for f in range(F)]
+    B = [H[f * n:(f + 1) * n, F * n:] for f in range(F)]
+    coupling = {(f, f2): H[f2 * n:(f2 + 1) * n, f * n:(f + 1) * n]
+                for f in range(F) for f2 in (f + 1, f + 2) if f2 < F}
+    diag, lower, Bk, gk = fit._super_blocks(A, B, [g[f * n:(f + 1) * n] for f in range(F)], coupling,
+                                            np.zeros((F, n)), 0.0, 2, n)
+    dx, ds = fit.solve_block_arrow(diag, lower, Bk, H[F * n:, F * n:], gk, g[F * n:])
+    np.testing.assert_allclose(np.concatenate(dx + [ds]), np.linalg.solve(H, -g), atol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    """A person with skeleton lengths 4-6 % off the default model, 8 frames of arm and leg
+    motion seen by two cameras (5 mm noise); the start, as tracking gives it: the default
+    skeleton, each frame's pose fitted to its own data (from a noisy guess)."""
+    model = body.default_body("shape")
+    layout = StateLayout(model)
+    rng = np.random.default_rng(0)
+    sk = layout.slices["skeleton"]
+    person = layout.default_state()
+    person[sk] *= 1 + rng.choice([-1, 1], sk.stop - sk.start) * rng.uniform(0.04, 0.06, sk.stop - sk.start)
+    truth = []
+    for f in range(8):
+        x, t = person.copy(), 0.9 * f
+        for side, phase, sign in (("l", 0.0, -1), ("r", np.pi, 1)):
+            x[layout.index(f"{side}_hip.rx")] = 0.5 * np.sin(t + phase)
+            x[layout.index(f"{side}_knee.rx")] = 0.6 * (1 - np.cos(t + phase))
+            x[layout.index(f"{side}_shoulder.rx")] = 0.6 * np.sin(1.3 * t + phase)
+            x[layout.index(f"{side}_elbow.rz")] = sign * 0.8 * (1 + np.sin(1.1 * t))
+        truth.append(np.clip(x, layout.lower, layout.upper))
+    observations = []
+    for x in truth:
+        cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-1.5, 1.5)]
+        P = np.concatenate([synthetic.surface_points(model, x, 900, rng, noise=0.005, camera=c) for c in cams])
+        observations.append(make_observations(points=P))
+    start = []
+    for x in truth:
+        s = x.copy()
+        s[sk] = layout.default_state()[sk]
+        s[:layout.n_pose] += rng.normal(0, 0.02, layout.n_pose)
+        start.append(np.clip(s, layout.lower, layout.upper))
+    start = [lm.solve(model, o, s, "pose").x for o, s in zip(observations, start, strict=True)]
+    return model, layout, truth, observations, start
+
+
+def mpjpe(model, states, truth):
+    return np.mean([np.linalg.norm(kinematics.named_joint_positions(model, s)
+                                   - kinematics.named_joint_positions(model, x), axis=1).mean()
+                    for s, x in zip(states, truth, strict=True)])
+
+
+def limb_errors(model, layout, state, truth):
+    return {n: abs(state[layout.index(f"skeleton.{n}")] / truth[layout.index(f"skeleton.{n}")] - 1)
+            for n in LIMBS}
+
+
+def test_fit_recovers_the_skeleton_and_improves_every_pose(sequence):
+    model, layout, truth, observations, start = sequence
+    result = fit.fit_sequence(model, observations, start, fit.FitOptions(max_iterations=40))
+    assert result.cost < result.initial_cost and result.data_cost < result.initial_data_cost
+    assert mpjpe(model, result.states, truth) < 0.8 * mpjpe(model, start, truth)
+    before = limb_errors(model, layout, start[0], truth[0])
+    after = limb_errors(model, layout, result.states[0], truth[0])
+    assert max(after.values()) < 0.05, after
+    assert sum(after.values()) < 0.5 * sum(before.values())
+    # one shared set: every frame carries the same skeleton
+    shared = layout.select(["skeleton", "shape"])
+    assert all(np.array_equal(s[shared], result.states[0][shared]) for s in result.states)
+
+
+def test_velocity_smoothness_reduces_jitter(sequence):
+    model, layout, truth, observations, start = sequence
+    opts = dict(max_iterations=15, shared=())
+    rough = fit.fit_sequence(model, observations, start, fit.FitOptions(**opts))
+    smooth = fit.fit_sequence(model, observations, start, fit.FitOptions(velocity=5.0, acceleration=5.0, **opts))
+
+    def jitter(states):
+        X = np.array([s[6:layout.n_pose] for s in states])
+        return np.abs(np.diff(X, n=2, axis=0)).mean()
+
+    assert jitter(smooth.states) < 0.8 * jitter(rough.states)
+
+
+def test_most_informative_frames_are_chosen_and_used(sequence):
+    model, layout, truth, observations, start = sequence
+    result = fit.fit_sequence(model, observations, start,
+                              fit.FitOptions(max_iterations=25, shared_prior=0.02, informative_frames=4))
+    assert len(result.informative_frames) == 4
+    assert result.cost < result.initial_cost
+    assert mpjpe(model, result.states, truth) < mpjpe(model, start, truth)
+
+
+def test_transfer_state_keeps_pose_and_skeleton_between_levels_of_detail():
+    tracking, shape = body.default_body("tracking"), body.default_body("shape")
+    lt, ls = StateLayout(tracking), StateLayout(shape)
+    x = lt.default_state()
+    x[lt.index("l_elbow.rz")] = -0.7
+    x[lt.index("skeleton.thigh_length")] *= 1.05
+    y = fit.transfer_state(tracking, shape, x)
+    assert y[ls.index("l_elbow.rz")] == -0.7
+    assert y[ls.index("skeleton.thigh_length")] == x[lt.index("skeleton.thigh_length")]
+    np.testing.assert_allclose(kinematics.named_joint_positions(shape, y),
+                               kinematics.named_joint_positions(tracking, x), atol=1e-9)
