@@ -55,7 +55,8 @@ def sequence():
     observations = []
     for x in truth:
         cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-1.5, 1.5)]
-        P = np.concatenate([synthetic.surface_points(model, x, 900, rng, noise=0.005, camera=c) for c in cams])
+        P = np.concatenate([synthetic.surface_points(model, x, 900, rng, noise=0.005, camera=c)
+                            for c in cams])
         observations.append(make_observations(points=P))
     start = []
     for x in truth:
@@ -96,7 +97,8 @@ def test_velocity_smoothness_reduces_jitter(sequence):
     model, layout, truth, observations, start = sequence
     opts = dict(max_iterations=15, shared=())
     rough = fit.fit_sequence(model, observations, start, fit.FitOptions(**opts))
-    smooth = fit.fit_sequence(model, observations, start, fit.FitOptions(velocity=5.0, acceleration=5.0, **opts))
+    smooth = fit.fit_sequence(model, observations, start,
+                              fit.FitOptions(velocity=5.0, acceleration=5.0, **opts))
 
     def jitter(states):
         X = np.array([s[6:layout.n_pose] for s in states])
