@@ -1,0 +1,68 @@
+"""Accuracy against ground truth: MPJPE, PA-MPJPE, worst frame over the 12 limb joints."""
+
+import json
+
+import numpy as np
+
+from .errors import InputError
+
+LIMB_JOINTS = (
+    "l_shoulder",
+    "l_elbow",
+    "l_wrist",
+    "r_shoulder",
+    "r_elbow",
+    "r_wrist",
+    "l_hip",
+    "l_knee",
+    "l_ankle",
+    "r_hip",
+    "r_knee",
+    "r_ankle",
+)
+
+
+def _load(path):
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+        names = data["joint_names"]
+        return {int(fr["index"]): np.asarray(fr["joints"], float) for fr in data["frames"]}, names
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{path}: not a joints3d.json file ({err})", path=str(path)) from None
+
+
+def procrustes_aligned(P, T):
+    """P aligned to T by the similarity transform (rotation, translation, scale) that
+    minimises the squared distance (Umeyama)."""
+    mp, mt = P.mean(0), T.mean(0)
+    A, B = P - mp, T - mt
+    U, S, Vt = np.linalg.svd(A.T @ B)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1.0, 1.0, d])
+    R = U @ D @ Vt
+    scale = (S * np.diag(D)).sum() / max((A * A).sum(), 1e-300)
+    return scale * A @ R + mt
+
+
+def compare_joints(predicted_path, truth_path, joints=LIMB_JOINTS):
+    """Scores (metres) of a joints3d.json against the ground truth's, on the frames both have."""
+    pred, names_p = _load(predicted_path)
+    truth, names_t = _load(truth_path)
+    ip = [names_p.index(j) for j in joints]
+    it = [names_t.index(j) for j in joints]
+    common = sorted(set(pred) & set(truth))
+    if not common:
+        raise InputError(f"{predicted_path} and {truth_path} share no frame")
+    per_frame, pa = [], []
+    for i in common:
+        P, T = pred[i][ip], truth[i][it]
+        per_frame.append(np.linalg.norm(P - T, axis=1).mean())
+        pa.append(np.linalg.norm(procrustes_aligned(P, T) - T, axis=1).mean())
+    return {
+        "frames": len(common),
+        "mpjpe": float(np.mean(per_frame)),
+        "pa_mpjpe": float(np.mean(pa)),
+        "worst_frame": float(np.max(per_frame)),
+        "worst_frame_index": int(common[int(np.argmax(per_frame))]),
+    }

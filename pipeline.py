@@ -1,0 +1,413 @@
+"""The whole method on a sequence folder (paper Fig. 4): observations -> initialisation ->
+tracking (54-primitive model) -> fitting (~230-primitive model) -> results.
+
+`run(sequence_dir, options, progress)` is pure (no bpy) and returns a `Result`; `write(result,
+out_dir)` writes joints3d.json, body.json, motion.npz, report.json and the overlays.  The CLI
+(`./mocap track`, `./mocap demo`) and the Blender operators call these.  Long stages take
+`progress(fraction, message)`, which may raise `Cancelled`; nothing is written then.
+"""
+
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+from .progress import TerminalProgress
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+DEMO_SEQUENCE = os.path.join(ROOT, "demo")
+# The skeleton drawn in overlays: pairs of named joints.
+BONES = (
+    ("pelvis", "spine"),
+    ("spine", "neck"),
+    ("neck", "head"),
+    ("neck", "l_shoulder"),
+    ("l_shoulder", "l_elbow"),
+    ("l_elbow", "l_wrist"),
+    ("neck", "r_shoulder"),
+    ("r_shoulder", "r_elbow"),
+    ("r_elbow", "r_wrist"),
+    ("pelvis", "l_hip"),
+    ("l_hip", "l_knee"),
+    ("l_knee", "l_ankle"),
+    ("pelvis", "r_hip"),
+    ("r_hip", "r_knee"),
+    ("r_knee", "r_ankle"),
+)
+
+
+@dataclass
+class Options:
+    frames: str = ""  # "A:B" (B exclusive); empty: all
+    init_file: str = ""  # default: SEQ/init.json when present, else automatic
+    fit: bool = True  # the global fit after tracking
+    fit_iterations: int = 20
+    fit_points: int = 1500  # points per frame used by the fit (subsampled)
+    informative_frames: int = 40  # longer sequences estimate the body from that many frames
+    smoothness: float = 0.5  # relative weight of velocity + acceleration terms in the fit
+
+
+@dataclass
+class Result:
+    sequence: str
+    frames: list  # frame indices
+    fps: float
+    tracking_model: object
+    model: object  # the model of `states` (shape model after the fit)
+    states: list  # full state per frame
+    tracks: list  # solver.track.FrameTrack per frame
+    fit: object = None  # solver.fit.FitResult or None
+    initialisation: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    rig: object = None
+    observations: list = None
+
+
+def frame_range(text, n_frames):
+    """`--frames A:B` checked against the sequence: out of range is an error, not a clip."""
+    from .capture.commands import parse_frames
+
+    if text:
+        a, sep, b = text.partition(":")
+        for value in (a, b) if sep else (a,):
+            value = value.strip()
+            if value and value.lstrip("-").isdigit() and not -n_frames <= int(value) <= n_frames:
+                raise InputError(
+                    f"--frames {text}: frame {value} is outside the sequence (0..{n_frames - 1})"
+                )
+    return list(parse_frames(text, n_frames))
+
+
+def solver_observations(obs):
+    """capture.Observations -> solver Observations (points + every camera's rays)."""
+    from .solver.problem import make_observations
+
+    rays = [r for r in obs.rays.values() if len(r)]
+    origins = np.concatenate([r.origins for r in rays]) if rays else None
+    directions = np.concatenate([r.directions for r in rays]) if rays else None
+    return make_observations(points=obs.points, ray_origins=origins, ray_directions=directions)
+
+
+def _subsample(observations, n, rng):
+    from .solver.problem import Observations
+
+    if observations.points.shape[0] <= n:
+        return observations
+    keep = np.sort(rng.choice(observations.points.shape[0], n, replace=False))
+    return Observations(
+        observations.points[keep],
+        observations.ray_origins,
+        observations.ray_directions,
+        observations.dropped_points,
+        observations.dropped_rays,
+    )
+
+
+# ----------------------------------------------------------------------------- initialisation
+
+
+def initial_state(model, seq, frame_obs, init_path, warnings):
+    """Start state at the first frame: from the init file (clicks / 3-D joints: rough skeleton
+    scale and posture, §3.1), or automatic for a subject who starts upright."""
+    from .capture import init_file
+    from .solver import joint_fit
+    from .solver.state import StateLayout
+
+    layout = StateLayout(model)
+    x0 = layout.default_state()
+    if init_path:
+        init = init_file.load(init_path, seq.rig, model.named_joint_names, seq.n_frames)
+        warnings.extend(f"{init_path}: {w}" for w in init.warnings)
+        if init.joints:
+            free = "pose+scale" if len(init.joints) >= 4 else "pose"
+            x, rms = joint_fit.fit_pose_to_joints(model, x0, init.joints, free=free, init_root=True)
+            return x, {
+                "method": "file",
+                "path": init_path,
+                "joints": sorted(init.joints),
+                "residual_m": float(rms),
+            }
+    return automatic_state(model, frame_obs), {"method": "automatic"}
+
+
+def automatic_state(model, observations, yaws=8):
+    """Upright subject: root over the cloud's centre, skeleton scaled to the cloud's height,
+    the best of `yaws` facing directions after a pose fit (smallest residual)."""
+    from .solver import lm, track
+    from .solver.kinematics import named_joint_positions
+    from .solver.state import StateLayout
+
+    layout = StateLayout(model)
+    x0 = layout.default_state()
+    P = observations.points
+    if P.shape[0] < 50:
+        return x0
+    lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
+    joints = named_joint_positions(model, x0, layout)
+    model_height = joints[:, 2].max() - joints[:, 2].min()
+    height = hi[2] - lo[2]
+    # head top is above the head joint and soles below the ankles: compare like with like
+    rest_height = model_height * 1.12
+    scale = np.clip(height / rest_height, 0.8, 1.2)
+    x0[layout.slices["skeleton"]] *= scale
+    x0 = np.clip(x0, layout.lower, layout.upper)
+    pelvis = named_joint_positions(model, x0, layout)[list(model.named_joint_names).index("pelvis")]
+    centre = np.median(P, axis=0)
+    x0[0:2] += centre[:2] - pelvis[:2]
+    x0[2] += (lo[2] + 0.53 * height) - pelvis[2]
+    best, best_score = x0, np.inf
+    for k in range(yaws):
+        x = x0.copy()
+        x[3] = -np.pi + 2 * np.pi * k / yaws
+        x = np.clip(x, layout.lower, layout.upper)
+        result = lm.solve(model, observations, x, "pose")
+        score = track.frame_score(result, 0.15)[0]
+        if score < best_score:
+            best, best_score = result.x, score
+    return best
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def run(sequence_dir, options=None, progress=None):
+    """Track (and fit) a sequence folder; returns a Result (nothing written)."""
+    from .capture import observations as capture_observations
+    from .capture import sequence
+    from .solver import body, fit, track
+
+    o = options or Options()
+    timings, warnings = {}, []
+    t0 = time.perf_counter()
+    seq = sequence.open(sequence_dir)
+    frames = frame_range(o.frames, seq.n_frames)
+    stage = _stages(
+        progress,
+        {"capture": 0.45, "track": 0.25, "fit": 0.30}
+        if o.fit
+        else {"capture": 0.6, "track": 0.4, "fit": 0.0},
+    )
+    params = capture_observations.params_for(seq)
+    captured = list(
+        capture_observations.sequence_observations(seq, frames, params, progress=stage("capture"))
+    )
+    timings["capture_ms_per_frame"] = 1000 * (time.perf_counter() - t0) / len(frames)
+    observations = [solver_observations(c) for c in captured]
+    for c in captured:
+        if c.flags:
+            warnings.append(f"frame {c.frame}: {', '.join(c.flags)}")
+
+    tracking_model = body.default_body("tracking")
+    init_path = o.init_file or (seq.init_path if seq.init_path and os.path.isfile(seq.init_path) else "")
+    t1 = time.perf_counter()
+    start, init_info = initial_state(tracking_model, seq, observations[0], init_path, warnings)
+    tracks = track.track(
+        tracking_model, list(zip(frames, observations, strict=True)), start, progress=stage("track")
+    )
+    timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
+    result = Result(
+        sequence=str(sequence_dir),
+        frames=frames,
+        fps=float(seq.fps or 25.0),
+        tracking_model=tracking_model,
+        model=tracking_model,
+        states=[t.state for t in tracks],
+        tracks=tracks,
+        initialisation=init_info,
+        timings=timings,
+        warnings=warnings,
+        rig=seq.rig,
+        observations=observations,
+    )
+    if o.fit:
+        t2 = time.perf_counter()
+        shape_model = body.default_body("shape")
+        states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in tracks]
+        rng = np.random.default_rng(0)
+        subsampled = [_subsample(obs, o.fit_points, rng) for obs in observations]
+        fit_options = fit.FitOptions(
+            max_iterations=o.fit_iterations,
+            velocity=o.smoothness,
+            acceleration=o.smoothness,
+            informative_frames=o.informative_frames if len(frames) > o.informative_frames else 0,
+        )
+        result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options, progress=stage("fit"))
+        result.model, result.states = shape_model, result.fit.states
+        timings["fitting_s"] = time.perf_counter() - t2
+    timings["total_s"] = time.perf_counter() - t0
+    return result
+
+
+def _stages(progress, weights):
+    """Sub-progress callbacks mapping each stage's 0..1 onto its share of the whole."""
+    starts, acc = {}, 0.0
+    for name, w in weights.items():
+        starts[name] = acc
+        acc += w
+
+    def stage(name):
+        if progress is None:
+            return None
+        return lambda f, msg="": progress(starts[name] + weights[name] * f, f"{name}: {msg}")
+
+    return stage
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def joints3d(result):
+    """The joints3d.json document: every frame's named joints in the calibration's world frame."""
+    from .solver.kinematics import named_joint_positions
+
+    return {
+        "units": "m",
+        "frame_rate": result.fps,
+        "joint_names": list(result.model.named_joint_names),
+        "frames": [
+            {
+                "index": int(i),
+                "status": t.status,
+                "joints": np.round(named_joint_positions(result.model, x), 5).tolist(),
+            }
+            for i, t, x in zip(result.frames, result.tracks, result.states, strict=True)
+        ],
+    }
+
+
+def report(result):
+    from . import __name__ as package
+
+    versions = {"python": platform.python_version(), "numpy": np.__version__}
+    try:
+        import numba
+
+        versions["numba"] = numba.__version__
+    except ImportError:
+        pass
+    statuses = [t.status for t in result.tracks]
+    rep = {
+        "sequence": result.sequence,
+        "package": package,
+        "versions": versions,
+        "frames": len(result.frames),
+        "timings": result.timings,
+        "initialisation": result.initialisation,
+        "status_counts": {s: statuses.count(s) for s in ("tracked", "recovered", "lost")},
+        "warnings": result.warnings,
+        "per_frame": [
+            {
+                "index": int(t.index),
+                "status": t.status,
+                "start": t.start,
+                "bridged": t.bridged,
+                "distance_m": round(t.distance, 5) if np.isfinite(t.distance) else None,
+                "inlier_ratio": round(t.inlier_ratio, 4),
+                "iterations": t.iterations,
+                "points": t.n_points,
+                "rays": t.n_rays,
+                "ms": round(1000 * t.seconds, 2),
+            }
+            for t in result.tracks
+        ],
+    }
+    if result.fit is not None:
+        f = result.fit
+        rep["fit"] = {
+            "status": f.status.name,
+            "iterations": f.iterations,
+            "initial_cost": f.initial_cost,
+            "cost": f.cost,
+            "informative_frames": [int(result.frames[k]) for k in f.informative_frames],
+        }
+    return rep
+
+
+def write(result, out_dir, progress=None, overlays=True):
+    """Write every result file into `out_dir`; returns {name: path}."""
+    from .solver import body
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {}
+
+    def dump(name, data):
+        path = os.path.join(out_dir, name)
+        tmp = path + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=1)
+        os.replace(tmp, path)
+        paths[name] = path
+
+    dump("joints3d.json", joints3d(result))
+    paths["body.json"] = str(
+        body.save_body(result.model, os.path.join(out_dir, "body.json"), result.states[0])
+    )
+    from .solver.state import StateLayout
+
+    layout = StateLayout(result.model)
+    motion = os.path.join(out_dir, "motion.npz")
+    np.savez(
+        motion,
+        frames=np.array(result.frames),
+        state_names=np.array(layout.names[: layout.n_pose]),
+        pose=np.array([x[: layout.n_pose] for x in result.states]),
+        status=np.array([t.status for t in result.tracks]),
+    )
+    paths["motion.npz"] = motion
+    if overlays and result.rig is not None:
+        from . import overlay
+
+        paths.update(overlay.write_overlays(result, out_dir, progress=progress))
+    dump("report.json", report(result))
+    return paths
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def track_main(args):
+    options = Options(frames=args.frames, init_file=args.init, fit=not args.no_fit)
+    progress = TerminalProgress("track", args.quiet)
+    result = run(args.sequence, options, progress)
+    paths = write(result, args.out, progress=TerminalProgress("overlays", args.quiet))
+    _print_summary(result, args.out, paths, args.quiet)
+    return 0
+
+
+def demo_main(args):
+    """The whole pipeline on the bundled demo sequence (demo/)."""
+    if not os.path.isdir(DEMO_SEQUENCE):
+        raise InputError(f"the bundled demo sequence is missing: {DEMO_SEQUENCE}", path=DEMO_SEQUENCE)
+    progress = TerminalProgress("demo", args.quiet)
+    result = run(DEMO_SEQUENCE, Options(), progress)
+    paths = write(result, args.out, progress=TerminalProgress("overlays", args.quiet))
+    _print_summary(result, args.out, paths, args.quiet)
+    truth = os.path.join(DEMO_SEQUENCE, "ground_truth", "joints3d.json")
+    if os.path.isfile(truth):
+        from .accuracy import compare_joints
+
+        scores = compare_joints(paths["joints3d.json"], truth)
+        print(
+            f"accuracy against the demo's ground truth: MPJPE {1000 * scores['mpjpe']:.1f} mm over the "
+            f"12 limb joints, PA-MPJPE {1000 * scores['pa_mpjpe']:.1f} mm, worst frame "
+            f"{1000 * scores['worst_frame']:.1f} mm"
+        )
+    return 0
+
+
+def _print_summary(result, out_dir, paths, quiet):
+    statuses = [t.status for t in result.tracks]
+    print(
+        f"{len(result.frames)} frames: {statuses.count('tracked')} tracked, {statuses.count('recovered')} "
+        f"recovered, {statuses.count('lost')} lost"
+    )
+    for w in result.warnings[:10]:
+        print(f"warning: {w}")
+    for name in sorted(paths):
+        print(f"  {name}: {paths[name]}")
+    print(f"results in {out_dir}")
