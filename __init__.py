@@ -9,7 +9,7 @@ Blender-side modules (`operators/`, `ui/`, `scene/`) are imported by `register()
 import os
 
 # Blender-side modules, registered in this order and unregistered in reverse.
-_BLENDER_MODULES = ("ui", "operators")
+_BLENDER_MODULES = ("scene", "ui", "operators")
 _CLI_ID = None
 
 
