@@ -4,7 +4,7 @@
     SEQ/images/<cam>/000000.jpg ...      Cycles renders (or .png)
     SEQ/masks/<cam>/000000.png           255 = person
     SEQ/depth/<cam>/000000.png           uint16 mm along the optical axis, 0 = none (optional)
-    SEQ/background/<cam>.png             the empty room (clean plate)
+    SEQ/background/<cam>.jpg             the empty room (clean plate), same format as the images
     SEQ/init.json                        {"frame": 0, "points3d": {joint: [x, y, z]}} (+ noise)
     SEQ/ground_truth/joints3d.json       true named joints per frame
     SEQ/ground_truth/body.json           the true body (solver.body.save_body, fitted values)
@@ -139,7 +139,7 @@ def generate(out, motion="walk", frames=(0, 40), fps=25.0, resolution=(640, 480)
         renderer.hide_subject(True)
         for name, obj in cams.items():
             renderer.render_image(obj, tmp_png)
-            write_image(out / "background" / f"{name}.png", cv2.imread(tmp_png))
+            write_image(out / "background" / f"{name}{image_ext}", cv2.imread(tmp_png))
         renderer.hide_subject(False)
     renderer.render_seconds = 0.0
     renderer.n_images = 0

@@ -148,9 +148,16 @@ def _leg_directions(alpha, kappa, yaw_rot, abduct=0.0):
     return yaw_rot @ thigh, yaw_rot @ shin
 
 
-def walk_targets(rest, lengths, times, yaw_deg=75.0, speed=0.8, period=1.1, start=None):
-    """Named-joint targets of a procedural walk at `times` (s), facing `yaw` from -Y."""
+def walk_targets(rest, lengths, times, yaw_deg=75.0, speed=None, period=1.2, amplitude_deg=19.0, start=None):
+    """Named-joint targets of a procedural walk at `times` (s), facing `yaw_deg` from -Y.
+
+    `speed` (m/s) defaults to the stride the legs make (two steps of 2 L sin(amplitude) per
+    `period`), so the stance foot hardly slides."""
     ankle_h = rest["l_ankle"][2]
+    leg = lengths[("l_hip", "l_knee")] + lengths[("l_knee", "l_ankle")]
+    amp = np.radians(amplitude_deg)
+    if speed is None:
+        speed = 2 * 2 * leg * np.sin(amp) * 0.95 / period
     out = []
     heading = _rot_z(np.radians(yaw_deg))
     forward = heading @ np.array([0.0, -1.0, 0.0])
@@ -165,7 +172,7 @@ def walk_targets(rest, lengths, times, yaw_deg=75.0, speed=0.8, period=1.1, star
         Qt = heading @ _rot_z(thorax_yaw) @ _rot_x(-np.radians(4))       # slight forward lean
         legs = {}
         for side, phase, sgn in (("l", ph, 1.0), ("r", ph + np.pi, -1.0)):
-            alpha = np.radians(24) * np.sin(phase)
+            alpha = amp * np.sin(phase)
             kappa = np.radians(6) + np.radians(55) * max(0.0, np.cos(phase)) ** 2 * (np.sin(phase) < 0.6)
             kappa = np.radians(6) + np.radians(55) * max(0.0, np.cos(phase + 0.35)) ** 2
             thigh, shin = _leg_directions(alpha, kappa, Qp, abduct=-sgn * np.radians(2))

@@ -133,7 +133,8 @@ def opencv_camera(obj, scene):
 
 
 def _nodes(mat):
-    mat.use_nodes = True
+    if mat.node_tree is None:          # Blender < 5: node trees are opt-in (use_nodes is deprecated in 5)
+        mat.use_nodes = True
     nt = mat.node_tree
     nt.nodes.clear()
     return nt.nodes, nt.links
@@ -310,7 +311,8 @@ def build_scene(width=640, height=480, samples=16, n_cameras=2, baseline=0.4, di
     scene.view_settings.exposure = 0.0
     scene.view_settings.gamma = 1.0
     world = bpy.data.worlds.new("synth_world")
-    world.use_nodes = True
+    if world.node_tree is None:
+        world.use_nodes = True
     bg = world.node_tree.nodes.get("Background")
     if bg is not None:
         bg.inputs["Color"].default_value = (0.05, 0.05, 0.06, 1.0)
