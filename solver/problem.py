@@ -15,7 +15,7 @@ from ..errors import InputError
 from . import weights
 from .field import SQRT_D_SKIN, part_distances
 from .kinematics import frames
-from .residuals import Terms, points_pass, rays_pass
+from .residuals import Terms, pack_geometry, pack_terms, points_pass, rays_pass
 from .state import StateLayout
 
 
@@ -120,6 +120,7 @@ class Problem:
         self.layout = StateLayout(model)
         self.free = self.layout.select(free)
         self.terms = Terms(model, self.layout, self.free)
+        self._terms, self._idx = pack_terms(self.terms, model.n_parts, model.n_primitives)
         self.coef_points = 1.0
         self.coef_rays = 1.0
         self.part_scale = np.zeros(model.n_parts)
@@ -152,15 +153,15 @@ class Problem:
 
     def _run(self, x, segment, want, rows_p=None, rows_r=None):
         """Both kernels; returns per-type stats arrays."""
-        o, t, a = self.options, self.terms, self.model.arrays
+        a = self.model.arrays
         fr, reach, radii, shape = self._geometry(x)
         n_parts = self.model.n_parts
         sp, sr = np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
         for buf in (self._Hp, self._gp, self._Hr, self._gr):
             buf[...] = 0.0
-        common = (fr.prim_R, fr.prim_c, fr.prim_l, fr.prim_c1, radii, shape, a.prim_part, t.prim_slot, reach,
-                  t.part_ptr, t.part_prims, fr.w, fr.p, fr.tdir, t.term_ptr, t.term_kind, t.term_slot,
-                  t.term_a, t.term_b, t.term_c, t.part_nact)
+        geo, dofg = pack_geometry(fr)
+        common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
+                  a.prim_part, reach)
         P, R = self._pt, self._ry
         if self.mode == 1 and self.options.model_to_data > 0 and self.obs.points.shape[0]:
             if segment or self._m2d is None:

@@ -118,143 +118,176 @@ class Terms:
         self.max_prims = int(np.diff(self.part_ptr).max())
 
 
+# Packed arguments (few arrays per call keep the per-observation call cheap):
+#   geo[i]  = R_i (9, row-major) | centre c_i (3) | effective radii l_i (3) | c1w_i (3)   (world)
+#   dofg[k] = axis w_k (3) | origin p_k (3) | tdir_k (3) | w_k x p_k (3)                  (world)
+#   terms[t] = kind, slot, a, b, c  (see Terms)
+#   idx = part_ptr (n_parts+1) | term_ptr (n_parts+1) | part_prims | prim_slot | part_nact | part_nslots
+#   work = e (maxp) | G (3 maxp) | Y (3 maxp) | Wslot (3 MAX_SLOTS) | J (max_act) | y (3)
+
+
+def pack_geometry(fr):
+    """geo and dofg (see above) from kinematics.Frames."""
+    n = fr.prim_c.shape[0]
+    geo = np.empty((n, 18))
+    geo[:, 0:9] = fr.prim_R.reshape(n, 9)
+    geo[:, 9:12] = fr.prim_c
+    geo[:, 12:15] = fr.prim_l
+    geo[:, 15:18] = fr.prim_c1
+    dofg = np.concatenate([fr.w, fr.p, fr.tdir, np.cross(fr.w, fr.p)], axis=1)
+    return geo, np.ascontiguousarray(dofg)
+
+
+def pack_terms(t, n_parts, n_prims):
+    """terms and idx arrays (see above) of a Terms table."""
+    nslots = np.zeros(n_parts, np.int64)
+    for bp in range(n_parts):
+        prims = t.part_prims[t.part_ptr[bp]:t.part_ptr[bp + 1]]
+        nslots[bp] = t.prim_slot[prims].max() + 1
+    terms = np.ascontiguousarray(np.stack([t.term_kind, t.term_slot, t.term_a, t.term_b, t.term_c], axis=1)
+                                 .reshape(-1, 5))
+    idx = np.concatenate([t.part_ptr, t.term_ptr, t.part_prims, t.prim_slot, t.part_nact, nslots]).astype(np.int64)
+    return terms, idx
+
+
 @njit(cache=True, nogil=True)
-def observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
-                    w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
-                    want_row, e, G, Y, Wslot, J, y, mode):
-    """Residual r (Eq. 15/16), |grad_X r| at X, and (want_row) the compact row J.
+def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp, want_row,
+                    mode):
+    """Residual r (Eq. 15/16) and |grad_X r| at X for part bp; with want_row the compact
+    row J (work[J0:J0 + nact]).
 
     mode 1 (coarse stage, see lm.solve) replaces Eq. 15 by the radial distance to the part's
-    closest primitive, a metric residual with a long reach; its row has pose/skeleton terms only."""
-    lo, hi = part_ptr[bp], part_ptr[bp + 1]
-    n_slots = 0
-    for q in range(hi - lo):
-        s = prim_slot[part_prims[lo + q]]
-        if s + 1 > n_slots:
-            n_slots = s + 1
-    for s in range(n_slots):
-        Wslot[s, 0] = 0.0
-        Wslot[s, 1] = 0.0
-        Wslot[s, 2] = 0.0
+    closest primitive, a metric residual with a long reach."""
+    lo, hi = idx[bp], idx[bp + 1]
+    o_prims = 2 * (n_parts + 1)
+    o_slot = o_prims + n_prims
+    o_nact = o_slot + n_prims
+    nact = idx[o_nact + bp]
+    n_slots = idx[o_nact + n_parts + bp]
+    oG, oY, oW = maxp, 4 * maxp, 7 * maxp
+    oJ = oW + 3 * MAX_SLOTS
+    for s in range(3 * n_slots):
+        work[oW + s] = 0.0
     f = 0.0
     for q in range(hi - lo):
-        i = part_prims[lo + q]
-        d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
+        i = idx[o_prims + lo + q]
+        dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
+        l0, l1, l2 = geo[i, 12], geo[i, 13], geo[i, 14]
+        y0 = (geo[i, 0] * dx + geo[i, 3] * dy + geo[i, 6] * dz) / l0  # R^T (X - c) / L   (Eq. 6)
+        y1 = (geo[i, 1] * dx + geo[i, 4] * dy + geo[i, 7] * dz) / l1
+        y2 = (geo[i, 2] * dx + geo[i, 5] * dy + geo[i, 8] * dz) / l2
+        d = y0 * y0 + y1 * y1 + y2 * y2
         ei = math.exp(-2.0 * d) if d < D_CUTOFF else 0.0  # Eq. 7 with w_i = 1
-        e[q] = ei
-        g0, g1, g2 = 2.0 * y[0] / lw[i, 0], 2.0 * y[1] / lw[i, 1], 2.0 * y[2] / lw[i, 2]
-        Y[q, 0] = y[0]
-        Y[q, 1] = y[1]
-        Y[q, 2] = y[2]
-        s = prim_slot[i]
+        work[q] = ei
+        g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
+        work[oY + 3 * q] = y0
+        work[oY + 3 * q + 1] = y1
+        work[oY + 3 * q + 2] = y2
+        s = oW + 3 * idx[o_slot + i]
         for r in range(3):
-            Gr = Rw[i, r, 0] * g0 + Rw[i, r, 1] * g1 + Rw[i, r, 2] * g2
-            G[q, r] = Gr
-            Wslot[s, r] += ei * Gr
+            Gr = geo[i, 3 * r] * g0 + geo[i, 3 * r + 1] * g1 + geo[i, 3 * r + 2] * g2  # G_i = grad_X d_i
+            work[oG + 3 * q + r] = Gr
+            work[s + r] += ei * Gr
         f += ei
     resid = f - 0.5  # Eq. 15: T = 1/2
     qbest = -1
     cn = 0.0
     cd = 1.0
     if mode == 1:
-        resid, qbest, cn, cd = _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wslot,
+        resid, qbest, cn, cd = _coarse_distance(X0, X1, X2, lo, hi, geo, idx, o_prims, o_slot, work, maxp,
                                                 n_slots)
     W0 = 0.0
     W1 = 0.0
     W2 = 0.0
     for s in range(n_slots):
-        W0 += Wslot[s, 0]
-        W1 += Wslot[s, 1]
-        W2 += Wslot[s, 2]
+        W0 += work[oW + 3 * s]
+        W1 += work[oW + 3 * s + 1]
+        W2 += work[oW + 3 * s + 2]
     gradnorm = 2.0 * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W|
     if not want_row:
         return resid, gradnorm
     for c in range(nact):
-        J[c] = 0.0
+        work[oJ + c] = 0.0
     last_mask = -1
     M0 = M1 = M2 = 0.0
     C0 = C1 = C2 = 0.0
-    for t in range(term_ptr[bp], term_ptr[bp + 1]):
-        kind = term_kind[t]
+    for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
+        kind = terms[t, 0]
         if kind <= SKEL_DOF:
-            k = term_a[t]
-            mask = term_b[t]
-            if mask != last_mask:
+            k = terms[t, 2]
+            mask = terms[t, 3]
+            if mask != last_mask:  # W summed over the bones this parameter moves
                 M0 = M1 = M2 = 0.0
                 for s in range(n_slots):
                     if (mask >> s) & 1:
-                        M0 += Wslot[s, 0]
-                        M1 += Wslot[s, 1]
-                        M2 += Wslot[s, 2]
+                        M0 += work[oW + 3 * s]
+                        M1 += work[oW + 3 * s + 1]
+                        M2 += work[oW + 3 * s + 2]
                 C0 = X1 * M2 - X2 * M1  # X x W
                 C1 = X2 * M0 - X0 * M2
                 C2 = X0 * M1 - X1 * M0
                 last_mask = mask
-            if kind == REVOLUTE:
-                v0 = w[k, 1] * p[k, 2] - w[k, 2] * p[k, 1]  # w x p
-                v1 = w[k, 2] * p[k, 0] - w[k, 0] * p[k, 2]
-                v2 = w[k, 0] * p[k, 1] - w[k, 1] * p[k, 0]
-                val = 2.0 * (w[k, 0] * C0 + w[k, 1] * C1 + w[k, 2] * C2 - v0 * M0 - v1 * M1 - v2 * M2)
+            if kind == REVOLUTE:  # 2 (w . (X x W) - (w x p) . W)
+                val = 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
+                             - dofg[k, 9] * M0 - dofg[k, 10] * M1 - dofg[k, 11] * M2)
             elif kind == PRISMATIC:
-                val = 2.0 * (w[k, 0] * M0 + w[k, 1] * M1 + w[k, 2] * M2)
-            else:
-                val = 2.0 * (tdir[k, 0] * M0 + tdir[k, 1] * M1 + tdir[k, 2] * M2)
-        elif mode == 1:  # coarse residual: only the closest primitive qbest matters
-            q = term_a[t]
-            val = 0.0
-            if q == qbest:
-                i = part_prims[lo + q]
-                sl = prim_slot[i]
-                if kind == SKEL_PRIM:
-                    val = 2.0 * (Wslot[sl, 0] * c1w[i, 0] + Wslot[sl, 1] * c1w[i, 1] + Wslot[sl, 2] * c1w[i, 2])
-                else:  # dr/dl_a = -n sqrt(d_T) d^-1.5 y_a^2 / l_a, times dl_a/dL_a or dl_a/ds_k
-                    ax = term_b[t]
-                    val = -cn * SQRT_D_SKIN * cd ** -1.5 * Y[q, ax] * Y[q, ax]
-                    val /= radii[i, ax] if kind == RADIUS else shape[term_c[t]]
+                val = 2.0 * (dofg[k, 0] * M0 + dofg[k, 1] * M1 + dofg[k, 2] * M2)
+            else:  # skeleton parameter in D_ini (Eq. 3)
+                val = 2.0 * (dofg[k, 6] * M0 + dofg[k, 7] * M1 + dofg[k, 8] * M2)
         else:
-            q = term_a[t]
-            i = part_prims[lo + q]
-            if kind == SKEL_PRIM:
-                val = 2.0 * e[q] * (G[q, 0] * c1w[i, 0] + G[q, 1] * c1w[i, 1] + G[q, 2] * c1w[i, 2])
-            elif kind == RADIUS:
-                ax = term_b[t]
-                val = 4.0 * e[q] * Y[q, ax] * Y[q, ax] / radii[i, ax]
+            q = terms[t, 2]
+            i = idx[o_prims + lo + q]
+            ax = terms[t, 3]
+            if mode == 1:  # coarse residual: only the closest primitive qbest matters
+                val = 0.0
+                if q == qbest:
+                    sl = oW + 3 * idx[o_slot + i]
+                    if kind == SKEL_PRIM:
+                        val = 2.0 * (work[sl] * geo[i, 15] + work[sl + 1] * geo[i, 16] + work[sl + 2] * geo[i, 17])
+                    else:  # dr/dl_a = -n sqrt(d_T) d^-1.5 y_a^2 / l_a, times dl_a/dL_a or dl_a/ds_k
+                        ya = work[oY + 3 * q + ax]
+                        val = -cn * SQRT_D_SKIN * cd ** -1.5 * ya * ya
+                        val /= radii[i, ax] if kind == RADIUS else shape[terms[t, 4]]
+            elif kind == SKEL_PRIM:
+                eq = work[q]
+                val = 2.0 * eq * (work[oG + 3 * q] * geo[i, 15] + work[oG + 3 * q + 1] * geo[i, 16]
+                                  + work[oG + 3 * q + 2] * geo[i, 17])
             else:
-                ax = term_b[t]
-                val = 4.0 * e[q] * Y[q, ax] * Y[q, ax] / shape[term_c[t]]
-        J[term_slot[t]] += val
+                ya = work[oY + 3 * q + ax]
+                val = 4.0 * work[q] * ya * ya
+                val /= radii[i, ax] if kind == RADIUS else shape[terms[t, 4]]
+        work[oJ + terms[t, 1]] += val
     return resid, gradnorm
 
 
 @njit(cache=True, nogil=True)
-def _coarse_distance(X0, X1, X2, lo, hi, cw, part_prims, prim_slot, e, G, Y, Wslot, n_slots):
+def _coarse_distance(X0, X1, X2, lo, hi, geo, idx, o_prims, o_slot, work, maxp, n_slots):
     """Radial distance to the part's closest lone primitive skin (field.py); sets Wslot so
     that grad_X r = -2 W as for Eq. 15 (the DoF terms of observation_row then apply)."""
+    oG, oY, oW = maxp, 4 * maxp, 7 * maxp
     best = np.inf
     qb = 0
     for q in range(hi - lo):
-        i = part_prims[lo + q]
-        d = Y[q, 0] * Y[q, 0] + Y[q, 1] * Y[q, 1] + Y[q, 2] * Y[q, 2]
-        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+        i = idx[o_prims + lo + q]
+        d = work[oY + 3 * q] ** 2 + work[oY + 3 * q + 1] ** 2 + work[oY + 3 * q + 2] ** 2
+        dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
         n = math.sqrt(dx * dx + dy * dy + dz * dz)
         dist = n * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
         if dist < best:
             best = dist
             qb = q
-    i = part_prims[lo + qb]
-    d = max(Y[qb, 0] * Y[qb, 0] + Y[qb, 1] * Y[qb, 1] + Y[qb, 2] * Y[qb, 2], 1e-300)
-    dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+    i = idx[o_prims + lo + qb]
+    d = max(work[oY + 3 * qb] ** 2 + work[oY + 3 * qb + 1] ** 2 + work[oY + 3 * qb + 2] ** 2, 1e-300)
+    dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
     n = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-300)
     a = (1.0 - SQRT_D_SKIN / math.sqrt(d)) / n
     b = 0.5 * n * SQRT_D_SKIN * d ** -1.5
-    for s in range(n_slots):
-        Wslot[s, 0] = 0.0
-        Wslot[s, 1] = 0.0
-        Wslot[s, 2] = 0.0
-    s = prim_slot[i]
-    Wslot[s, 0] = -0.5 * (a * dx + b * G[qb, 0])
-    Wslot[s, 1] = -0.5 * (a * dy + b * G[qb, 1])
-    Wslot[s, 2] = -0.5 * (a * dz + b * G[qb, 2])
+    for s in range(3 * n_slots):
+        work[oW + s] = 0.0
+    s = oW + 3 * idx[o_slot + i]
+    work[s] = -0.5 * (a * dx + b * work[oG + 3 * qb])
+    work[s + 1] = -0.5 * (a * dy + b * work[oG + 3 * qb + 1])
+    work[s + 2] = -0.5 * (a * dz + b * work[oG + 3 * qb + 2])
     return best, qb, n, d
 
 
@@ -277,36 +310,42 @@ def robust(resid, scale):
 
 
 @njit(cache=True, nogil=True)
-def _accumulate(bp, resid, wt, wh, rho, J, nact, H, g, stats):
-    for a in range(nact):
-        g[bp, a] += wt * J[a] * resid
-        ja = wh * J[a]
-        for b in range(a, nact):
-            H[bp, a, b] += ja * J[b]
-    s = 0.0
-    for a in range(nact):
-        s += J[a] * J[a]
+def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, H, g, stats, rows):
+    """Robust weights, per-part normal equations (upper triangle) and stats of one row."""
+    rho, wt, wh = robust(r, part_scale[bp])
+    resid[o] = r
+    weight[o] = wt
+    if store:
+        for a in range(nact):
+            rows[o, a] = work[oJ + a]
     stats[bp, 0] += 1.0
     stats[bp, 1] += rho
-    stats[bp, 2] += wt * s
+    if want:
+        s = 0.0
+        for a in range(nact):
+            ja = work[oJ + a]
+            s += ja * ja
+            g[bp, a] += wt * ja * r
+            hj = wh * ja
+            for b in range(a, nact):
+                H[bp, a, b] += hj * work[oJ + b]
+        stats[bp, 2] += wt * s
 
 
 @njit(cache=True, nogil=True)
-def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
-                w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
+def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
                 segment, reject, part_scale, want, mode, assign, resid, weight, dist, H, g, stats, rows):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
+    n_prims = geo.shape[0]
     maxp = 1
-    for bp in range(part_ptr.shape[0] - 1):
-        maxp = max(maxp, part_ptr[bp + 1] - part_ptr[bp])
-    e = np.empty(maxp)
-    G = np.empty((maxp, 3))
-    Y = np.empty((maxp, 3))
-    Wslot = np.empty((16, 3))
-    J = np.zeros(max(1, H.shape[1]))
+    for bp in range(n_parts):
+        maxp = max(maxp, idx[bp + 1] - idx[bp])
+    oJ = 7 * maxp + 3 * MAX_SLOTS
+    work = np.zeros(oJ + H.shape[1] + 3)
     y = np.empty(3)
+    o_nact = 2 * (n_parts + 1) + 2 * n_prims
     store = rows.shape[0] == X.shape[0]
     need_row = want or store
     for o in range(X.shape[0]):
@@ -324,39 +363,27 @@ def points_pass(X, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_rea
             weight[o] = 0.0
             continue
         assign[o] = bp
-        nact = part_nact[bp]
-        r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
-                                w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
-                                need_row, e, G, Y, Wslot, J, y, mode)
-        rho, wt, wh = robust(r, part_scale[bp])
-        resid[o] = r
-        weight[o] = wt
-        if store:
-            for a in range(nact):
-                rows[o, a] = J[a]
-        if want:
-            _accumulate(bp, r, wt, wh, rho, J, nact, H, g, stats)
-        else:
-            stats[bp, 0] += 1.0
-            stats[bp, 1] += rho
+        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
+                                need_row, mode)
+        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, H, g, stats,
+                rows)
 
 
 @njit(cache=True, nogil=True)
-def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_reach, part_ptr, part_prims,
-              w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, part_nact,
+def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
               segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, H, g, stats, rows):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
     call (the field maximum along the ray, started from tray / the closest primitive)."""
+    n_prims = geo.shape[0]
     maxp = 1
-    for bp in range(part_ptr.shape[0] - 1):
-        maxp = max(maxp, part_ptr[bp + 1] - part_ptr[bp])
-    e = np.empty(maxp)
-    G = np.empty((maxp, 3))
-    Y = np.empty((maxp, 3))
+    for bp in range(n_parts):
+        maxp = max(maxp, idx[bp + 1] - idx[bp])
+    oJ = 7 * maxp + 3 * MAX_SLOTS
+    work = np.zeros(oJ + H.shape[1] + 3)
     coef = np.empty((maxp, 3))
-    y = np.empty(3)
-    Wslot = np.empty((16, 3))
-    J = np.zeros(max(1, H.shape[1]))
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * n_prims
+    part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == O.shape[0]
     need_row = want or store
     for o in range(O.shape[0]):
@@ -374,21 +401,10 @@ def rays_pass(O, U, Rw, cw, lw, c1w, radii, shape, prim_part, prim_slot, prim_re
             weight[o] = 0.0
             continue
         assign[o] = bp
-        t = ray_field_maximum(Rw, cw, lw, part_prims, part_ptr[bp], part_ptr[bp + 1], O[o], U[o], t0, coef)
+        t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
         tray[o] = t
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
-        nact = part_nact[bp]
-        r, gn = observation_row(X0, X1, X2, bp, Rw, cw, lw, c1w, radii, shape, prim_slot, part_ptr, part_prims,
-                                w, p, tdir, term_ptr, term_kind, term_slot, term_a, term_b, term_c, nact,
-                                need_row, e, G, Y, Wslot, J, y, mode)
-        rho, wt, wh = robust(r, part_scale[bp])
-        resid[o] = r
-        weight[o] = wt
-        if store:
-            for a in range(nact):
-                rows[o, a] = J[a]
-        if want:
-            _accumulate(bp, r, wt, wh, rho, J, nact, H, g, stats)
-        else:
-            stats[bp, 0] += 1.0
-            stats[bp, 1] += rho
+        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
+                                need_row, mode)
+        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, H, g, stats,
+                rows)
