@@ -74,38 +74,55 @@ def update_scaling(D, H, floor_fraction):
 
 @njit(cache=True, nogil=True)
 def damped_step(H, g, D, mu, x, lo, hi, limit):
-    """(H + mu D^2) dx = -g with parameters at a bound that the gradient pushes outwards
-    held fixed, shortened so that no |dx_j| exceeds limit_j, projected onto the bounds;
-    returns (step, predicted cost reduction)."""
+    """(H + mu D^2) dx = -g, a projected Newton step for the bounds: parameters at a bound
+    that the gradient pushes outwards are held, parameters whose step would cross a bound are
+    put on it and the rest re-solved (at most 6 rounds); finally shortened so that no |dx_j|
+    exceeds limit_j.  Returns (step, predicted cost reduction of the local model)."""
     n = g.shape[0]
-    free = np.ones(n, np.bool_)
+    held = np.zeros(n, np.bool_)
+    dx = np.zeros(n)
     for j in range(n):
         if (x[j] <= lo[j] and g[j] > 0.0) or (x[j] >= hi[j] and g[j] < 0.0):
-            free[j] = False
-    idx = np.flatnonzero(free)
-    m = idx.shape[0]
-    dx = np.zeros(n)
-    if m == 0:
-        return dx, 0.0
-    A = np.empty((m, m))
-    b = np.empty(m)
-    for a in range(m):
-        ia = idx[a]
-        b[a] = -g[ia]
-        for c in range(m):
-            A[a, c] = H[ia, idx[c]]
-        A[a, a] += mu * D[ia] * D[ia]
-    sol = np.linalg.solve(A, b)
+            held[j] = True
+    for _round in range(6):
+        idx = np.flatnonzero(~held)
+        m = idx.shape[0]
+        if m == 0:
+            break
+        A = np.empty((m, m))
+        b = np.empty(m)
+        for a in range(m):
+            ia = idx[a]
+            s = -g[ia]
+            for j in range(n):
+                if held[j]:
+                    s -= H[ia, j] * dx[j]
+            b[a] = s
+            for c in range(m):
+                A[a, c] = H[ia, idx[c]]
+            A[a, a] += mu * D[ia] * D[ia]
+        sol = np.linalg.solve(A, b)
+        crossed = False
+        for a in range(m):
+            j = idx[a]
+            dx[j] = sol[a]
+            if x[j] + dx[j] < lo[j]:
+                dx[j] = lo[j] - x[j]
+                held[j] = True
+                crossed = True
+            elif x[j] + dx[j] > hi[j]:
+                dx[j] = hi[j] - x[j]
+                held[j] = True
+                crossed = True
+        if not crossed:
+            break
     shrink = 1.0
-    for a in range(m):
-        dx[idx[a]] = sol[a]
-        if abs(sol[a]) * shrink > limit[idx[a]]:
-            shrink = limit[idx[a]] / abs(sol[a])
-    for j in range(n):  # shorten, then project onto the bounds
-        dx[j] *= shrink
-        xn = min(max(x[j] + dx[j], lo[j]), hi[j])
-        dx[j] = xn - x[j]
+    for j in range(n):
+        if abs(dx[j]) * shrink > limit[j]:
+            shrink = limit[j] / abs(dx[j])
     pred = 0.0
+    for a in range(n):
+        dx[a] *= shrink
     for a in range(n):
         s = g[a] * dx[a]
         for c in range(n):
