@@ -100,7 +100,11 @@ def build_parser(in_blender=False):
 
 def main(argv=None, in_blender=False):
     parser = build_parser(in_blender)
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    args, extra = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    if extra:
+        if args.command != "test":
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args.pytest_args = list(args.pytest_args or []) + extra  # ./mocap test -x -k name
     if not args.command:
         parser.print_help()
         return 0
