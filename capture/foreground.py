@@ -32,11 +32,12 @@ def median_background(frames):
     return np.median(np.stack(frames), axis=0).astype(np.uint8)
 
 
-def difference_mask(image, background, threshold=30, min_area=0.001):
+def difference_mask(image, background, threshold=30, min_area=0.001, shadows=True):
     """Foreground where the colour differs from `background`: bool (H, W), cleaned.
 
-    The largest channel difference above `threshold` (0-255) marks a pixel; a morphological
-    opening removes noise, a closing fills small gaps, and components smaller than `min_area`
+    The largest channel difference above `threshold` (0-255) marks a pixel, unless it looks
+    like a cast shadow (`shadow_mask`, colour images, when `shadows`); a morphological opening
+    removes noise, a closing fills small gaps, and components smaller than `min_area`
     (fraction of the image) are dropped.
     """
     diff = cv2.absdiff(image, background)
@@ -45,13 +46,31 @@ def difference_mask(image, background, threshold=30, min_area=0.001):
         diff = channels[0]
         for c in channels[1:]:
             diff = cv2.max(diff, c)
-    mask = (diff > threshold).astype(np.uint8)
+    mask = diff > threshold
+    if shadows and image.ndim == 3:
+        v, u = np.nonzero(mask)                  # only the pixels that differ: cheaper
+        shadow = is_shadow(image[v, u], background[v, u])
+        mask[v[shadow], u[shadow]] = False
+    mask = mask.astype(np.uint8)
     k = max(3, int(round(image.shape[1] / 320)) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
     closing = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, closing)
     return remove_small(mask, min_area * mask.size) > 0
+
+
+def is_shadow(colours, background, brightness=(0.5, 0.95), chroma=0.03):
+    """Which colours (N, 3) look like their background colours (N, 3) in shadow: darker by a
+    factor within `brightness`, same chromaticity (normalised r, g, b within `chroma`), after
+    the shadow detectors of background subtraction (e.g. Cucchiara et al., PAMI 2003)."""
+    I = colours.astype(np.float32).T + 1.0      # channels first: numpy reduces short rows slowly
+    B = background.astype(np.float32).T + 1.0
+    sum_i, sum_b = I[0] + I[1] + I[2], B[0] + B[1] + B[2]
+    ratio = sum_i / sum_b
+    shift = np.abs(I / sum_i - B / sum_b)
+    shift = np.maximum(np.maximum(shift[0], shift[1]), shift[2])
+    return (ratio > brightness[0]) & (ratio < brightness[1]) & (shift < chroma)
 
 
 def remove_small(mask, min_pixels):

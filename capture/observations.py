@@ -45,6 +45,7 @@ class Params:
     background_frames: int = 25        # frames sampled for the median background
     min_background_frames: int = 8     # fewer frames than this: no median background
     background_threshold: float = 30.0 # colour difference (0-255) that makes a pixel foreground
+    shadows: bool = True               # darker, same-chromaticity differences are shadows, not person
     background_disparity: float = 1.0  # foreground must be this many pixels closer than the background
     floor: object = "auto"             # "auto" (RANSAC), "none", or [a, b, c, d]: a x + b y + c z + d = 0
     floor_margin: float = 0.03         # metres above the floor that still count as floor
@@ -207,7 +208,8 @@ class Extractor:
         """The person's mask in camera `cam` (given, else background subtraction), or None."""
         mask = self.seq.mask(cam, i)
         if mask is None and cam in self.backgrounds:
-            mask = foreground.difference_mask(image, self.backgrounds[cam], self.params.background_threshold)
+            mask = foreground.difference_mask(image, self.backgrounds[cam], self.params.background_threshold,
+                                              shadows=self.params.shadows)
         return mask
 
     def frame(self, i):

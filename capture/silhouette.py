@@ -36,20 +36,23 @@ def outline(mask, count=200, min_area=0.002, border=2):
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     min_pixels = min_area * m.size
-    contours = [c.reshape(-1, 2) for c in contours if cv2.contourArea(c) >= min_pixels]
-    if not contours:
+    h, w = m.shape
+    chains = []
+    for c in contours:
+        if cv2.contourArea(c) < min_pixels:
+            continue
+        c = c.reshape(-1, 2)
+        keep = (c[:, 0] >= border) & (c[:, 0] < w - border) & (c[:, 1] >= border) & (c[:, 1] < h - border)
+        chains.append(c[keep])
+    total = sum(len(c) for c in chains)
+    if total == 0:
         return np.zeros((0, 2))
-    total = sum(len(c) for c in contours)
     step = max(1.0, total / max(count, 1))
     points = []
-    for c in contours:
+    for c in chains:
         idx = np.round(np.arange(0, len(c), step)).astype(int)
         points.append(c[idx[idx < len(c)]])
-    points = np.concatenate(points).astype(np.float64)
-    h, w = m.shape
-    keep = ((points[:, 0] >= border) & (points[:, 0] < w - border) &
-            (points[:, 1] >= border) & (points[:, 1] < h - border))
-    return points[keep]
+    return np.concatenate(points).astype(np.float64)
 
 
 def silhouette_rays(camera, mask, count=200):

@@ -60,7 +60,7 @@ def sgbm_parameters(width, d_min, d_max, channels=3, block_size=None):
     num = int(math.ceil(max(math.ceil(d_max) + 2 - low, 16) / 16.0)) * 16
     num = min(num, max(16, (width // 2) // 16 * 16))
     if block_size is None:
-        block_size = 3 if width < 700 else 5 if width < 1400 else 7
+        block_size = 5 if width < 560 else 7 if width < 1000 else 9
     area_scale = (width / 640.0) ** 2
     return dict(minDisparity=low, numDisparities=num, blockSize=block_size,
                 P1=8 * channels * block_size ** 2, P2=32 * channels * block_size ** 2,

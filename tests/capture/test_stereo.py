@@ -6,11 +6,12 @@ import pytest
 
 from metaball_mocap.capture import calibration, stereo
 
-# Measured with stereo.sgbm_parameters on the full-size pair (1282x1110, block 5, disparities 41-216,
-# padded on the left as the pipeline does): 2.7 % of the pixels with a disparity are off by more than
-# 2 px; 85 % of the known pixels get one (17 % bad counting the missing ones as bad).
-ALOE_BAD2 = 0.0269
-ALOE_DENSITY = 0.852
+# Measured with stereo.sgbm_parameters on the full-size pair (1282x1110, block 9, disparities 41-216,
+# padded on the left as the pipeline does): 3.2 % of the pixels with a disparity are off by more than
+# 2 px; 85 % of the known pixels get one (18 % bad counting the missing ones as bad).  (Block 5 does
+# better on this well-textured still life, 2.7 %, but worse on weakly textured clothing.)
+ALOE_BAD2 = 0.0318
+ALOE_DENSITY = 0.849
 
 
 def test_aloe_bad_2_rate(opencv_data):
