@@ -25,6 +25,9 @@ all skeleton parameters: the rough skeleton scale of §3.1), "pose+skeleton" (po
 skeleton parameter), or anything `StateLayout.select` accepts.
 """
 
+import contextlib
+import ctypes
+
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -37,6 +40,50 @@ ROTATION = 0
 # named joints whose positions depend on the root (and nearby torso DoFs) only: used for
 # the closed-form initial alignment (Kabsch) of the root
 _TORSO = ("pelvis", "l_hip", "r_hip", "spine", "neck", "l_shoulder", "r_shoulder")
+
+
+_BLAS = None
+
+
+def _blas_thread_controls():
+    """(get, set) pairs of the OpenBLAS libraries loaded in this process (Linux; else none)."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = []
+        try:
+            with open("/proc/self/maps") as f:
+                paths = {line.split()[-1] for line in f if "openblas" in line.lower() and "/" in line}
+        except OSError:
+            paths = set()
+        for path in sorted(paths):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for get, set_ in (("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                              ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+                              ("openblas_get_num_threads", "openblas_set_num_threads")):
+                if hasattr(lib, get) and hasattr(lib, set_):
+                    g, s = getattr(lib, get), getattr(lib, set_)
+                    g.restype, s.argtypes = ctypes.c_int, [ctypes.c_int]
+                    _BLAS.append((g, s))
+                    break
+    return _BLAS
+
+
+@contextlib.contextmanager
+def single_blas_thread():
+    """Run small dense linear algebra on one BLAS thread: scipy's SVD of a 100 x 50 matrix
+    is ~50x slower with OpenBLAS threads spinning on a busy machine."""
+    controls = _blas_thread_controls()
+    saved = [g() for g, _s in controls]
+    for _g, s in controls:
+        s(1)
+    try:
+        yield
+    finally:
+        for (_g, s), n in zip(controls, saved, strict=True):
+            s(n)
 
 
 def targets_array(model, targets):
@@ -234,8 +281,9 @@ def fit_pose_to_joints(model, state, targets, free="pose", weights=None, prior=1
             Jp = np.column_stack([Jp, Ju[:, sk] @ skel0])
         return np.vstack([Jp, prior * np.eye(len(p))])
 
-    res = least_squares(fun, p_start, jac=jac, bounds=(lo, hi), method="trf", loss=loss, f_scale=f_scale,
-                        x_scale="jac", max_nfev=max_nfev, ftol=tol, xtol=tol, gtol=tol)
+    with single_blas_thread():
+        res = least_squares(fun, p_start, jac=jac, bounds=(lo, hi), method="trf", loss=loss, f_scale=f_scale,
+                            x_scale="jac", max_nfev=max_nfev, ftol=tol, xtol=tol, gtol=tol)
     x = np.clip(expand(res.x), layout.lower, layout.upper)
     out = (x, rms_of(x))
     return out + (res,) if return_info else out

@@ -93,12 +93,19 @@ def _rot_y(a):
     return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
 
 
+_SOLE_CACHE = {}
+
+
 def sole_height(model, x, step=0.01):
     """Lowest z of the skin at state x (the soles, for standing poses)."""
     from .isosurface import skin_mesh
 
-    V = skin_mesh(model, x, step)[0]
-    return float(V[:, 2].min())
+    key = (id(model), np.asarray(x, float).tobytes(), step)
+    if key not in _SOLE_CACHE:
+        if len(_SOLE_CACHE) > 16:
+            _SOLE_CACHE.clear()
+        _SOLE_CACHE[key] = float(skin_mesh(model, x, step)[0][:, 2].min())
+    return _SOLE_CACHE[key]
 
 
 def rest_geometry(model, state):
@@ -271,11 +278,23 @@ def cmu_joint_positions(bvh, times):
     return (1 - w) * out[a] + w * out[b], names
 
 
+_BVH_CACHE = {}
+
+
+def load_bvh(path):
+    """`bvh.load` with a small cache keyed by path and modification time."""
+    key = (os.path.abspath(path), os.path.getmtime(path))
+    if key not in _BVH_CACHE:
+        _BVH_CACHE.clear()
+        _BVH_CACHE[key] = bvh_io.load(path)
+    return _BVH_CACHE[key]
+
+
 def cmu_targets(rest, lengths, times, path=CMU_BVH, yaw_deg=60.0):
     """Named-joint targets from a CMU BVH: bone directions of the recording with the model's
     bone lengths; the root trajectory scaled by the leg-length ratio, centred over `times`
     horizontally and put on the floor (lowest ankle at the model's ankle height)."""
-    b = bvh_io.load(path)
+    b = load_bvh(path)
     P, names = cmu_joint_positions(b, times)
     idx = {n: i for i, n in enumerate(names)}
     rest_cmu = cmu_joint_positions_rest(b)
