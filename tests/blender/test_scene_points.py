@@ -88,6 +88,7 @@ def test_handlers_register_once_and_unregister_cleanly(blender):
     from metaball_mocap.scene import points
 
     handlers = bpy.app.handlers.frame_change_pre
+    points.unregister()  # the add-on's register() installed it already
     before = len(handlers)
     points.show_points("A", {1: np.zeros((1, 3))})
     points.show_points("B", {1: np.zeros((1, 3))})
@@ -104,6 +105,7 @@ def test_handlers_register_once_and_unregister_cleanly(blender):
     # Without the handler the mesh simply keeps its last points.
     bpy.context.scene.frame_set(5)
     assert len(bpy.data.objects["A"].data.vertices) == 1
+    points.register()  # as the add-on left it
 
 
 def test_removing_previews_leaves_no_data(blender):
