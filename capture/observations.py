@@ -230,17 +230,12 @@ class Extractor:
         colours = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
         sources = np.concatenate([np.full(len(p[0]), k, np.int16) for k, p in enumerate(parts)]
                                  or [np.zeros(0, np.int16)])
-        keep = foreground.inside_volume(points, params.volume)
-        floor = self.floor
-        if floor is None and params.floor == "auto" and not self.backgrounds and len(points):
-            floor = foreground.detect_floor(points, self._up(), seed=params.seed)
-        keep &= foreground.above_floor(points, floor, params.floor_margin)
-        if keep.sum() > params.target_points:
+        index = np.flatnonzero(self._in_volume_above_floor(points))
+        if len(index) > params.target_points:           # subsample (paper: 2,000-4,000 per frame)
             rng = np.random.default_rng((params.seed, i))
-            keep = np.sort(rng.choice(np.flatnonzero(keep), params.target_points, replace=False))
-        points, colours, sources = points[keep], colours[keep], sources[keep]
+            index = np.sort(rng.choice(index, params.target_points, replace=False))
+        points, colours, sources = points[index], colours[index], sources[index]
         starts = np.cumsum([0] + [len(p[0]) for p in parts])
-        index = np.flatnonzero(keep) if keep.dtype == bool else keep
         normals = np.zeros((len(points), 3))      # only for the points kept: the costly part
         for k, part in enumerate(parts):
             mine = sources == k
@@ -259,6 +254,15 @@ class Extractor:
         return Observations(frame=i, points=points.astype(np.float64), colours=colours.astype(np.uint8),
                             source_pair=sources, sources=list(self.sources), rays=rays, flags=flags,
                             normals=normals.astype(np.float64))
+
+    def _in_volume_above_floor(self, points):
+        """Boolean (N,): inside the working volume and above the floor (found per frame when
+        there is no background model to find it in)."""
+        params, floor = self.params, self.floor
+        keep = foreground.inside_volume(points, params.volume)
+        if floor is None and params.floor == "auto" and not self.backgrounds and keep.any():
+            floor = foreground.detect_floor(points[keep], self._up(), seed=params.seed)
+        return keep & foreground.above_floor(points, floor, params.floor_margin)
 
     def _pair_points(self, pair, left, right, mask):
         """Foreground world points, RGB colours and normals of one stereo pair in one frame."""

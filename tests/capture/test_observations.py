@@ -181,3 +181,10 @@ def test_three_cameras_merge_three_pairs(tmp_path):
         assert mine.sum() > 300, obs.sources[k]
         assert np.mean(_depth_error(obs, depth)[mine] < 0.03) > 0.95, obs.sources[k]
     assert set(obs.rays) == {"left", "right", "right2"}
+
+
+def test_without_background_model_the_volume_still_selects(tmp_path):
+    depth = capture_bench.synthetic_sequence(str(tmp_path), 320, 240, 4, plate=False)   # too short a median
+    obs = observations.frame_observations(sequence.open(tmp_path), 2, PARAMS, cache=False)
+    assert "no_background_model" in obs.flags and "no_silhouettes" in obs.flags and not obs.rays
+    assert len(obs.points) > 1000 and np.mean(_depth_error(obs, depth) < 0.03) > 0.95
