@@ -1,0 +1,94 @@
+"""`mocap.fit`: the global fit (solver.fit, §3.1 "Fitting") over the tracked frames.
+
+Uses the states `mocap.track` stored on the armature; the DETAILED (shape) model is fitted
+(skeleton + shape parameters shared, poses per frame); then the armature is rebuilt with the
+fitted bone lengths, the body switches to the DETAILED model's metaballs with the fitted
+sizes, and every keyframe is rewritten from the fitted states.
+"""
+
+import bpy
+
+from .common import MocapError, fail, require_armature
+
+
+class MOCAP_OT_fit(bpy.types.Operator):
+    """Fit the body (bone lengths, metaball sizes) and the poses to all tracked frames at once"""
+
+    bl_idname = "mocap.fit"
+    bl_label = "Fit Body"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        from ..scene import build
+        from .common import armature_of
+
+        return build.stored_states(armature_of(context.scene)) is not None
+
+    def execute(self, context):
+        import numpy as np
+
+        from .. import pipeline
+        from ..capture import observations
+        from ..scene import build
+        from ..solver import body, fit
+        from .common import open_sequence
+
+        scene = context.scene
+        settings = scene.mocap.fit
+        try:
+            arm = require_armature(scene)
+            stored = build.stored_states(arm)
+            if stored is None:
+                raise MocapError("no tracked frames: run Track (mocap.track) first")
+            level, indices, S, status = stored
+            seq = open_sequence(scene.mocap.sequence.directory)
+            source = body.default_body(level)
+            shape = body.default_body("shape")
+            states = [x if source is shape else fit.transfer_state(source, shape, x) for x in S]
+            rng = np.random.default_rng(0)
+            obs = [pipeline._subsample(pipeline.solver_observations(observations.frame_observations(seq, i)),
+                                       settings.points_per_frame, rng) for i in indices]
+            wm = context.window_manager
+            wm.progress_begin(0.0, 1.0)
+            try:
+                options = fit.FitOptions(max_iterations=settings.iterations, velocity=settings.smoothness,
+                                         acceleration=settings.smoothness)
+                result = fit.fit_sequence(shape, obs, states, options,
+                                          progress=lambda f, msg="": wm.progress_update(f))
+            finally:
+                wm.progress_end()
+            fitted = [np.asarray(x, float) for x in result.states]
+            arm = build.build_armature(shape, fitted[0], scene=scene, name=arm.name, level="shape")
+            build.build_body(arm, shape, fitted[0], scene=scene)
+            build.write_states(arm, shape, [build.scene_frame(i) for i in indices], fitted)
+            names = {v: k for k, v in build.STATUS_CODES.items()}
+            build.store_states(arm, shape, indices, fitted, level="shape")
+            arm["mocap_status"] = list(status)
+            arm["mocap_init_state"] = fitted[0].tolist()
+            build.set_markers(scene, indices, [names.get(int(c), "lost") for c in status])
+            scene.frame_set(build.scene_frame(indices[0]))
+        except MocapError as err:
+            return fail(self, err)
+        settings.fitted = True
+        settings.status = result.status.name
+        settings.cost, settings.initial_cost = float(result.cost), float(result.initial_cost)
+        scene.mocap.body.model, scene.mocap.body.level = "DETAILED", "shape"
+        self.report({'INFO'}, f"fitted {len(indices)} frames: cost {result.initial_cost:.4g} -> "
+                              f"{result.cost:.4g} ({result.status.name}, {result.iterations} iterations)")
+        return {'FINISHED'}
+
+
+classes = (
+    MOCAP_OT_fit,
+)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
