@@ -149,12 +149,16 @@ class Extractor:
                 if cam not in rig.names:
                     raise InputError(f"stereo pair {a}-{b}: no camera {cam!r} in the calibration "
                                      f"({', '.join(rig.names)})", path=seq.calibration_files[0])
+        self.backgrounds = self._background_images()
         self.pairs = []
         for a, b in names:
-            depth_range = params.depth_range or stereo.depth_range_of([rig[a], rig[b]], params.volume)
-            self.pairs.append(stereo.rectify_pair(rig[a], rig[b], depth_range, params.block_size))
+            near, far = params.depth_range or stereo.depth_range_of([rig[a], rig[b]], params.volume)
+            if a not in seq.masks and a not in self.backgrounds:
+                # no person mask: the scene behind the volume is matched too (disparities down to
+                # 0), else SGBM aliases it into the volume's disparity range
+                far = np.inf
+            self.pairs.append(stereo.rectify_pair(rig[a], rig[b], (near, far), params.block_size))
         self.sources = [p.name for p in self.pairs] + [f"depth:{cam}" for cam in seq.depths]
-        self.backgrounds = self._background_images()
         self.background_disparity, background_points = self._background_stereo()
         self.floor = self._floor(background_points)
         self._pixels = {}

@@ -70,7 +70,7 @@ def sgbm_parameters(width, d_min, d_max, channels=3, block_size=None):
 
 
 def compute_disparity(matcher, left, right, pad=0):
-    """SGBM disparity of the left image in pixels (float32), NaN where invalid.
+    """SGBM disparity of the left image in pixels (float32), NaN where invalid or zero.
 
     SGBM leaves the first minDisparity + numDisparities columns without disparity; `pad`
     black columns added on the left give disparities to as many of them (their matches are
@@ -81,7 +81,7 @@ def compute_disparity(matcher, left, right, pad=0):
                        for a in (left, right))
     raw = matcher.compute(left, right)[:, pad:]
     disparity = raw.astype(np.float32) * (1.0 / 16.0)
-    disparity[raw < (matcher.getMinDisparity() * 16)] = np.nan
+    disparity[(raw < (matcher.getMinDisparity() * 16)) | (raw <= 0)] = np.nan     # 0: at infinity
     return disparity
 
 
