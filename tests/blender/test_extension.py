@@ -35,7 +35,7 @@ def test_manifest_wheels_cover_every_platform_without_numpy():
         for platform in package.wheel_platforms(name):
             by_platform[platform].add(name.split("-")[0])
     for platform, names in by_platform.items():
-        assert names == {"numba", "llvmlite", "scipy", "opencv_python_headless"}, platform
+        assert names == {"numba", "llvmlite", "scipy", "opencv_python_headless", "PyMCubes"}, platform
     # The same pins as the development/test environment.
     pins = dict(line.split("==") for line in (ROOT / "requirements.txt").read_text().split()
                 if "==" in line)
@@ -60,7 +60,7 @@ def test_built_zip_validates_and_excludes_development_files(linux_zip):
     for excluded in ("tests/", "bench/", "tools/", ".venv/", ".git/", ".ci/", "mocap"):
         assert not any(n == excluded or n.startswith(excluded) for n in names), excluded
     wheels = sorted(n for n in names if n.endswith(".whl"))
-    assert len(wheels) == 4 and all("x86_64" in w for w in wheels)
+    assert len(wheels) == 5 and all("x86_64" in w for w in wheels)
 
 
 def test_zip_installs_enables_and_disables_twice_leaving_nothing(linux_zip, tmp_path):
@@ -86,7 +86,7 @@ def test_zip_installs_enables_and_disables_twice_leaving_nothing(linux_zip, tmp_
         assert off["registered"] == [] and off["classes"] == [] and off["handlers"] == []
         assert not off["scene_property"]
     bundled = " ".join(report["bundled_site_packages"])
-    for name in ("numba", "llvmlite", "scipy", "cv2"):
+    for name in ("numba", "llvmlite", "scipy", "cv2", "mcubes"):
         assert name in bundled
     assert "numpy" not in report["bundled_site_packages"]
     for module, path in report["imported_from"].items():
