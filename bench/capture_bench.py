@@ -86,15 +86,16 @@ def _time_resolution(width, height, n_frames):
         params = observations.Params(volume=VOLUME)
         extractor = observations.extractor(seq, params)       # once per sequence, not timed per frame
         extractor.frame(0)                                    # warm-up
-        times, decode, counts, errors = [], [], [], []
+        times, cpu, decode, counts, errors = [], [], [], [], []
         for i in range(n_frames):
             start = time.perf_counter()
             for cam in seq.cameras:
                 seq.image(cam, i)
             decode.append(time.perf_counter() - start)
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             obs = extractor.frame(i)
             times.append(time.perf_counter() - start)
+            cpu.append(time.process_time() - start_cpu)
             counts.append(len(obs.points))
             if len(obs.points):
                 errors.append(float(np.median(np.abs(obs.points[:, 2] - true_depth))))
@@ -102,6 +103,7 @@ def _time_resolution(width, height, n_frames):
         decode_ms = 1000 * float(np.median(decode))
         return {"ms_per_frame": round(ms, 2), "frames_per_second": round(1000 / ms, 1),
                 "of_which_png_decoding_ms": round(decode_ms, 2),
+                "cpu_ms_per_frame": round(1000 * float(np.median(cpu)), 2),
                 "without_decoding_frames_per_second": round(1000 / max(ms - decode_ms, 1e-3), 1),
                 "points_per_frame": int(np.median(counts)),
                 "median_depth_error_m": round(float(np.median(errors)), 4) if errors else None,
@@ -116,10 +118,13 @@ def run(quick=False):
 
     `ms_per_frame` is the whole per-frame path from the PNG files (two images, decoded) to the
     subsampled foreground points and silhouette rays; `of_which_png_decoding_ms` is the time
-    reading the two images alone takes.  Wall-clock medians: other load on the machine shows.
+    reading the two images alone takes.  Wall-clock medians: other load on the machine shows;
+    `cpu_ms_per_frame` (this process, all threads) does not, and bounds the unloaded time from
+    below by cpu_ms / threads.  `load_average` is the 1-minute load when the run started.
     """
     n_frames = 4 if quick else 12
-    result = {"threads": cv2.getNumThreads(), "frames": n_frames}
+    result = {"threads": cv2.getNumThreads(), "frames": n_frames,
+              "load_average": round(os.getloadavg()[0], 2)}
     for width, height in RESOLUTIONS[:1] if quick else RESOLUTIONS:
         result[f"{width}x{height}"] = _time_resolution(width, height, n_frames)
     result["target_768x288_fps"] = 20
