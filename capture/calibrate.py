@@ -177,7 +177,7 @@ def calibrate(images, board, names=("left", "right"), progress=None):
                                    f"{n}; need 3 or more", path=images)
         rms, K, dist, _, _ = cv2.calibrateCamera([d[0] for d in used], [d[1] for d in used], sizes[n],
                                                  None, None)
-        intrinsics[n] = (K, dist.ravel(), rms)
+        intrinsics[n] = (K, dist.ravel(), float(rms))
     call(progress, 0.8, "stereo")
     cameras = [calibration.Camera(names[0], sizes[names[0]], intrinsics[names[0]][0],
                                   intrinsics[names[0]][1], np.eye(3), np.zeros(3))]
@@ -185,7 +185,7 @@ def calibrate(images, board, names=("left", "right"), progress=None):
     for n in names[1:]:
         K0, D0 = cameras[0].K, cameras[0].dist
         K1, D1, _ = intrinsics[n]
-        obj, pts0, pts1 = _common_views(detections[names[0]], detections[n])
+        obj, pts0, pts1 = _common_views(detections[names[0]], detections[n], chessboard=not board.dictionary)
         if len(obj) < 3:
             raise CalibrationError(f"{images}: cameras {names[0]} and {n} see the board together in only "
                                    f"{len(obj)} view(s); need 3 or more", path=images)
@@ -200,15 +200,22 @@ def calibrate(images, board, names=("left", "right"), progress=None):
     metadata = {"error": max(errors.values()), "board": f"{board.cols}x{board.rows}", "square": board.square,
                 "views": n_views, "created_by": "metaball_mocap calibrate"}
     metadata.update({f"error_{names[0]}_{n}": e for n, e in errors.items()})
+    metadata.update({f"error_intrinsics_{n}": intrinsics[n][2] for n in names})
     return calibration.Rig(cameras, metadata)
 
 
-def _common_views(a, b):
-    """Object and image points of the corners both cameras detected, view by view."""
+def _common_views(a, b, chessboard=True):
+    """Object and image points of the corners both cameras detected, view by view.
+
+    A chessboard's corners are found in one of two opposite orders; when the two cameras
+    disagree (first-to-last corner pointing opposite ways), the second view is reversed.
+    """
     obj, pa, pb = [], [], []
     for da, db in zip(a, b, strict=True):
         if da is None or db is None:
             continue
+        if chessboard and (da[1][-1] - da[1][0]) @ (db[1][-1] - db[1][0]) < 0:
+            db = (db[0], db[1][::-1].copy(), db[2])
         common, ia, ib = np.intersect1d(da[2], db[2], return_indices=True)
         if len(common) < 6:
             continue

@@ -99,3 +99,13 @@ def test_three_camera_rig(tmp_path, rng):
     assert rig.names == ["a", "b", "c"] and rig.metadata["error"] < 0.5
     for name, centre in centres.items():
         np.testing.assert_allclose(rig[name].center, centre, atol=0.01)
+
+
+def test_chessboard_corner_order_is_made_consistent(opencv_data):
+    board = calibrate.Board()
+    left, right = (calibrate.detect(cv2.imread(os.path.join(opencv_data, f"{cam}03.jpg"), 0), board)
+                   for cam in ("left", "right"))
+    flipped = (right[0], right[1][::-1].copy(), right[2])         # found from the other end
+    _, _, straight = calibrate._common_views([left], [right])
+    _, _, fixed = calibrate._common_views([left], [flipped])
+    np.testing.assert_array_equal(straight[0], fixed[0])
