@@ -43,7 +43,7 @@ BONES = (
 @dataclass
 class Options:
     frames: str = ""  # "A:B" (B exclusive); empty: all
-    init_file: str = ""  # default: SEQ/init.json when present, else automatic
+    init_file: str = ""  # "": SEQ/init.json when present, else automatic; "auto": automatic
     fit: bool = True  # the global fit after tracking
     fit_iterations: int = 20
     fit_points: int = 1500  # points per frame used by the fit (subsampled)
@@ -112,8 +112,11 @@ def _subsample(observations, n, rng):
 
 
 def initial_state(model, seq, frame_obs, init_path, warnings):
-    """Start state at the first frame: from the init file (clicks / 3-D joints: rough skeleton
-    scale and posture, §3.1), or automatic for a subject who starts upright."""
+    """Start state: from the init file (clicks / 3-D joints: rough skeleton scale and
+    posture, §3.1) at the file's frame, or automatic at the first frame for a subject who
+    starts upright.  `frame_obs`: solver Observations of the tracked frames, first first.
+    Returns (state, info) with info["frame"] the sequence frame the state belongs to (None:
+    the first tracked frame)."""
     from .capture import init_file
     from .solver import joint_fit
     from .solver.state import StateLayout
@@ -128,16 +131,17 @@ def initial_state(model, seq, frame_obs, init_path, warnings):
             x, rms = joint_fit.fit_pose_to_joints(model, x0, init.joints, free=free, init_root=True)
             return x, {
                 "method": "file",
+                "frame": init.frame,
                 "path": init_path,
                 "joints": sorted(init.joints),
                 "residual_m": float(rms),
             }
-    return automatic_state(model, frame_obs), {"method": "automatic"}
+    return automatic_state(model, frame_obs), {"method": "automatic", "frame": None}
 
 
-def automatic_state(model, observations, yaws=8):
+def automatic_candidates(model, observations, yaws=8):
     """Upright subject: root over the cloud's centre, skeleton scaled to the cloud's height,
-    the best of `yaws` facing directions after a pose fit (smallest residual)."""
+    `yaws` facing directions each refined by a pose fit; returns [(score, state)] best first."""
     from .solver import lm, track
     from .solver.kinematics import named_joint_positions
     from .solver.state import StateLayout
@@ -146,7 +150,7 @@ def automatic_state(model, observations, yaws=8):
     x0 = layout.default_state()
     P = observations.points
     if P.shape[0] < 50:
-        return x0
+        return [(np.inf, x0)]
     lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
     joints = named_joint_positions(model, x0, layout)
     model_height = joints[:, 2].max() - joints[:, 2].min()
@@ -160,16 +164,45 @@ def automatic_state(model, observations, yaws=8):
     centre = np.median(P, axis=0)
     x0[0:2] += centre[:2] - pelvis[:2]
     x0[2] += (lo[2] + 0.53 * height) - pelvis[2]
-    best, best_score = x0, np.inf
+    candidates = []
     for k in range(yaws):
         x = x0.copy()
         x[3] = -np.pi + 2 * np.pi * k / yaws
         x = np.clip(x, layout.lower, layout.upper)
         result = lm.solve(model, observations, x, "pose")
-        score = track.frame_score(result, 0.15)[0]
-        if score < best_score:
-            best, best_score = result.x, score
-    return best
+        candidates.append((track.frame_score(result, 0.15)[0], result.x))
+    return sorted(candidates, key=lambda c: c[0])
+
+
+def facing(x):
+    """The subject's forward direction (world, horizontal) at state x: the model faces -Y at
+    zero root rotation, and the root's first rotation is about the world Z axis."""
+    return np.array([np.sin(x[3]), -np.cos(x[3])])
+
+
+def automatic_state(model, observations, lookahead=6):
+    """Automatic initialisation (§3.1 without clicks) from the first frames: the best facing
+    directions of frame 0, each tracked over the next frames; front/back is the ambiguity a
+    single frame leaves (a silhouette seen from the side looks alike either way), so the
+    candidate kept explains the frames best and, for a subject who walks, faces the way it
+    moves.  `observations`: solver Observations of the first frames (frame 0 first)."""
+    from .solver import track
+
+    candidates = automatic_candidates(model, observations[0])
+    best_score = candidates[0][0]
+    # the best facing direction and every other that fits frame 0 almost as well
+    close = [c for c in candidates if c[0] <= 1.5 * best_score + 1e-12][:4]
+    trials = []
+    for _score, x in close:
+        results = track.track(model, list(enumerate(observations[:lookahead])), x)
+        score = float(np.mean([r.score for r in results]))
+        moved = results[-1].state[:2] - results[0].state[:2]
+        forward = float(facing(results[0].state) @ moved) if np.linalg.norm(moved) > 0.15 else 0.0
+        trials.append((score, forward, x))
+    best = min(t[0] for t in trials)
+    # among the candidates that explain the data about as well, prefer walking forwards
+    plausible = [t for t in trials if t[0] <= 1.2 * best + 1e-12]
+    return max(plausible, key=lambda t: (t[1] >= 0, -t[0]))[2]
 
 
 # ----------------------------------------------------------------------------- run
@@ -203,12 +236,23 @@ def run(sequence_dir, options=None, progress=None):
             warnings.append(f"frame {c.frame}: {', '.join(c.flags)}")
 
     tracking_model = body.default_body("tracking")
-    init_path = o.init_file or (seq.init_path if seq.init_path and os.path.isfile(seq.init_path) else "")
+    if o.init_file == "auto":
+        init_path = ""
+    else:
+        init_path = o.init_file or (seq.init_path if seq.init_path and os.path.isfile(seq.init_path) else "")
     t1 = time.perf_counter()
-    start, init_info = initial_state(tracking_model, seq, observations[0], init_path, warnings)
-    tracks = track.track(
-        tracking_model, list(zip(frames, observations, strict=True)), start, progress=stage("track")
-    )
+    start, init_info = initial_state(tracking_model, seq, observations, init_path, warnings)
+    pairs = list(zip(frames, observations, strict=True))
+    at = frames.index(init_info["frame"]) if init_info.get("frame") in frames else 0
+    if init_info.get("frame") is not None and init_info["frame"] not in frames:
+        warnings.append(
+            f"{init_path}: the initialisation is of frame {init_info['frame']}, outside the "
+            f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
+        )
+    # from the initialised frame forwards, then backwards to the first frame
+    forward = track.track(tracking_model, pairs[at:], start, progress=stage("track"))
+    backward = track.track(tracking_model, pairs[:at][::-1], start) if at else []
+    tracks = backward[::-1] + forward
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
     result = Result(
         sequence=str(sequence_dir),
