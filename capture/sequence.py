@@ -17,6 +17,7 @@ before anything is computed, and raises `InputError` naming the offending file.
 import glob
 import io
 import os
+import re
 from dataclasses import dataclass, field
 
 import cv2
@@ -63,8 +64,13 @@ def read_image(path, gray=False, unchanged=False):
 
 
 def _files(folder, extensions):
-    return sorted(p for p in glob.glob(os.path.join(glob.escape(folder), "*"))
-                  if p.lower().endswith(extensions) and os.path.isfile(p))
+    """Files of `folder` with these extensions in natural order (frame2 before frame10)."""
+    return sorted((p for p in glob.glob(os.path.join(glob.escape(folder), "*"))
+                   if p.lower().endswith(extensions) and os.path.isfile(p)), key=_natural)
+
+
+def _natural(path):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", os.path.basename(path))]
 
 
 # ----------------------------------------------------------------------------- video
@@ -120,7 +126,7 @@ class _Video:
 
 @dataclass(eq=False)
 class Sequence:
-    """Frames of every calibrated camera.  Frame i of a camera is its i-th file in sorted order."""
+    """Frames of every calibrated camera.  Frame i of a camera is its i-th file in (natural) sorted order."""
 
     path: str
     rig: calibration.Rig

@@ -144,3 +144,15 @@ def test_video_sequence_gives_points(synthetic_seq, ext, codec):
     _to_videos(path, ext=ext, codec=codec)
     obs = observations.frame_observations(sequence.open(path), 3, observations.Params(volume=VOLUME))
     assert len(obs.points) > 1000 and np.mean(np.abs(obs.points[:, 2] - depth) < 0.03) > 0.95
+
+
+def test_frames_in_natural_order(synthetic_seq):
+    path, _ = synthetic_seq
+    for cam in ("left", "right"):
+        for p in sorted((path / "images" / cam).glob("*.png")):
+            p.rename(p.with_name(f"frame{int(p.stem)}.png"))            # frame0 .. frame7, unpadded
+    (path / "images" / "left" / "frame7.png").rename(path / "images" / "left" / "frame10.png")
+    (path / "images" / "right" / "frame7.png").rename(path / "images" / "right" / "frame10.png")
+    seq = sequence.open(path)
+    names = [os.path.basename(p) for p in seq.images["left"]]
+    assert names[-3:] == ["frame5.png", "frame6.png", "frame10.png"]
