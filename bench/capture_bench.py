@@ -130,3 +130,51 @@ def run(quick=False):
     result["target_768x288_fps"] = 20
     result["meets_target"] = result["768x288"]["frames_per_second"] >= 20
     return result
+
+
+def evaluate(seq_dir, frames=None):
+    """Accuracy of the stereo points on a rendered sequence with ground truth (``./mocap synth``):
+    rendered depth maps and masks of every camera give the true visible surface.
+
+    Runs the pipeline three ways: with the given masks, with background subtraction against the
+    clean plate (masks and depth hidden), and with the median background (no clean plate
+    either).  Returns, per way, the median distance (m) of the stereo points to the true
+    surface and the fraction within 3 cm.  Manual use (not part of `run`):
+    ``python -c "from metaball_mocap.bench import capture_bench as b; print(b.evaluate('SEQ'))"``
+    """
+    from scipy.spatial import cKDTree
+
+    from ..capture import observations, sequence
+
+    truth = sequence.open(seq_dir)
+    frames = range(len(truth)) if frames is None else frames
+
+    def surface(i):
+        points = []
+        for cam in truth.cameras:
+            camera, depth, mask = truth.rig[cam], truth.depth(cam, i), truth.mask(cam, i)
+            v, u = np.nonzero(mask & (depth > 0))
+            xy = camera.normalized(np.column_stack([u, v]))
+            points.append((np.column_stack([xy * depth[v, u, None], depth[v, u]]) - camera.t) @ camera.R)
+        return cKDTree(np.concatenate(points))
+
+    trees = {i: surface(i) for i in frames}
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        hidden = {"given_masks": (), "clean_plate": ("masks", "depth"),
+                  "median_background": ("masks", "depth", "background")}
+        for way, folders in hidden.items():
+            where = seq_dir
+            if folders:
+                where = os.path.join(tmp, way)
+                shutil.copytree(seq_dir, where, ignore=shutil.ignore_patterns(".cache", *folders))
+            seq = sequence.open(where)
+            distances = []
+            for i in frames:
+                obs = observations.frame_observations(seq, i, cache=False)
+                is_stereo = np.array([not s.startswith("depth:") for s in obs.sources], bool)
+                distances.append(trees[i].query(obs.points[is_stereo[obs.source_pair]])[0])
+            d = np.concatenate(distances)
+            results[way] = {"points": int(len(d)), "median_m": round(float(np.median(d)), 4),
+                            "within_3cm": round(float(np.mean(d < 0.03)), 3)}
+    return results
