@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..errors import CalibrationError
+
 DEFAULT_DEPTH_RANGE = (1.0, 8.0)       # metres, when neither a depth range nor a volume is given
 
 
@@ -21,7 +23,8 @@ def choose_pairs(rig, max_angle=40.0, names=None):
 
     `names` overrides the choice.  Otherwise every two cameras whose viewing directions are
     within `max_angle` degrees and whose baseline is non-zero and mostly horizontal in the
-    first camera's image (SGBM matches along rows) form a pair, ordered left to right.
+    first camera's image (SGBM matches along rows) form a pair, ordered left to right; a
+    fisheye and a pinhole camera do not.
     """
     if names is not None:
         return [(str(a), str(b)) for a, b in names]
@@ -29,7 +32,7 @@ def choose_pairs(rig, max_angle=40.0, names=None):
     for a, b in itertools.combinations(rig.cameras, 2):
         angle = math.degrees(math.acos(np.clip(a.axis @ b.axis, -1.0, 1.0)))
         baseline = b.center - a.center
-        if angle > max_angle or np.linalg.norm(baseline) < 1e-3:
+        if angle > max_angle or np.linalg.norm(baseline) < 1e-3 or a.fisheye != b.fisheye:
             continue
         across, down = a.R[0] @ baseline, a.R[1] @ baseline
         if abs(across) < abs(down):
@@ -137,24 +140,21 @@ def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, 
         init = cv2.fisheye.initUndistortRectifyMap
         m1 = init(left.K, left.dist.reshape(4, 1), R1, P1, size, cv2.CV_16SC2)
         m2 = init(right.K, right.dist.reshape(4, 1), R2, P2, size, cv2.CV_16SC2)
-    else:
-        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, _pinhole(left), right.K, _pinhole(right), size,
+    elif not left.fisheye and not right.fisheye:
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, size,
                                                     R, T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY,
                                                     alpha=alpha)
-        m1 = cv2.initUndistortRectifyMap(left.K, _pinhole(left), R1, P1, size, cv2.CV_16SC2)
-        m2 = cv2.initUndistortRectifyMap(right.K, _pinhole(right), R2, P2, size, cv2.CV_16SC2)
+        m1 = cv2.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_16SC2)
+        m2 = cv2.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_16SC2)
+    else:
+        raise CalibrationError(f"stereo pair {left.name}-{right.name}: cannot pair a fisheye with a "
+                               "pinhole camera")
     focal, baseline = float(P1[0, 0]), float(np.linalg.norm(T))
     parameters = matcher_parameters(size[0], focal, baseline, depth_range, block_size=block_size)
     matcher = cv2.StereoSGBM_create(**parameters)
     return Pair(name=f"{left.name}-{right.name}", left=left, right=right, size=size,
                 maps=(m1[0], m1[1], m2[0], m2[1]), Q=Q, to_world=left.R.T @ R1.T, matcher=matcher,
                 parameters=parameters)
-
-
-def _pinhole(camera):
-    if camera.fisheye:
-        raise ValueError(f"camera {camera.name}: cannot pair a fisheye with a pinhole camera")
-    return camera.dist
 
 
 def depth_range_of(cameras, volume):
