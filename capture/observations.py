@@ -301,11 +301,12 @@ class Extractor:
     def _cropped_disparity(pair, left_rect, right_rect, mask_rect, rows):
         """SGBM on the bounding box of the mask only (plus the search range), NaN elsewhere.
 
-        Rows are independent after rectification, and left pixel x matches right pixels
-        x - d with d in [minDisparity, minDisparity + numDisparities), so the crop keeps
-        every match of the masked pixels.  SGBM gives no disparity in the first
-        minDisparity + numDisparities columns of its input: when the mask comes that close
-        to the image's left edge, the crop is padded on the left instead.
+        After rectification left pixel (x, y) matches right pixels (x - d, y) with d in
+        [minDisparity, minDisparity + numDisparities), so the crop keeps every match of the
+        masked pixels (the row margin keeps SGBM's vertical smoothing paths around them).
+        SGBM gives no disparity in the first minDisparity + numDisparities columns of its
+        input: when the mask comes that close to the image's left edge, the crop is padded on
+        the left instead.
         """
         h, w = mask_rect.shape
         cols = np.flatnonzero(mask_rect.any(axis=0))
