@@ -188,3 +188,19 @@ def test_without_background_model_the_volume_still_selects(tmp_path):
     obs = observations.frame_observations(sequence.open(tmp_path), 2, PARAMS, cache=False)
     assert "no_background_model" in obs.flags and "no_silhouettes" in obs.flags and not obs.rays
     assert len(obs.points) > 1000 and np.mean(_depth_error(obs, depth) < 0.03) > 0.95
+
+
+def test_points_command_line(synthetic_seq, tmp_path):
+    import subprocess
+    import sys
+
+    path, _ = synthetic_seq
+    root = os.path.join(os.path.dirname(__file__), "..", "..")
+    command = [sys.executable, "-m", "metaball_mocap.cli", "points", str(path), "--out", str(tmp_path / "o"),
+               "--frames", "0:2", "--quiet"]
+    run = subprocess.run(command, capture_output=True, text=True, cwd=root)
+    assert run.returncode == 0, run.stderr
+    assert sorted(os.listdir(tmp_path / "o" / "points")) == ["000000.ply", "000001.ply"]
+    shutil.rmtree(path / "images" / "right")
+    run = subprocess.run(command, capture_output=True, text=True, cwd=root)
+    assert run.returncode == 2 and "missing camera folder" in run.stderr and "right" in run.stderr
