@@ -500,6 +500,7 @@ def save_results(result, out_dir):
 
     Returns {name: path}.  The current file's scenes are left as they were (a new scene is
     made, saved with `bpy.ops.wm.save_as_mainfile(copy=True)`, then removed)."""
+    import contextlib
     import os
 
     from . import export
@@ -511,15 +512,16 @@ def save_results(result, out_dir):
     paths = {}
     try:
         if window is not None:
-            window.scene = scene
-        with bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0]):
+            window.scene = scene      # exporters and save read the window's scene
+            override = contextlib.nullcontext()
+        else:
+            override = bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0])
+        with override:
             arm = result_to_scene(result, scene)
-            meshes = ()
-            for name, ext in (("result.glb", ".glb"), ("result.fbx", ".fbx")):
+            for name in ("result.glb", "result.fbx"):
                 path = os.path.join(out_dir, name)
-                export.export_animation(path, arm, meshes, scene=scene)
+                export.export_animation(path, arm, (), scene=scene)
                 paths[name] = path
-                del ext
             blend = os.path.join(out_dir, "result.blend")
             bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
             paths["result.blend"] = blend
