@@ -149,3 +149,24 @@ def test_a_bone_rotation_the_joint_cannot_make_is_projected(blender):
     assert abs(back[layout.index("l_elbow.rz")] + 0.8) < 0.05
     assert np.allclose(back[:model.n_dof][np.arange(model.n_dof) != layout.index("l_elbow.rz")],
                        x[:model.n_dof][np.arange(model.n_dof) != layout.index("l_elbow.rz")], atol=1e-6)
+
+
+def test_markers_replace_only_their_own(blender):
+    from metaball_mocap.scene import build
+
+    scene = blender.context.scene
+    scene.timeline_markers.new("user marker", frame=7)
+    build.set_markers(scene, [0, 1, 2, 3], ["tracked", "lost", "recovered", "lost"])
+    assert sorted((m.name, m.frame) for m in scene.timeline_markers) == [
+        ("lost 1", 2), ("lost 3", 4), ("recovered 2", 3), ("user marker", 7)]
+    build.set_markers(scene, [0, 1], ["lost", "tracked"])
+    assert sorted(m.name for m in scene.timeline_markers) == ["lost 0", "user marker"]
+
+
+def test_undo_push_is_not_available_headless_but_operators_declare_undo(blender):
+    """bpy.ops.ed.undo needs a window with a screen (not in background mode): check the
+    operators ask for an undo step instead."""
+    bpy = blender
+    for idname in ("import_sequence", "create_body", "track", "fit", "export"):
+        op = getattr(bpy.types, f"MOCAP_OT_{idname}")
+        assert {"REGISTER", "UNDO"} <= set(op.bl_options), idname

@@ -78,8 +78,10 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
     first = _snapshot(bpy)
     assert bpy.ops.mocap.create_body(model='SIMPLE') == {'FINISHED'}
     assert _snapshot(bpy) == first
+    assert len(bpy.data.armatures) == 1                 # no orphan data left by the replacement
     tracking = body.default_body("tracking")
     assert sum(1 for o in collection.objects_of("body") if o.type == 'META') == tracking.n_primitives
+    assert len(bpy.data.metaballs) == tracking.n_primitives
     assert "file" in scene.mocap.body.init_method                  # the sequence's init.json
     arm = collection.objects_of("armature")[0]
     assert len(arm.data.bones) == len(tracking.articulations)
@@ -114,6 +116,7 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
     shape = body.default_body("shape")
     assert arm["mocap_level"] == "shape"
     assert sum(1 for o in collection.objects_of("body") if o.type == 'META') == shape.n_primitives
+    assert len(bpy.data.metaballs) == shape.n_primitives and len(bpy.data.armatures) == 1
     assert any(abs(b.length - lengths[b.name]) > 1e-5 for b in arm.data.bones)
     counts = animation.keyframe_counts(arm.animation_data.action, arm)
     assert set(counts.values()) == {FRAMES}
