@@ -251,30 +251,69 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
 
 
 def _held_dofs(model, names):
-    return np.array([k for k, n in enumerate(model.dof_names) if n in names], np.int64)
+    """DoF indices whose name or articulation is listed in `names`."""
+    return np.array([k for k, n in enumerate(model.dof_names) if n in names or n.split(".")[0] in names],
+                    np.int64)
+
+
+def fit_score(result, cap):
+    """RMS over the points of the first-order distance |r| / |grad r| to their part's skin,
+    truncated at `cap` (rejected points count as `cap`): comparable between solutions."""
+    ev = result.evaluation
+    if ev is None or ev.point_part.size == 0:
+        return np.inf
+    d = np.minimum(ev.stats["point_skin_distance"], cap)
+    return float(np.sqrt(np.mean(d * d)))
 
 
 def solve(model, observations, state, free="pose", options=None, progress=None):
-    """Fit `model` to one frame's observations from full state `state`.
+    """Fit `model` to one frame's observations from full state `state` (with
+    `options.restarts`, also from perturbed copies of the best solution; the best fit_score wins).
 
     observations: an Observations (make_observations) or an [n, 3] array of points.
     free: "pose" (tracking), "fit" (pose + skeleton + shape), or any StateLayout.select input.
     Returns a Result; never raises for bad data (status NO_OBSERVATIONS / MAX_ITERATIONS).
     """
+    options = options or Options()
+    best = _solve_once(model, observations, state, free, options, progress)
+    if options.restarts <= 0 or best.status == Status.NO_OBSERVATIONS:
+        return best
+    score = fit_score(best, options.score_cap)
+    rng = np.random.default_rng(0)
+    n_dof = model.n_dof
+    for _ in range(options.restarts):
+        if score <= options.restart_tolerance:
+            break
+        start = best.x.copy()
+        start[3:n_dof] += np.deg2rad(rng.uniform(-options.restart_degrees, options.restart_degrees, n_dof - 3))
+        again = _solve_once(model, observations, start, free, options, None)
+        s = fit_score(again, options.score_cap)
+        if again.status != Status.NO_OBSERVATIONS and s < score:
+            again.iterations += best.iterations
+            best, score = again, s
+    return best
+
+
+def _solve_once(model, observations, state, free, options, progress):
+    """Coarse stages then the Eq. 15/16 stage from `state`."""
     if not isinstance(observations, Observations):
         observations = make_observations(points=observations)
-    options = options or Options()
     problem = Problem(model, observations, free, options)
     iterations = evaluations = 0
     schedule = options.coarse_schedule if options.coarse_iterations > 0 else ()
-    held = problem.free[np.isin(problem.free, _held_dofs(model, options.coarse_hold))]
-    held_problem = Problem(model, observations, np.setdiff1d(problem.free, held), options) if held.size else None
+    stage_problems = []
+    for stage in range(len(schedule)):
+        names = options.coarse_hold[stage] if stage < len(options.coarse_hold) else ()
+        held = _held_dofs(model, names)
+        keep = np.setdiff1d(problem.free, held)
+        stage_problems.append(Problem(model, observations, keep, options) if keep.size < problem.free.size
+                              else problem)
     for stage, (sigma, reject) in enumerate(schedule):
         # coarse stages: metric residuals (distance to the closest primitive) with a wide,
         # then narrower robust scale reach limbs that start too far from their points for
-        # the short-range field of Eq. 15 to see them; limb twists (barely observable
-        # while the limb is far off) are held until the last coarse stage
-        p = held_problem if held_problem is not None and stage < len(schedule) - 1 else problem
+        # the short-range field of Eq. 15 to see them; DoFs that are barely observable while
+        # the limbs are far off (twists, distal joints) are held in the early stages
+        p = stage_problems[stage]
         p.mode, p.coarse_sigma, p.reject = 1, sigma, reject
         coarse = levenberg_marquardt(p, state, None, options.coarse_iterations, options.coarse_ftol)
         if coarse.status == Status.NO_OBSERVATIONS:

@@ -19,6 +19,10 @@ from .residuals import Terms, pack_geometry, pack_terms, points_pass, rays_pass
 from .state import StateLayout
 
 
+TWISTS = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")
+DISTAL = ("l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_knee", "r_knee", "l_ankle", "r_ankle", "neck", "head")
+
+
 @dataclass
 class Options:
     """Solver options (defaults suit tracking at 30 Hz with 5 mm stereo noise)."""
@@ -34,11 +38,19 @@ class Options:
     xtol: float = 1e-6  # relative step
     gtol: float = 1e-8  # max |gradient| (scaled, see lm.py)
     mu0: float = 1e-3  # initial damping relative to the scaled diagonal
+    # restarts (lm.solve): re-solve from the best solution with every joint perturbed by up
+    # to +-restart_degrees, keep the best fit score; stop once the score (RMS distance of the
+    # points to the skin, truncated at score_cap) is below restart_tolerance
+    restarts: int = 0
+    restart_degrees: float = 15.0
+    restart_tolerance: float = 0.0
+    score_cap: float = 0.05
     # coarse stages (metric residuals, lm.solve) before Eq. 15/16: (Cauchy scale, rejection
     # distance) in m per stage, each run for up to coarse_iterations; () = none
     coarse_schedule: tuple = ((0.2, 1.0), (0.1, 0.5), (0.03, 0.2))
     coarse_iterations: int = 30
-    coarse_hold: tuple = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")  # until the last stage
+    # per coarse stage, DoFs (or whole joints) held fixed: twists and distal joints first
+    coarse_hold: tuple = (TWISTS + DISTAL, TWISTS, ())
     # coarse stages also pull every part towards its k nearest points (model-to-data
     # correspondences, symmetric ICP), so a limb whose points went to a neighbour comes back
     model_to_data: int = 0
@@ -130,9 +142,10 @@ class Problem:
         self._m2d = None
         n, m, n_parts, k = observations.points.shape[0], observations.ray_origins.shape[0], model.n_parts, \
             self.terms.max_act
-        self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n))
+        self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n),
+                        geo=np.zeros(n))
         self._ry = dict(assign=np.full(m, -1, np.int64), resid=np.zeros(m), weight=np.zeros(m), dist=np.zeros(m),
-                        t=np.zeros(m))
+                        t=np.zeros(m), geo=np.zeros(m))
         self._Hp = np.zeros((n_parts, k, k))
         self._gp = np.zeros((n_parts, k))
         self._Hr = np.zeros((n_parts, k, k))
@@ -169,15 +182,15 @@ class Problem:
             Xm, am = self._m2d
             n = Xm.shape[0]
             points_pass(Xm, *common, False, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
-                        np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows)
+                        np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows)
         if self.obs.points.shape[0]:
             points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
-                        P["assign"], P["resid"], P["weight"], P["dist"], self._Hp, self._gp, sp,
+                        P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
                         self._no_rows if rows_p is None else rows_p)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
-                      self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
+                      R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
         return sp, sr
 
     def _model_to_data(self, fr):
@@ -241,7 +254,8 @@ class Problem:
             point_residual=self._pt["resid"].copy(), ray_residual=self._ry["resid"].copy(),
             ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(), ray_counts=sr[:, 0].copy(),
             stats={"point_weight": self._pt["weight"].copy(), "ray_weight": self._ry["weight"].copy(),
-                   "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy()})
+                   "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy(),
+                   "point_skin_distance": self._pt["geo"].copy(), "ray_skin_distance": self._ry["geo"].copy()})
 
     def rows(self, x, segment=True):
         """Unweighted residuals and dense Jacobian rows over the free parameters, points

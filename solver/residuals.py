@@ -29,6 +29,10 @@ from .field import SQRT_D_SKIN, closest_part, local_scaled, ray_closest_part, ra
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
+# coarse residual: radial distance to a lone primitive's level set f_i = T_COARSE, larger than
+# its skin (f_i = 1/2) because overlapping primitives blend into a skin bigger than each
+T_COARSE = 0.5  # = the skin; larger level sets were tried and widen the basin less
+SQRT_D_COARSE = math.sqrt(-math.log(T_COARSE) / 2.0)
 D_CUTOFF = 40.0  # exp(-2 d) < 2e-35 beyond: taken as 0 (avoids slow denormals, changes nothing)
 
 
@@ -246,7 +250,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
                         val = 2.0 * (work[sl] * geo[i, 15] + work[sl + 1] * geo[i, 16] + work[sl + 2] * geo[i, 17])
                     else:  # dr/dl_a = -n sqrt(d_T) d^-1.5 y_a^2 / l_a, times dl_a/dL_a or dl_a/ds_k
                         ya = work[oY + 3 * q + ax]
-                        val = -cn * SQRT_D_SKIN * cd ** -1.5 * ya * ya
+                        val = -cn * SQRT_D_COARSE * cd ** -1.5 * ya * ya
                         val /= radii[i, ax] if kind == RADIUS else shape[terms[t, 4]]
             elif kind == SKEL_PRIM:
                 eq = work[q]
@@ -272,7 +276,7 @@ def _coarse_distance(X0, X1, X2, lo, hi, geo, idx, o_prims, o_slot, work, maxp, 
         d = work[oY + 3 * q] ** 2 + work[oY + 3 * q + 1] ** 2 + work[oY + 3 * q + 2] ** 2
         dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
         n = math.sqrt(dx * dx + dy * dy + dz * dz)
-        dist = n * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+        dist = n * (1.0 - SQRT_D_COARSE / math.sqrt(max(d, 1e-300)))
         if dist < best:
             best = dist
             qb = q
@@ -280,8 +284,8 @@ def _coarse_distance(X0, X1, X2, lo, hi, geo, idx, o_prims, o_slot, work, maxp, 
     d = max(work[oY + 3 * qb] ** 2 + work[oY + 3 * qb + 1] ** 2 + work[oY + 3 * qb + 2] ** 2, 1e-300)
     dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
     n = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-300)
-    a = (1.0 - SQRT_D_SKIN / math.sqrt(d)) / n
-    b = 0.5 * n * SQRT_D_SKIN * d ** -1.5
+    a = (1.0 - SQRT_D_COARSE / math.sqrt(d)) / n
+    b = 0.5 * n * SQRT_D_COARSE * d ** -1.5
     for s in range(3 * n_slots):
         work[oW + s] = 0.0
     s = oW + 3 * idx[o_slot + i]
@@ -310,11 +314,17 @@ def robust(resid, scale):
 
 
 @njit(cache=True, nogil=True)
-def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, H, g, stats, rows):
-    """Robust weights, per-part normal equations (upper triangle) and stats of one row."""
+def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
+            rows):
+    """Robust weights, per-part normal equations (upper triangle) and stats of one row;
+    weight[o] is the IRLS weight, stats[bp, 3] sums the geometric distances |r| / |grad r|."""
     rho, wt, wh = robust(r, part_scale[bp])
     resid[o] = r
     weight[o] = wt
+    if gn > 0.0:
+        geo_dist[o] = abs(r) / gn
+    else:
+        geo_dist[o] = np.inf
     if store:
         for a in range(nact):
             rows[o, a] = work[oJ + a]
@@ -334,7 +344,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
 
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
-                segment, reject, part_scale, want, mode, assign, resid, weight, dist, H, g, stats, rows):
+                segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats, rows):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
@@ -361,17 +371,19 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             assign[o] = -1
             resid[o] = 0.0
             weight[o] = 0.0
+            geo_dist[o] = np.inf
             continue
         assign[o] = bp
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
                                 need_row, mode)
-        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, H, g, stats,
-                rows)
+        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist, H, g,
+                stats, rows)
 
 
 @njit(cache=True, nogil=True)
 def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
-              segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, H, g, stats, rows):
+              segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, geo_dist, H, g, stats,
+              rows):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
     call (the field maximum along the ray, started from tray / the closest primitive)."""
     n_prims = geo.shape[0]
@@ -399,6 +411,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
             assign[o] = -1
             resid[o] = 0.0
             weight[o] = 0.0
+            geo_dist[o] = np.inf
             continue
         assign[o] = bp
         t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
@@ -406,5 +419,5 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
                                 need_row, mode)
-        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, H, g, stats,
-                rows)
+        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist, H, g,
+                stats, rows)
