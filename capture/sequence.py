@@ -206,28 +206,7 @@ def open(path):
     if not os.path.isdir(path):
         raise InputError(f"sequence folder not found: {path}", path=path)
     rig, calibration_files = _load_calibration(path)
-    names = rig.names
-    images_dir, videos_dir = os.path.join(path, "images"), os.path.join(path, "videos")
-    images, videos = {}, {}
-    for cam in names:
-        folder = os.path.join(images_dir, cam)
-        video_files = [p for p in _files(videos_dir, VIDEO_EXTENSIONS)
-                       if os.path.splitext(os.path.basename(p))[0] == cam]
-        if os.path.isdir(folder):
-            images[cam] = _files(folder, IMAGE_EXTENSIONS)
-            if not images[cam]:
-                raise InputError(f"{folder}: no .png/.jpg images for camera {cam}", path=folder)
-        elif video_files:
-            videos[cam] = video_files[0]
-        else:
-            found = sorted(_camera_folders(images_dir) | {os.path.splitext(os.path.basename(p))[0]
-                                                          for p in _files(videos_dir, VIDEO_EXTENSIONS)})
-            raise InputError(f"missing camera folder {folder} (or video {videos_dir}/{cam}.mp4) for camera "
-                             f"{cam!r} of {calibration_files[0]}; found: {', '.join(found) or 'nothing'}",
-                             path=folder)
-    _check_no_stray_cameras(images_dir, names, calibration_files[0])
-    _check_no_stray_cameras(videos_dir, names, calibration_files[0], videos=True)
-
+    images, videos = _camera_frames(path, rig.names, calibration_files[0])
     open_videos = {cam: _Video(p) for cam, p in videos.items()}
     counts = {cam: len(files) for cam, files in images.items()}
     counts.update({cam: v.count for cam, v in open_videos.items()})
@@ -235,37 +214,66 @@ def open(path):
         detail = ", ".join(f"{cam}: {n}" for cam, n in counts.items())
         raise InputError(f"{path}: cameras have different frame counts ({detail})", path=path)
     n_frames = next(iter(counts.values()))
-
-    for cam in names:                      # sizes against the calibration, files complete
-        camera = rig[cam]
-        if cam in images:
-            for p in images[cam]:
-                check_complete(p)
-            first = read_image(images[cam][0])
-            size = (first.shape[1], first.shape[0])
-            where = images[cam][0]
-        else:
-            size, where = open_videos[cam].size, videos[cam]
-        if tuple(camera.size) != size:
-            raise InputError(f"{where}: image size {size[0]}x{size[1]} differs from the calibration's "
-                             f"{camera.size[0]}x{camera.size[1]} for camera {cam!r}", path=where)
-
-    masks = _optional_frames(path, "masks", names, n_frames, rig)
-    depths = _optional_frames(path, "depth", names, n_frames, rig)
-    backgrounds = {}
-    for cam in names:
-        plates = [p for p in _files(os.path.join(path, "background"), IMAGE_EXTENSIONS)
-                  if os.path.splitext(os.path.basename(p))[0] == cam]
-        if plates:
-            check_complete(plates[0])
-            backgrounds[cam] = plates[0]
+    _check_frames(rig, images, open_videos)
     fps = next((v.fps for v in open_videos.values() if v.fps), None) or rig.metadata.get("fps")
     init = os.path.join(path, "init.json")
     params = os.path.join(path, "capture.toml")
     return Sequence(path=path, rig=rig, calibration_files=calibration_files, n_frames=n_frames,
-                    images=images, videos=videos, masks=masks, depths=depths, backgrounds=backgrounds,
+                    images=images, videos=videos,
+                    masks=_optional_frames(path, "masks", rig.names, n_frames, rig),
+                    depths=_optional_frames(path, "depth", rig.names, n_frames, rig),
+                    backgrounds=_clean_plates(path, rig.names),
                     fps=float(fps) if fps else None, init_path=init if os.path.exists(init) else None,
                     params_path=params if os.path.exists(params) else None, _open_videos=open_videos)
+
+
+def _camera_frames(path, names, calibration_path):
+    """{cam: image files} and {cam: video file}: every calibrated camera has one, no other camera."""
+    images_dir, videos_dir = os.path.join(path, "images"), os.path.join(path, "videos")
+    video_files = {os.path.splitext(os.path.basename(p))[0]: p for p in _files(videos_dir, VIDEO_EXTENSIONS)}
+    images, videos = {}, {}
+    for cam in names:
+        folder = os.path.join(images_dir, cam)
+        if os.path.isdir(folder):
+            images[cam] = _files(folder, IMAGE_EXTENSIONS)
+            if not images[cam]:
+                raise InputError(f"{folder}: no .png/.jpg images for camera {cam}", path=folder)
+        elif cam in video_files:
+            videos[cam] = video_files[cam]
+        else:
+            found = sorted(_camera_folders(images_dir) | set(video_files))
+            raise InputError(f"missing camera folder {folder} (or video {videos_dir}/{cam}.mp4) for camera "
+                             f"{cam!r} of {calibration_path}; found: {', '.join(found) or 'nothing'}",
+                             path=folder)
+    _check_no_stray_cameras(images_dir, names, calibration_path)
+    _check_no_stray_cameras(videos_dir, names, calibration_path, videos=True)
+    return images, videos
+
+
+def _check_frames(rig, images, open_videos):
+    """Every image file complete; each camera's frame size that of its calibration."""
+    for camera in rig:
+        cam = camera.name
+        if cam in images:
+            for p in images[cam]:
+                check_complete(p)
+            first = read_image(images[cam][0])
+            size, where = (first.shape[1], first.shape[0]), images[cam][0]
+        else:
+            size, where = open_videos[cam].size, open_videos[cam].path
+        if tuple(camera.size) != size:
+            raise InputError(f"{where}: image size {size[0]}x{size[1]} differs from the calibration's "
+                             f"{camera.size[0]}x{camera.size[1]} for camera {cam!r}", path=where)
+
+
+def _clean_plates(path, names):
+    """{cam: SEQ/background/<cam>.<png|jpg>} for the cameras that have one."""
+    plates = {os.path.splitext(os.path.basename(p))[0]: p
+              for p in _files(os.path.join(path, "background"), IMAGE_EXTENSIONS)}
+    found = {cam: plates[cam] for cam in names if cam in plates}
+    for p in found.values():
+        check_complete(p)
+    return found
 
 
 def _load_calibration(path):
