@@ -1,0 +1,69 @@
+"""The whole pipeline on the bundled demo sequence (rendered by synth/): outputs, accuracy
+against its ground truth, bad input."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from metaball_mocap import accuracy, pipeline
+from metaball_mocap.errors import InputError
+from metaball_mocap.solver import body
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = ROOT / "demo"
+
+
+@pytest.fixture(scope="module")
+def demo_result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo_out")
+    result = pipeline.run(DEMO, pipeline.Options(frames="0:5", fit_iterations=8))
+    return result, out, pipeline.write(result, out)
+
+
+def test_outputs_are_complete_and_consistent(demo_result):
+    result, out, paths = demo_result
+    joints = json.loads(Path(paths["joints3d.json"]).read_text())
+    assert joints["units"] == "m" and joints["frame_rate"] == result.fps
+    assert joints["joint_names"] == list(body.NAMED_JOINTS)
+    assert [f["index"] for f in joints["frames"]] == [0, 1, 2, 3, 4]
+    for frame in joints["frames"]:
+        assert frame["status"] in ("tracked", "recovered", "lost")
+        assert np.all(np.isfinite(frame["joints"])) and np.shape(frame["joints"]) == (16, 3)
+    fitted = body.load_body(paths["body.json"])
+    assert fitted.n_primitives > 200                     # the detailed model after the fit
+    with np.load(paths["motion.npz"]) as motion:
+        assert motion["pose"].shape[0] == 5 and list(motion["frames"]) == [0, 1, 2, 3, 4]
+    report = json.loads(Path(paths["report.json"]).read_text())
+    assert report["frames"] == 5 and len(report["per_frame"]) == 5
+    assert {"capture_ms_per_frame", "tracking_ms_per_frame", "fitting_s"} <= set(report["timings"])
+    for cam in result.rig.names:
+        assert len(list((out / "overlay" / cam).glob("*.png"))) == 5
+    assert (out / "overlay" / "contact_sheet.png").stat().st_size > 1000
+    assert (out / "overlay" / "residual.png").stat().st_size > 1000
+
+
+def test_demo_is_tracked_against_its_ground_truth(demo_result):
+    result, _out, paths = demo_result
+    assert all(t.status != "lost" for t in result.tracks)
+    scores = accuracy.compare_joints(paths["joints3d.json"], DEMO / "ground_truth" / "joints3d.json")
+    assert scores["frames"] == 5
+    assert scores["mpjpe"] < 0.08, scores
+
+
+def test_frames_outside_the_sequence_are_an_error():
+    with pytest.raises(InputError, match="outside the sequence"):
+        pipeline.run(DEMO, pipeline.Options(frames="0:100000"))
+
+
+def test_cli_track_writes_results_and_reports_bad_input(tmp_path):
+    mocap = str(ROOT / "mocap")
+    done = subprocess.run([mocap, "track", str(DEMO), "--out", str(tmp_path / "o"), "--frames", "0:2",
+                           "--no-fit", "--quiet"], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "o" / "joints3d.json").is_file() and "joints3d.json" in done.stdout
+    bad = subprocess.run([mocap, "track", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p"), "--quiet"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "nowhere" in bad.stderr and "Traceback" not in bad.stderr
