@@ -2,7 +2,7 @@
 bone's share of the field, Armature modifier) that follows the armature's animation."""
 
 import bpy
-from bpy.props import FloatProperty, IntProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty
 
 from .common import MocapError, fail, require_armature
 
@@ -15,11 +15,16 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     resolution: FloatProperty(
-        name="Resolution", default=0.0, min=0.0, soft_max=0.05, subtype='DISTANCE', unit='LENGTH',
-        description="Marching-cubes grid step; 0 = automatic for Max Faces (a finer grid with more "
-                    "faces is decimated to Max Faces)")
+        name="Resolution", default=0.01, min=0.0, soft_max=0.05, subtype='DISTANCE', unit='LENGTH',
+        description="Marching-cubes grid step; a mesh with more than Max Faces is decimated to Max Faces. "
+                    "0 = no decimation, the grid step is chosen for Max Faces")
     max_faces: IntProperty(name="Max Faces", default=20000, min=100, soft_max=200000,
                            description="Upper bound on the skin's triangle count")
+    bind_pose: EnumProperty(
+        name="Bind Pose", default="MOTION",
+        items=(("MOTION", "Tracked Motion", "Model the skin at the median pose of the tracked frames "
+                "(skinning is most accurate over the motion); the rest pose without tracked frames"),
+               ("REST", "Rest Pose", "Model the skin at the armature's rest (T) pose")))
 
     @classmethod
     def poll(cls, context):
@@ -35,7 +40,8 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
             arm = require_armature(scene)
             if context.object is not None and context.object.mode != 'OBJECT':
                 bpy.ops.object.mode_set(mode='OBJECT')
-            obj = skin.build_skin(arm, resolution=self.resolution, max_faces=self.max_faces, scene=scene)
+            obj = skin.build_skin(arm, resolution=self.resolution, max_faces=self.max_faces, scene=scene,
+                                   bind=self.bind_pose)
         except MocapError as err:
             return fail(self, err)
         info = obj["mocap_skin_info"]
