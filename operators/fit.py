@@ -42,6 +42,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
             if stored is None:
                 raise MocapError("no tracked frames: run Track (mocap.track) first")
             level, indices, S, status = stored
+            distances = build.stored_distances(arm)
             seq = open_sequence(scene.mocap.sequence.directory)
             source = body.default_body(level)
             shape = body.default_body("shape")
@@ -62,11 +63,10 @@ class MOCAP_OT_fit(bpy.types.Operator):
             arm = build.build_armature(shape, fitted[0], scene=scene, name=arm.name, level="shape")
             build.build_body(arm, shape, fitted[0], scene=scene)
             build.write_states(arm, shape, [build.scene_frame(i) for i in indices], fitted)
-            names = {v: k for k, v in build.STATUS_CODES.items()}
-            build.store_states(arm, shape, indices, fitted, level="shape")
-            arm["mocap_status"] = list(status)
+            build.store_states(arm, shape, indices, fitted, level="shape", statuses=status,
+                               distances=distances)
             arm["mocap_init_state"] = fitted[0].tolist()
-            build.set_markers(scene, indices, [names.get(int(c), "lost") for c in status])
+            build.set_markers(scene, indices, [build.STATUS_NAMES.get(c, "lost") for c in status])
             scene.frame_set(build.scene_frame(indices[0]))
         except MocapError as err:
             return fail(self, err)

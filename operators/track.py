@@ -52,13 +52,34 @@ class TrackRun:
                              f"(scene frames {build.scene_frame(0)}..{last})")
         self.indices = list(range(a, b + 1))
         self.tracking = body.default_body("tracking")
-        init = np.array(self.arm.get("mocap_init_state", self.arm["mocap_body_state"]), float)
-        if self.model is not self.tracking:
-            init = fit.transfer_state(self.model, self.tracking, init)
+        # frames of an earlier run (tracking level) outside this range are kept; the run starts
+        # from the previous frame's tracked state when there is one, else the initialisation
+        self.kept = {}
+        stored = build.stored_states(self.arm)
+        if stored is not None and stored[0] == "tracking":
+            _level, indices, S, status = stored
+            distances = build.stored_distances(self.arm)
+            self.kept = {i: (x, c, d) for i, x, c, d in zip(indices, S, status, distances, strict=True)
+                         if i not in self.indices}
+        if a - 1 in self.kept:
+            init = self.kept[a - 1][0].copy()
+        else:
+            init = np.array(self.arm.get("mocap_init_state", self.arm["mocap_body_state"]), float)
+            if self.model is not self.tracking:
+                init = fit.transfer_state(self.model, self.tracking, init)
         settings = scene.mocap.track
         options = track.TrackOptions(solver=Options(lambda_points=settings.stereo_weight,
                                                     lambda_rays=settings.silhouette_weight))
         self.tracker = track.Tracker(self.tracking, init, options)
+        # continue an earlier run: its last good frames before this range are the history
+        # the constant-velocity prediction (§3.5) needs
+        history = []
+        for i in range(a - 1, a - 1 - options.history, -1):
+            if i not in self.kept or build.STATUS_NAMES.get(self.kept[i][1]) == "lost":
+                break
+            history.insert(0, np.array(self.kept[i][0], float))
+        if history:
+            self.tracker.history = history
         self.results = []
         # the pose bones must not be driven by an old action while tracking / correcting
         if self.arm.animation_data is not None:
@@ -109,11 +130,21 @@ class TrackRun:
         r.state = x
         self.tracker.reset(x)
 
+    def _merged(self):
+        """(indices, states, statuses, distances) of the kept frames and this run's, in order."""
+        from ..scene import build
+
+        rows = {i: (x, build.STATUS_NAMES.get(c, "lost"), d) for i, (x, c, d) in self.kept.items()}
+        rows.update({r.index: (r.state, r.status, r.distance) for r in self.results})
+        indices = sorted(rows)
+        return (indices, [rows[i][0] for i in indices], [rows[i][1] for i in indices],
+                [rows[i][2] for i in indices])
+
     def _status(self):
         import math
 
         s = self.scene.mocap.track
-        statuses = [r.status for r in self.results]
+        _indices, _states, statuses, _distances = self._merged()
         s.frames_tracked = statuses.count("tracked")
         s.frames_recovered = statuses.count("recovered")
         s.frames_lost = statuses.count("lost")
@@ -122,21 +153,22 @@ class TrackRun:
         s.progress_text = f"frame {self.results[-1].index} ({len(self.results)}/{len(self.indices)})"
 
     def finish(self):
-        """Key the tracked frames, store the states, set the markers; returns a summary."""
+        """Key the tracked frames (with those kept from earlier runs), store the states, set
+        the markers; returns a summary."""
         from ..scene import build
 
         if not self.results:
             return "no frame tracked"
-        frames = [build.scene_frame(r.index) for r in self.results]
-        states = [r.state for r in self.results]
+        indices, states, statuses, distances = self._merged()
+        frames = [build.scene_frame(i) for i in indices]
         build.write_states(self.arm, self.model, frames, [self.armature_state(x) for x in states])
-        build.store_states(self.arm, self.tracking, [r.index for r in self.results], states, self.results,
-                           level="tracking")
-        build.set_markers(self.scene, [r.index for r in self.results], [r.status for r in self.results])
-        self.scene.frame_set(frames[0])
+        build.store_states(self.arm, self.tracking, indices, states, level="tracking", statuses=statuses,
+                           distances=distances)
+        build.set_markers(self.scene, indices, statuses)
+        self.scene.frame_set(build.scene_frame(self.results[0].index))
         s = self.scene.mocap.track
-        return (f"{len(self.results)} frames: {s.frames_tracked} tracked, {s.frames_recovered} recovered, "
-                f"{s.frames_lost} lost")
+        return (f"{len(self.results)} frames tracked ({len(indices)} in all: {s.frames_tracked} tracked, "
+                f"{s.frames_recovered} recovered, {s.frames_lost} lost)")
 
 
 def _poll(context):
@@ -248,6 +280,9 @@ class MOCAP_OT_track(bpy.types.Operator):
         except MocapError as err:
             self.report({'ERROR'}, str(err))
             return self._end(context, cancelled=True)
+        except Exception:
+            self._end(context, cancelled=True)     # never leave a timer or a stale "running"
+            raise
         context.window_manager.progress_update(len(self._run.results))
         self._status(context, "Esc: stop, P: pause")
         return {'RUNNING_MODAL'}

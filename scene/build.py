@@ -433,16 +433,24 @@ def build_body(arm, model, x, *, scene=None, family=BODY_FAMILY):
 # --------------------------------------------------------------------------- stored states
 
 
-def store_states(arm, model, seq_frames, states, tracks=None, level=None):
-    """Keep the per-frame full states on the armature (ID properties) for `mocap.fit`."""
+def store_states(arm, model, seq_frames, states, tracks=None, level=None, statuses=None,
+                 distances=None):
+    """Keep the per-frame full states on the armature (ID properties) for `mocap.fit`:
+    ``mocap_frames`` (sequence indices), ``mocap_states`` (flat, ``mocap_state_size`` per
+    frame, of the ``mocap_states_level`` model), ``mocap_status`` (STATUS_CODES) and
+    ``mocap_distance`` (m, -1 unknown).  `tracks` (FrameTracks) or `statuses` / `distances`."""
     S = np.asarray(states, float)
     arm["mocap_states_level"] = level or model.level
     arm["mocap_state_size"] = int(S.shape[1])
     arm["mocap_frames"] = [int(i) for i in seq_frames]
     arm["mocap_states"] = S.ravel().tolist()
     if tracks is not None:
-        arm["mocap_status"] = [STATUS_CODES.get(t.status, 2) for t in tracks]
-        arm["mocap_distance"] = [float(t.distance) if np.isfinite(t.distance) else -1.0 for t in tracks]
+        statuses = [t.status for t in tracks]
+        distances = [t.distance for t in tracks]
+    if statuses is not None:
+        arm["mocap_status"] = [STATUS_CODES.get(s, s) if isinstance(s, str) else int(s) for s in statuses]
+    if distances is not None:
+        arm["mocap_distance"] = [float(d) if np.isfinite(d) else -1.0 for d in distances]
 
 
 def stored_states(arm):
@@ -451,8 +459,18 @@ def stored_states(arm):
         return None
     n = int(arm["mocap_state_size"])
     S = np.array(arm["mocap_states"], float).reshape(-1, n)
-    status = list(arm["mocap_status"]) if "mocap_status" in arm else [0] * len(S)
+    status = [int(c) for c in arm["mocap_status"]] if "mocap_status" in arm else [0] * len(S)
     return arm["mocap_states_level"], [int(i) for i in arm["mocap_frames"]], S, status
+
+
+def stored_distances(arm):
+    n = len(arm["mocap_frames"]) if arm is not None and "mocap_frames" in arm else 0
+    if arm is None or "mocap_distance" not in arm:
+        return [-1.0] * n
+    return [float(d) for d in arm["mocap_distance"]]
+
+
+STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}
 
 
 # --------------------------------------------------------------------------- markers

@@ -46,7 +46,7 @@ def _stored(arm):
 def test_import_body_track_fit_export(blender, sequence, tmp_path):
     from metaball_mocap.scene import animation, build, collection, export
     from metaball_mocap.solver import body
-    from metaball_mocap.solver.kinematics import pose_transforms
+    from metaball_mocap.solver.kinematics import named_joint_positions, pose_transforms
 
     bpy = blender
     scene = bpy.context.scene
@@ -108,6 +108,19 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
         J = pose_transforms(tracking, x)["joints"]
         err = max(np.linalg.norm(np.array(arm.pose.bones[n].head) - J[n][:3, 3]) for n in J)
         assert err < 1e-4
+
+    # a sub-range re-tracked (from frame 0's tracked state) replaces just those frames
+    assert bpy.ops.mocap.track(frame_start=2, frame_end=FRAMES) == {'FINISHED'}
+    counts = animation.keyframe_counts(arm.animation_data.action, arm)
+    assert set(counts.values()) == {FRAMES}
+    _level, indices2, S2, _status = _stored(arm)
+    assert indices2 == indices and np.array_equal(S2[0], S[0])
+    # (same data, another start: the tracker may land a few cm elsewhere on this tiny sequence)
+    moved = max(np.linalg.norm(named_joint_positions(tracking, x2) - named_joint_positions(tracking, x1),
+                               axis=1).max() for x1, x2 in zip(S, S2, strict=True))
+    print("re-tracked sub-range: max |d joint| (m)", moved)
+    assert moved < 0.15
+    assert t.frames_tracked + t.frames_recovered + t.frames_lost == FRAMES
 
     # --- fit: bone lengths, DETAILED metaballs, keys rewritten
     lengths = {b.name: b.length for b in arm.data.bones}
