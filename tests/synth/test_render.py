@@ -11,11 +11,13 @@ pytestmark = pytest.mark.blender
 
 @pytest.fixture(scope="module")
 def tiny_sequence(tmp_path_factory):
-    from metaball_mocap.synth.generate import generate
+    from metaball_mocap.cli import main
 
     out = tmp_path_factory.mktemp("synth") / "seq"
-    info = generate(out, motion="walk", frames=(3, 5), resolution=(160, 120), samples=4, n_cameras=2, seed=1)
-    return out, info
+    rc = main(["synth", "--out", str(out), "--motion", "walk", "--frames", "3:5", "--resolution", "160x120",
+               "--samples", "4", "--cameras", "2", "--seed", "1", "--noise", "1.5", "--quiet"])
+    assert rc == 0
+    return out, json.loads((out / "ground_truth" / "render.json").read_text())
 
 
 def test_opencv_camera_matches_cycles_pixels():
@@ -73,7 +75,7 @@ def test_tiny_sequence_layout(tiny_sequence):
     assert len(seq) == 2 and seq.fps == 25.0 and seq.init_path is not None
     render_info = json.loads((out / "ground_truth/render.json").read_text())
     assert render_info["frames"] == [3, 5] and render_info["seconds_per_image"] > 0
-    assert info["n_frames"] == 2
+    assert info["n_frames"] == 2 and info["noise"] == 1.5 and info["motion"] == "walk"
 
 
 def test_tiny_sequence_truth_is_consistent(tiny_sequence):
