@@ -98,6 +98,7 @@ def generate(out, motion="walk", frames=(0, 40), fps=25.0, resolution=(640, 480)
         raise InputError("--distance must be > 0.5 m and --baseline > 0")
     if samples < 1:
         raise InputError("--samples must be >= 1")
+    motions.parse_motion(motion)          # fail early on a bad motion / missing BVH
     a, b = frames
     width, height = resolution
     model = default_body(level)

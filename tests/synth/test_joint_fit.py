@@ -107,3 +107,17 @@ def test_errors(model):
         jf.fit_pose_to_joints(model, layout.default_state(), {"nose": [0, 0, 1]})
     with pytest.raises(SolverError):
         jf.fit_pose_to_joints(model, layout.default_state(), {"head": None})
+
+
+def test_array_with_mask_and_root_only(model):
+    layout = StateLayout(model)
+    truth = layout.default_state()
+    truth[0:6] = [0.3, -0.2, 1.0, 2.5, 0.1, -0.1]          # a rigid move of the rest pose
+    T = named_joint_positions(model, truth, layout)
+    mask = np.zeros(len(T), bool)
+    mask[[model.named_joint_names.index(n) for n in ("pelvis", "l_hip", "r_hip", "neck", "head")]] = True
+    T_masked = np.where(mask[:, None], T, np.nan)
+    x, rms = jf.fit_pose_to_joints(model, layout.default_state(), (T_masked, mask), free="root")
+    assert rms < 1e-4
+    assert np.allclose(x[6:], layout.default_state()[6:])        # only the root moved
+    assert np.abs(named_joint_positions(model, x, layout) - T).max() < 1e-3
