@@ -28,7 +28,7 @@ from ..errors import Cancelled
 from ..progress import call
 from . import lm
 from .prediction import HISTORY, constant_velocity
-from .problem import Options
+from .problem import tracking_options
 from .state import StateLayout
 
 TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
@@ -36,7 +36,7 @@ TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
 
 @dataclass
 class TrackOptions:
-    solver: Options = field(default_factory=Options)
+    solver: object = field(default_factory=tracking_options)   # problem.Options
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # A frame is lost when its median inlier distance to the model exceeds both max_distance
@@ -48,6 +48,10 @@ class TrackOptions:
     restarts: int = 6                     # recovery attempts of a lost frame
     restart_angle: float = 0.35           # rad: perturbation of the joint angles in a restart
     restart_translation: float = 0.05     # m: perturbation of the root position in a restart
+    # §4 "decide whether to let the data guide the fitting or ... where no data is
+    # available": joint DoFs that move fewer than min_support observations keep their last
+    # tracked value (a constant-velocity prediction runs away over a long occlusion)
+    min_support: int = 25
     seed: int = 0
 
 
@@ -69,6 +73,22 @@ class FrameTrack:
     n_points: int = 0
     n_rays: int = 0
     seconds: float = 0.0
+    held: list = field(default_factory=list)   # DoF names held at the last value (no data)
+
+
+def dof_support(model):
+    """support[k, p]: pose DoF k moves body part p (a primitive of p hangs below DoF k)."""
+    a = model.arrays
+    n = model.n_dof
+    below = np.zeros((n, n), bool)              # below[b, k]: DoF k is b or an ancestor of b
+    for b in range(n):
+        if a.dof_parent[b] >= 0:
+            below[b] = below[a.dof_parent[b]]
+        below[b, b] = True
+    support = np.zeros((n, model.n_parts))
+    for i in range(model.n_primitives):
+        support[below[a.prim_bone[i]], a.prim_part[i]] = 1.0
+    return support
 
 
 def frame_score(result, reject_distance):
@@ -96,6 +116,7 @@ class Tracker:
         self.layout = StateLayout(model)
         self.options = options or TrackOptions()
         self.pose = self.layout.select("pose")
+        self.support = dof_support(model)
         self.rng = np.random.default_rng(self.options.seed)
         self.reset(start_state)
 
@@ -115,11 +136,28 @@ class Tracker:
             return self.state.copy()
         return constant_velocity(self.history, o.history, self.layout.lower, self.layout.upper)
 
-    def _solve(self, observations, start, label):
+    def _solve(self, observations, start, label, predicted):
         result = lm.solve(self.model, observations, start, "pose", self.options.solver)
+        held = self._unobserved(result)
+        if held.size:
+            # unobserved joints keep their last value; the rest is re-fitted around them
+            x = result.x.copy()
+            x[held] = self.state[held]
+            free = np.setdiff1d(self.pose, held)
+            result = lm.solve(self.model, observations, x, free, self.options.solver)
         x = result.x if np.all(np.isfinite(result.x)) else start
         score, distance, ratio = frame_score(result, self.options.solver.reject_distance)
-        return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label)
+        return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label, held=held)
+
+    def _unobserved(self, result):
+        """Joint DoFs (not the root) whose moving parts carry fewer than min_support
+        observations at the solution."""
+        ev = result.evaluation
+        if ev is None or self.options.min_support <= 0:
+            return np.zeros(0, np.int64)
+        counts = ev.point_counts + ev.ray_counts
+        seen = self.support @ counts
+        return np.flatnonzero((seen < self.options.min_support) & (np.arange(len(seen)) >= 6))
 
     def _good(self, c):
         o = self.options
@@ -147,9 +185,9 @@ class Tracker:
             return FrameTrack(index, predicted, LOST, "bridged", bridged=True, n_points=n_points,
                               n_rays=n_rays, solver_status="no observations",
                               seconds=time.perf_counter() - t0)
-        candidates = [self._solve(observations, self.state, "previous")]
+        candidates = [self._solve(observations, self.state, "previous", predicted)]
         if self.options.use_prediction and len(self.history) >= 2:
-            candidates.append(self._solve(observations, predicted, "predicted"))
+            candidates.append(self._solve(observations, predicted, "predicted", predicted))
         best = min(candidates, key=lambda c: c["score"])
         status = TRACKED
         if best["result"].status == lm.Status.NO_OBSERVATIONS:
@@ -159,7 +197,7 @@ class Tracker:
                               seconds=time.perf_counter() - t0)
         if not self._good(best):
             for start, label in self._restart_states(predicted):
-                c = self._solve(observations, start, label)
+                c = self._solve(observations, start, label, predicted)
                 if c["score"] < best["score"]:
                     best = c
                 if self._good(best):
@@ -169,7 +207,8 @@ class Tracker:
         track = FrameTrack(index, best["x"], status, best["label"], distance=best["distance"],
                            inlier_ratio=best["ratio"], score=best["score"], cost=result.cost,
                            iterations=result.iterations, solver_status=result.message, n_points=n_points,
-                           n_rays=n_rays, seconds=time.perf_counter() - t0)
+                           n_rays=n_rays, seconds=time.perf_counter() - t0,
+                           held=[self.layout.names[k] for k in best.get("held", [])])
         if status != LOST:
             self.history = (self.history + [best["x"]])[-max(self.options.history, 2):]
             self.inlier_ratios.append(best["ratio"])
