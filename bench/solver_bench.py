@@ -4,7 +4,8 @@ Reports (see solver/README.md, "Benchmark"):
   track_ms_per_frame    median over frames of one tracking step of the 54-primitive model
                         against 4,000 points (3,200 skin + 800 outliers) from a 5-degree /
                         3 cm perturbed start: segmentation + weights + LM to convergence
-                        (coarse stages included), JIT excluded, one core
+                        (problem.tracking_options: one coarse stage + Eq. 15), JIT excluded,
+                        one core
   scipy_ms_per_frame    the same frames with the Eq. 15 residuals written in numpy, solved by
                         scipy.optimize.least_squares(method="trf") with its own 2-point
                         Jacobian (segmentation and §3.7 weights fixed at the start, Cauchy loss),
@@ -26,7 +27,7 @@ import numpy as np
 
 from ..solver import body, lm, synthetic
 from ..solver.kinematics import frames, named_joint_positions
-from ..solver.problem import Options, Problem, make_observations
+from ..solver.problem import Options, Problem, make_observations, tracking_options
 from ..solver.state import StateLayout
 
 POSE = {"pelvis.rz": 0.3, "spine1.rx": 0.1, "head.rz": 0.3, "l_shoulder.ry": 1.0, "l_shoulder.rz": -0.4,
@@ -161,7 +162,7 @@ def run(quick=False):
     tracking = body.default_body("tracking")
     shape = body.default_body("shape")
     layout = StateLayout(tracking)
-    options = Options()
+    options = tracking_options()
     rng = np.random.default_rng(42)
     n_frames = 6 if quick else 30
     frames_data = [_frame(tracking, layout, rng) for _ in range(n_frames)]
@@ -175,7 +176,7 @@ def run(quick=False):
         converged += res.converged
         J0 = named_joint_positions(tracking, x)
         ours_err.append(float(np.linalg.norm(named_joint_positions(tracking, res.x) - J0, axis=1).max()))
-    for x, obs, x0 in frames_data[:3 if quick else 10]:
+    for x, obs, x0 in frames_data[:1 if quick else 3]:
         ms, xs = _scipy_track(tracking, layout, obs, x0, options)
         theirs.append(ms)
         J0 = named_joint_positions(tracking, x)

@@ -56,6 +56,48 @@ def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y):
 
 
 @njit(cache=True, nogil=True)
+def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, X0, X1, X2, y):
+    """closest_part visiting parts (first the part `first`, e.g. the previous assignment)
+    and skipping a whole part when its bounding sphere (sphere[bp] = centre, radius) is
+    farther than the best distance so far."""
+    best = np.inf
+    part = -1
+    n_parts = sphere.shape[0]
+    for k in range(-1, n_parts):
+        bp = first if k < 0 else k
+        if bp < 0 or (k >= 0 and bp == first):
+            continue
+        dx, dy, dz = X0 - sphere[bp, 0], X1 - sphere[bp, 1], X2 - sphere[bp, 2]
+        t = best + sphere[bp, 3]
+        if t <= 0.0 or dx * dx + dy * dy + dz * dz >= t * t:
+            continue
+        for q in range(part_ptr[bp], part_ptr[bp + 1]):
+            i = part_prims[q]
+            dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+            n2 = dx * dx + dy * dy + dz * dz
+            t = best + prim_reach[i]
+            if t <= 0.0 or n2 >= t * t:
+                continue
+            d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
+            dist = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+            if dist < best:
+                best = dist
+                part = bp
+    return part, best
+
+
+def part_spheres(prim_c, reach, part_ptr, part_prims):
+    """[n_parts, 4] bounding spheres (centre, radius) of each part's lone-primitive skins."""
+    out = np.zeros((part_ptr.size - 1, 4))
+    for bp in range(part_ptr.size - 1):
+        sel = part_prims[part_ptr[bp]:part_ptr[bp + 1]]
+        c = prim_c[sel].mean(axis=0)
+        out[bp, :3] = c
+        out[bp, 3] = float(np.max(np.linalg.norm(prim_c[sel] - c, axis=1) + reach[sel]))
+    return out
+
+
+@njit(cache=True, nogil=True)
 def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U):
     """§3.6 for a ray (origin O, unit direction U): (part, radial distance, t) of the
     primitive closest to the ray, t the ray parameter of that primitive's smallest d."""

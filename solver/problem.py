@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import weights
-from .field import SQRT_D_SKIN, part_distances
+from .field import SQRT_D_SKIN, part_distances, part_spheres
 from .kinematics import frames
 from .residuals import Terms, pack_geometry, pack_terms, points_pass, rays_pass
 from .state import StateLayout
@@ -59,6 +59,14 @@ class Options:
     max_step_angle: float = 0.25  # rad per iteration
     max_step_translation: float = 0.1  # m per iteration
     max_step_relative: float = 0.25  # skeleton / radii / shape: fraction per iteration
+
+
+def tracking_options(**overrides):
+    """Options for frame-to-frame tracking from a good start (previous frame or prediction):
+    one narrow coarse stage, looser cost tolerance."""
+    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-5)
+    kw.update(overrides)
+    return Options(**kw)
 
 
 @dataclass
@@ -173,8 +181,9 @@ class Problem:
         for buf in (self._Hp, self._gp, self._Hr, self._gr):
             buf[...] = 0.0
         geo, dofg = pack_geometry(fr)
+        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims)
         common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
-                  a.prim_part, reach)
+                  a.prim_part, reach, sphere)
         P, R = self._pt, self._ry
         if self.mode == 1 and self.options.model_to_data > 0 and self.obs.points.shape[0]:
             if segment or self._m2d is None:

@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import SQRT_D_SKIN, closest_part, local_scaled, ray_closest_part, ray_field_maximum
+from .field import SQRT_D_SKIN, closest_part_grouped, local_scaled, ray_closest_part, ray_field_maximum
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -343,7 +343,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
 
 
 @njit(cache=True, nogil=True)
-def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
+def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats, rows):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
@@ -355,13 +355,16 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     oJ = 7 * maxp + 3 * MAX_SLOTS
     work = np.zeros(oJ + H.shape[1] + 3)
     y = np.empty(3)
-    o_nact = 2 * (n_parts + 1) + 2 * n_prims
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * n_prims
+    part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == X.shape[0]
     need_row = want or store
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if segment:
-            bp, dd = closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y)
+            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o], X0, X1, X2,
+                                          y)
             dist[o] = dd
             if dd > reject:
                 bp = -1
@@ -381,7 +384,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
 
 
 @njit(cache=True, nogil=True)
-def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
+def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
               segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, geo_dist, H, g, stats,
               rows):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
