@@ -99,3 +99,22 @@ def test_cancel_keeps_the_frames_already_tracked(model):
     with pytest.raises(Cancelled) as err:
         track.track(model, frames, truth[0], progress=progress)
     assert [r.index for r in err.value.results] == [0, 1]
+
+
+def test_joints_without_data_keep_their_last_value(model):
+    rng = np.random.default_rng(4)
+    truth = walk(model, 5)
+    seen = [p for p in model.part_names if p not in ("l_lower_arm", "l_hand")]
+    frames = []
+    for i, x in enumerate(truth):
+        cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-0.3, 0.3)]
+        P = np.concatenate([synthetic.surface_points(model, x, 700, rng, noise=0.005, parts=seen, camera=c)
+                            for c in cams])
+        frames.append((i, make_observations(points=P)))
+    results = track.track(model, frames, truth[0])
+    layout = StateLayout(model)
+    elbow = layout.index("l_elbow.rz")
+    assert all("l_elbow.rz" in r.held for r in results)
+    assert all(r.state[elbow] == truth[0][elbow] for r in results)      # never moved without data
+    assert all(r.status == track.TRACKED for r in results)
+    assert "r_elbow.rz" not in results[-1].held
