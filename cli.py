@@ -74,7 +74,12 @@ def _add_arguments(name, sub):
         sub.add_argument("--distance", type=float, default=3.5, help="camera distance in m (default 3.5)")
         sub.add_argument("--noise", type=float, default=0.0, help="image noise sigma in grey levels")
         sub.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel (default 16)")
-        sub.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+        sub.add_argument("--seed", type=int, default=0,
+                         help="random seed of the true body and noise (default 0; -1: the default body)")
+        sub.add_argument("--level", default="tracking", choices=("tracking", "shape"),
+                         help="the body model rendered (default tracking)")
+        sub.add_argument("--format", default="jpg", choices=("jpg", "png"), help="image files (default jpg)")
+        sub.add_argument("--no-depth", action="store_true", help="do not write depth images")
         sub.add_argument("--quiet", action="store_true", help="no progress bars")
     elif name == "package":
         sub.add_argument("--out", default="dist", help="output folder for the zips (default dist)")

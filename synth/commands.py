@@ -9,7 +9,8 @@ def synth_main(args):
     info = generate(args.out, motion=args.motion, frames=frames, fps=args.fps,
                     resolution=parse_resolution(args.resolution), n_cameras=args.cameras,
                     baseline=args.baseline, distance=args.distance, noise=args.noise, samples=args.samples,
-                    seed=args.seed, progress=TerminalProgress("synth", quiet=args.quiet))
+                    seed=args.seed, depth=not args.no_depth, image_ext="." + args.format, level=args.level,
+                    progress=TerminalProgress("synth", quiet=args.quiet))
     if not args.quiet:
         print(f"wrote {args.out}: {info['n_frames']} frames x {len(info['cameras'])} cameras, "
               f"{info['seconds_per_image']:.2f} s per image, {info['seconds_total']:.0f} s total")
