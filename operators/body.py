@@ -7,37 +7,72 @@ from bpy.props import EnumProperty, StringProperty
 from .common import MocapError, fail
 
 
+class LazyObservations:
+    """Solver observations of sequence frames `indices`, computed (or loaded from the
+    observation cache) when first indexed: pipeline.initial_state only needs them for the
+    automatic initialisation."""
+
+    def __init__(self, seq, indices):
+        self.seq, self.indices, self._cache = seq, list(indices), {}
+
+    def __len__(self):
+        return len(self.indices)
+
+    def _get(self, k):
+        from .. import pipeline
+        from ..capture import observations
+
+        if k not in self._cache:
+            frame = observations.frame_observations(self.seq, self.indices[k])
+            self._cache[k] = pipeline.solver_observations(frame)
+        return self._cache[k]
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            return [self._get(k) for k in range(len(self))[key]]
+        return self._get(range(len(self))[key])
+
+
+AUTOMATIC_FRAMES = 6   # first frames the automatic initialisation looks at (front/back)
+
+
 def initial_state(model, scene, init_file, warnings):
-    """(state of `model`, description) at the initialisation."""
+    """(state of `model`, sequence frame it belongs to, description) at the initialisation:
+    `init_file` ("auto": automatic), else the sequence's init.json, else automatic from the
+    first frames' points (pipeline.initial_state)."""
     import os
 
     import numpy as np
 
     from .. import pipeline
-    from ..capture import observations
     from ..solver import body, fit
     from ..solver.state import StateLayout
     from .common import open_sequence
 
     directory = scene.mocap.sequence.directory
-    init_path = bpy.path.abspath(init_file) if init_file else ""
+    init_path = bpy.path.abspath(init_file) if init_file and init_file != "auto" else ""
     if not directory:
         if init_path:
             raise MocapError("an init file needs the sequence's calibration: import the sequence first")
-        return StateLayout(model).default_state(), "rest pose (no sequence)"
+        return StateLayout(model).default_state(), 0, "rest pose (no sequence)"
     seq = open_sequence(directory)
     if init_path and not os.path.isfile(init_path):
         raise MocapError(f"init file not found: {init_path}")
-    if not init_path and seq.init_path and os.path.isfile(seq.init_path):
+    if not init_path and init_file != "auto" and seq.init_path and os.path.isfile(seq.init_path):
         init_path = seq.init_path
     tracking = body.default_body("tracking")
-    obs = pipeline.solver_observations(observations.frame_observations(seq, 0))
+    obs = LazyObservations(seq, range(min(AUTOMATIC_FRAMES, seq.n_frames)))
     x, info = pipeline.initial_state(tracking, seq, obs, init_path, warnings)
     x = np.asarray(x, float)
     if model is not tracking:
         x = fit.transfer_state(tracking, model, x)
-    where = info.get("path", "") if info.get("method") == "file" else "frame 0's points"
-    return x, f"{info.get('method', 'automatic')} ({os.path.basename(where) or where})"
+    frame = info.get("frame")
+    frame = 0 if frame is None else int(frame)
+    if info.get("method") == "file":
+        how = f"file {os.path.basename(info.get('path', ''))}, frame {frame}"
+    else:
+        how = f"{info.get('method', 'automatic')} (frame {frame}'s points)"
+    return x, frame, how
 
 
 class MOCAP_OT_create_body(bpy.types.Operator):
@@ -52,7 +87,9 @@ class MOCAP_OT_create_body(bpy.types.Operator):
         name="Model", default="SIMPLE",
         items=(("SIMPLE", "Simple", "The 54-primitive tracking model"),
                ("DETAILED", "Detailed", "The ~230-primitive shape model")))
-    init_file: StringProperty(name="Init File", subtype='FILE_PATH', default="")
+    init_file: StringProperty(name="Init File", subtype='FILE_PATH', default="",
+                              description="Initial joints (JSON); empty: the sequence's init.json, else "
+                                          "automatic; 'auto': automatic even with an init.json")
 
     def invoke(self, context, event):
         settings = context.scene.mocap.body
@@ -66,11 +103,14 @@ class MOCAP_OT_create_body(bpy.types.Operator):
         warnings = []
         try:
             model = build.load_model(self.model)
-            x, how = initial_state(model, scene, self.init_file, warnings)
+            x, frame, how = initial_state(model, scene, self.init_file, warnings)
             arm = build.build_armature(model, x, scene=scene, level=model.level)
             build.build_body(arm, model, x, scene=scene)
             build.set_pose(arm, model, x)
             arm["mocap_init_state"] = [float(v) for v in x]
+            arm["mocap_init_frame"] = frame
+            if scene.mocap.sequence.directory:
+                scene.frame_set(build.scene_frame(frame))
             build.set_markers(scene, [], [])
         except MocapError as err:
             return fail(self, err)

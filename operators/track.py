@@ -61,12 +61,19 @@ class TrackRun:
             distances = build.stored_distances(self.arm)
             self.kept = {i: (x, c, d) for i, x, c, d in zip(indices, S, status, distances, strict=True)
                          if i not in self.indices}
+        # without an earlier run to continue, start at the initialised frame (create_body's)
+        # when it is in the range: forwards to the end, then backwards from it to the start
+        self.switch = len(self.indices)
         if a - 1 in self.kept:
             init = self.kept[a - 1][0].copy()
         else:
             init = np.array(self.arm.get("mocap_init_state", self.arm["mocap_body_state"]), float)
             if self.model is not self.tracking:
                 init = fit.transfer_state(self.model, self.tracking, init)
+            f = int(self.arm.get("mocap_init_frame", a))
+            if a < f <= b:
+                self.indices = list(range(f, b + 1)) + list(range(f - 1, a - 1, -1))
+                self.switch = b + 1 - f
         settings = scene.mocap.track
         options = track.TrackOptions(solver=Options(lambda_points=settings.stereo_weight,
                                                     lambda_rays=settings.silhouette_weight))
@@ -94,7 +101,10 @@ class TrackRun:
         from .. import pipeline
         from ..capture import observations
 
-        i = self.indices[len(self.results)]
+        k = len(self.results)
+        if k == self.switch:         # backwards from the initialised frame
+            self.tracker.reset(self.results[0].state)
+        i = self.indices[k]
         obs = pipeline.solver_observations(observations.frame_observations(self.seq, i))
         result = self.tracker.step(i, obs)
         self.results.append(result)
@@ -165,7 +175,7 @@ class TrackRun:
         build.store_states(self.arm, self.tracking, indices, states, level="tracking", statuses=statuses,
                            distances=distances)
         build.set_markers(self.scene, indices, statuses)
-        self.scene.frame_set(build.scene_frame(self.results[0].index))
+        self.scene.frame_set(build.scene_frame(indices[0]))
         s = self.scene.mocap.track
         return (f"{len(self.results)} frames tracked ({len(indices)} in all: {s.frames_tracked} tracked, "
                 f"{s.frames_recovered} recovered, {s.frames_lost} lost)")

@@ -237,3 +237,32 @@ def test_save_results_writes_blend_glb_fbx(blender, sequence, tmp_path):
         assert (tmp_path / "out" / p.split("/")[-1]).stat().st_size > 1000
     assert set(bpy.data.scenes) == scenes and user.name in bpy.context.scene.objects
     assert not [o for o in bpy.data.objects if o.get("metaball_mocap_armature")]
+
+
+def test_init_file_of_a_later_frame_tracks_forwards_then_backwards(blender, sequence, tmp_path):
+    import json
+
+    from metaball_mocap.scene import animation, collection
+
+    bpy = blender
+    truth = json.loads((sequence / "ground_truth" / "joints3d.json").read_text())
+    frame1 = next(f for f in truth["frames"] if f["index"] == 1)
+    init = tmp_path / "init_frame1.json"
+    init.write_text(json.dumps({"frame": 1, "points3d": dict(zip(truth["joint_names"], frame1["joints"],
+                                                                 strict=True))}))
+    assert bpy.ops.mocap.import_sequence(directory=str(sequence), show_points=False) == {'FINISHED'}
+    assert bpy.ops.mocap.create_body(model='SIMPLE', init_file=str(init)) == {'FINISHED'}
+    arm = collection.objects_of("armature")[0]
+    assert arm["mocap_init_frame"] == 1 and bpy.context.scene.frame_current == 2
+    assert "frame 1" in bpy.context.scene.mocap.body.init_method
+    assert bpy.ops.mocap.track(frame_start=1, frame_end=FRAMES) == {'FINISHED'}
+    _level, indices, S, _status = _stored(arm)
+    assert indices == list(range(FRAMES))
+    assert set(animation.keyframe_counts(arm.animation_data.action, arm).values()) == {FRAMES}
+
+
+def test_automatic_initialisation(blender, sequence):
+    bpy = blender
+    assert bpy.ops.mocap.import_sequence(directory=str(sequence), show_points=False) == {'FINISHED'}
+    assert bpy.ops.mocap.create_body(model='SIMPLE', init_file="auto") == {'FINISHED'}
+    assert bpy.context.scene.mocap.body.init_method.startswith("automatic")
