@@ -2,7 +2,8 @@
 
 Sequences (rendered once by synth/ with Cycles, cached in .cache/bench_sequences keyed by
 their parameters): a walk with crossing legs, upper-body arm motion like the paper's
-Fig. 10, and a fast motion (the CMU jumps at double speed).  Per sequence: MPJPE over the 12
+Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, two cameras,
+the detailed (~230-primitive) body with perturbed proportions as the truth.  Per sequence: MPJPE over the 12
 limb joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, lost
 frames and stage timings; for tracking alone and after the fit.
 """
@@ -20,9 +21,9 @@ from .. import accuracy, pipeline
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.join(ROOT, ".cache", "bench_sequences")
 SEQUENCES = {
-    "walk": dict(motion="walk", frames=(0, 40)),
-    "arms": dict(motion="arms", frames=(0, 40)),
-    "fast": dict(motion="fast", frames=(0, 30)),
+    "walk": dict(motion="walk", frames=(0, 30)),
+    "arms": dict(motion="arms", frames=(0, 30)),
+    "fast": dict(motion="fast", frames=(0, 24)),
 }
 BONES = ("upper_arm_length", "lower_arm_length", "thigh_length", "shin_length", "shoulder_width", "hip_width")
 
@@ -34,7 +35,7 @@ def sequence(name, quick):
     params = dict(
         SEQUENCES[name],
         resolution=(320, 240) if quick else (640, 480),
-        samples=8 if quick else 16,
+        samples=8,
         level="shape",
         seed=1,
     )
