@@ -1,0 +1,151 @@
+"""mocap.retarget: the tracked motion on a Rigify human metarig (A-pose arms, rolled bones,
+disconnected shoulders) and on the skeleton of a real CMU BVH imported with Blender's BVH
+importer (zero-length bones, different units): per frame, every mapped limb points the
+same way as the source's within 5 degrees; root motion scaled by leg length."""
+
+import os
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.blender
+
+BVH = "/work/shared/data/cmu_mocap/01_01.bvh"
+FRAMES = [1, 2, 3, 4, 5, 6, 7, 8]
+TOL_DEG = 5.0
+
+
+@pytest.fixture
+def blender(blender):
+    """The add-on registered; operators/retarget.py too until operators/__init__.py lists it."""
+    from metaball_mocap.operators import retarget
+
+    mine = not hasattr(blender.types, "MOCAP_OT_retarget")
+    if mine:
+        retarget.register()
+    try:
+        yield blender
+    finally:
+        if mine:
+            retarget.unregister()
+
+
+def _source(bpy):
+    from metaball_mocap.scene import build
+    from metaball_mocap.solver.state import StateLayout
+    from metaball_mocap.synth import motions
+
+    model = build.load_model("SIMPLE")
+    x0 = StateLayout(model).default_state()
+    states = motions.make_motion("walk", model, x0, [3 * i for i in range(len(FRAMES))]).states
+    # a raised, bent arm too (not only hanging arms)
+    states[2, model.dof_names.index("l_shoulder.rz") if "l_shoulder.rz" in model.dof_names else 20] += 0.6
+    arm = build.build_armature(model, x0, level=model.level)
+    build.write_states(arm, model, FRAMES, states)
+    bpy.context.scene.frame_start, bpy.context.scene.frame_end = FRAMES[0], FRAMES[-1]
+    return arm
+
+
+def _metarig(bpy):
+    import addon_utils
+
+    addon_utils.enable("rigify", default_set=True)
+    bpy.ops.object.armature_human_metarig_add()
+    obj = bpy.context.object
+    obj.location = (1.5, 0.3, 0.0)                    # somewhere else, rotated
+    obj.rotation_euler = (0.0, 0.0, 0.4)
+    return obj
+
+
+def _cmu(bpy):
+    if not os.path.exists(BVH):
+        pytest.skip("CMU BVH not available")
+    before = set(bpy.data.objects)
+    bpy.ops.import_anim.bvh(filepath=BVH, global_scale=0.056, update_scene_fps=False,
+                            update_scene_duration=False)
+    return next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
+
+
+def _errors(bpy, source, target, info):
+    from metaball_mocap.scene import retarget
+
+    limbs = retarget.limb_pairs(source, info["mapped"])
+    src = retarget.limb_directions(source, [(s, se) for s, se, _t, _te in limbs], FRAMES)
+    tgt = retarget.limb_directions(target, [(t, te) for _s, _se, t, te in limbs], FRAMES)
+    ang = np.degrees(np.arccos(np.clip(np.sum(src * tgt, axis=2), -1.0, 1.0)))
+    return {limbs[j][0]: float(ang[:, j].max()) for j in range(len(limbs))}
+
+
+@pytest.mark.parametrize("case", ["RIGIFY", "CMU"])
+def test_retarget_limb_directions(blender, case):
+    from metaball_mocap.scene import export, retarget
+
+    bpy = blender
+    source = _source(bpy)
+    target = _metarig(bpy) if case == "RIGIFY" else _cmu(bpy)
+    res = bpy.ops.mocap.retarget(target=target.name, mapping=case)
+    assert res == {'FINISHED'}
+    mapped = {p.source: p.target for p in target.mocap_retarget_pairs}
+    assert len(mapped) == 19, mapped
+    root = next(s for s in mapped if source.data.bones[s].parent is None)
+    info = {"mapped": mapped}
+    err = _errors(bpy, source, target, info)
+    print(case, "max limb direction error (deg):", {k: round(v, 3) for k, v in err.items()})
+    assert max(v for k, v in err.items() if k != root) < TOL_DEG, err
+    # the target really moves (directions change over the frames)
+    limbs = [(mapped["l_shoulder"], mapped["l_elbow"]), (mapped["r_hip"], mapped["r_knee"])]
+    d = retarget.limb_directions(target, limbs, FRAMES)
+    assert np.degrees(np.arccos(np.clip(np.sum(d[0] * d[2], axis=1), -1, 1))).min() > 10.0
+    # the automatic mapping finds the same limbs by names and hierarchy
+    auto = retarget.auto_mapping(source, target)
+    limbs = {k: v for k, v in PRESET_LIMBS(case).items()}
+    missing = {k: v for k, v in limbs.items() if auto.get(k) != v}
+    print(case, "AUTO mapping:", auto, "differs from the preset at", missing)
+    assert not missing
+    # root motion scaled by leg length
+    s_root, _ = export.joint_positions(source, FRAMES, [root])
+    t_root, _ = export.joint_positions(target, FRAMES, [mapped[root]])
+    ds = s_root[-1, 0] - s_root[0, 0]
+    dt = t_root[-1, 0] - t_root[0, 0]
+    def legs(arm, names):
+        return (np.linalg.norm(arm.data.bones[names[0]].head_local - arm.data.bones[names[1]].head_local)
+                + np.linalg.norm(arm.data.bones[names[1]].head_local - arm.data.bones[names[2]].head_local))
+
+    ks = legs(source, ["l_hip", "l_knee", "l_ankle"])
+    kt = legs(target, [mapped["l_hip"], mapped["l_knee"], mapped["l_ankle"]])
+    kt *= target.matrix_world.to_scale()[0]
+    assert np.linalg.norm(ds) > 0.05
+    ratio = np.linalg.norm(dt) / np.linalg.norm(ds)
+    print(case, "root travel ratio", ratio, "leg ratio", kt / ks)
+    assert abs(ratio / (kt / ks) - 1.0) < 0.05
+
+
+def PRESET_LIMBS(case):
+    from metaball_mocap.scene import retarget
+
+    limbs = ("spine1", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow", "r_wrist", "l_hip",
+             "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle", "neck", "head", "pelvis", "spine2",
+             "l_clavicle", "r_clavicle")
+    return {k: retarget.PRESETS[case][k] for k in limbs}
+
+
+def test_custom_mapping_from_the_list_and_errors(blender):
+    bpy = blender
+    source = _source(bpy)
+    target = _metarig(bpy)
+    assert bpy.ops.mocap.retarget_fill(target=target.name, mapping="RIGIFY") == {'FINISHED'}
+    pairs = target.mocap_retarget_pairs
+    assert len(pairs) == 19
+    # drop the right arm from the list: CUSTOM uses exactly the list
+    for name in ("r_shoulder", "r_elbow", "r_wrist"):
+        idx = next(i for i, p in enumerate(pairs) if p.source == name)
+        pairs.remove(idx)
+    assert bpy.ops.mocap.retarget(target=target.name, mapping="CUSTOM") == {'FINISHED'}
+    assert len(target.mocap_retarget_pairs) == 16
+    from metaball_mocap.scene import animation
+
+    fc = {fc.data_path for fc in animation.fcurves_of(target.animation_data.action, target)}
+    assert 'pose.bones["upper_arm.L"].rotation_quaternion' in fc
+    with pytest.raises(RuntimeError, match="not an armature|no armature|not found"):
+        bpy.ops.mocap.retarget(target="NoSuchObject", mapping="AUTO")
+    del source
