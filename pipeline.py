@@ -414,11 +414,20 @@ def write(result, out_dir, progress=None, overlays=True):
 # ----------------------------------------------------------------------------- CLI
 
 
+def write_blender_results(result, out_dir):
+    """OUT/result.blend, result.glb, result.fbx through Blender (bpy: ./mocap's Blender as a
+    Python module, or the running Blender of `blender --command mocap`)."""
+    from .scene import build
+
+    return build.save_results(result, out_dir)
+
+
 def track_main(args):
     options = Options(frames=args.frames, init_file=args.init, fit=not args.no_fit)
     progress = TerminalProgress("track", args.quiet)
     result = run(args.sequence, options, progress)
     paths = write(result, args.out, progress=TerminalProgress("overlays", args.quiet))
+    paths.update(write_blender_results(result, args.out))
     _print_summary(result, args.out, paths, args.quiet)
     return 0
 
@@ -430,6 +439,7 @@ def demo_main(args):
     progress = TerminalProgress("demo", args.quiet)
     result = run(DEMO_SEQUENCE, Options(), progress)
     paths = write(result, args.out, progress=TerminalProgress("overlays", args.quiet))
+    paths.update(write_blender_results(result, args.out))
     _print_summary(result, args.out, paths, args.quiet)
     truth = os.path.join(DEMO_SEQUENCE, "ground_truth", "joints3d.json")
     if os.path.isfile(truth):

@@ -64,6 +64,8 @@ def test_cli_track_writes_results_and_reports_bad_input(tmp_path):
                            "--no-fit", "--quiet"], capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "o" / "joints3d.json").is_file() and "joints3d.json" in done.stdout
+    for name in ("result.blend", "result.glb", "result.fbx"):       # written through Blender
+        assert (tmp_path / "o" / name).stat().st_size > 1000, name
     bad = subprocess.run([mocap, "track", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p"), "--quiet"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "nowhere" in bad.stderr and "Traceback" not in bad.stderr
