@@ -88,9 +88,14 @@ class TrackRun:
         if history:
             self.tracker.history = history
         self.results = []
-        # the pose bones must not be driven by an old action while tracking / correcting
+        # the pose bones must not be driven by an old action while tracking / correcting (it
+        # is put back if nothing gets tracked, e.g. Esc at once)
+        self.old_action = None
         if self.arm.animation_data is not None:
+            self.old_action = self.arm.animation_data.action
             self.arm.animation_data.action = None
+            if self.old_action is not None:
+                self.old_action.use_fake_user = True     # kept (e.g. in a save) while detached
 
     @property
     def done(self):
@@ -167,7 +172,13 @@ class TrackRun:
         the markers; returns a summary."""
         from ..scene import build
 
+        if self.old_action is not None:
+            self.old_action.use_fake_user = False
         if not self.results:
+            if self.old_action is not None:
+                from ..scene import animation
+
+                animation.assign_action(self.arm, self.old_action)
             return "no frame tracked"
         indices, states, statuses, distances = self._merged()
         frames = [build.scene_frame(i) for i in indices]
@@ -251,7 +262,7 @@ class MOCAP_OT_track(bpy.types.Operator):
         wm.progress_end()
         if context.workspace is not None:
             context.workspace.status_text_set(None)
-        s = context.scene.mocap.track
+        s = self._run.scene.mocap.track
         s.running = s.paused = s.stop = False
         ACTIVE.clear()
         try:
@@ -264,7 +275,7 @@ class MOCAP_OT_track(bpy.types.Operator):
         return {'FINISHED'}
 
     def modal(self, context, event):
-        s = context.scene.mocap.track
+        s = self._run.scene.mocap.track
         if (event.type == 'ESC' and event.value == 'PRESS') or s.stop:
             return self._end(context, cancelled=True)
         if event.type == 'P' and event.value == 'PRESS':

@@ -266,3 +266,19 @@ def test_automatic_initialisation(blender, sequence):
     assert bpy.ops.mocap.import_sequence(directory=str(sequence), show_points=False) == {'FINISHED'}
     assert bpy.ops.mocap.create_body(model='SIMPLE', init_file="auto") == {'FINISHED'}
     assert bpy.context.scene.mocap.body.init_method.startswith("automatic")
+
+
+def test_a_run_stopped_before_any_frame_keeps_the_previous_keys(blender, sequence):
+    from metaball_mocap.operators.track import TrackRun
+    from metaball_mocap.scene import animation
+
+    bpy = blender
+    assert bpy.ops.mocap.import_sequence(directory=str(sequence), show_points=False) == {'FINISHED'}
+    assert bpy.ops.mocap.create_body(model='SIMPLE') == {'FINISHED'}
+    assert bpy.ops.mocap.track(frame_start=1, frame_end=2) == {'FINISHED'}
+    run = TrackRun(bpy.context, 1, 2)
+    assert run.arm.animation_data.action is None           # detached while tracking / correcting
+    assert run.finish() == "no frame tracked"               # Esc at once
+    action = run.arm.animation_data.action
+    assert action is not None and not action.use_fake_user
+    assert set(animation.keyframe_counts(action, run.arm).values()) == {2}
