@@ -103,7 +103,8 @@ def _jit_compile_seconds():
             "print(time.perf_counter()-t)")
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                             check=False)
     try:
         return round(float(out.stdout.strip().splitlines()[-1]), 2)
     except (ValueError, IndexError):
@@ -185,7 +186,8 @@ def run(quick=False):
     scipy_ms = float(np.median(theirs))
     sizes = (1000, 4000, 16000) if quick else (1000, 4000, 16000, 64000)
     iteration = {f"{name}_{n // 1000}k": _iteration_ms(model, n, 2 if n > 16000 else 4)
-                 for name, model in (("prims54", tracking), (f"prims{shape.n_primitives}", shape)) for n in sizes}
+                 for name, model in (("prims54", tracking), (f"prims{shape.n_primitives}", shape))
+                 for n in sizes}
     return {
         "track_ms_per_frame": round(track_ms, 3),
         "track_frames": n_frames,

@@ -160,7 +160,8 @@ def _from_dict(data):
     if data.get("format") != FORMAT:
         raise InputError(f"body model: 'format' must be {FORMAT!r}")
     if int(data.get("version", -1)) != VERSION:
-        raise InputError(f"body model: unsupported version {data.get('version')!r} (this code reads {VERSION})")
+        raise InputError(f"body model: unsupported version {data.get('version')!r} "
+                         f"(this code reads {VERSION})")
     skel = data["skeleton_parameters"]
     skel_names = [p["name"] for p in skel]
     shape = data.get("shape_parameters", [])

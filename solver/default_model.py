@@ -152,7 +152,8 @@ def _tracking_primitives():
           frac=0.38, shape=(cw, cd, None))
     P.add("shoulder_r", "r_clavicle", "torso", (0.065, 0.06, 0.05), along=((-1, 0, 0), "shoulder_width"),
           frac=0.38, shape=(cw, cd, None))
-    P.add("neck", "neck", "torso", (0.055, 0.06, 0.07), (0, 0.005, 0.03), shape=("neck_width", "neck_width", None))
+    P.add("neck", "neck", "torso", (0.055, 0.06, 0.07), (0, 0.005, 0.03),
+          shape=("neck_width", "neck_width", None))
     hs = ("head_size",) * 3
     P.add("cranium", "head", "head", (0.075, 0.095, 0.10), (0, 0.005, 0.115), shape=hs)
     P.add("face", "head", "head", (0.055, 0.055, 0.06), (0, -0.04, 0.05), shape=hs)
@@ -258,7 +259,8 @@ def build(level):
                     "primitive sizes and joint limits: estimates for an average adult"],
         "default_root": [0.0, 0.0, round(hip_height, 6), 0.0, 0.0, 0.0],
         "skeleton_parameters": [
-            {"name": n, "value": round(f * H, 6), "lower": round(0.5 * f * H, 6), "upper": round(1.6 * f * H, 6),
+            {"name": n, "value": round(f * H, 6), "lower": round(0.5 * f * H, 6),
+             "upper": round(1.6 * f * H, 6),
              "source": src} for n, (f, src) in SKELETON.items()],
         "shape_parameters": [{"name": n, "value": 1.0, "lower": 0.4, "upper": 2.5, "doc": d}
                              for n, d in SHAPE.items()],

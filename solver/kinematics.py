@@ -111,7 +111,8 @@ def frames(model, x, layout=None):
     f = Frames()
     f.R, f.p, f.w, f.tdir = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     skel = np.ascontiguousarray(x[s["skeleton"]])
-    forward_kinematics(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir, a.dof_skel,
+    forward_kinematics(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir,
+                       a.dof_skel,
                        np.ascontiguousarray(x[:n]), skel, f.R, f.p, f.w, f.tdir)
     f.prim_R, f.prim_c = np.empty((n_prim, 3, 3)), np.empty((n_prim, 3))
     f.prim_l, f.prim_c1 = np.empty((n_prim, 3)), np.empty((n_prim, 3))
@@ -127,8 +128,8 @@ def named_joint_positions(model, x, layout=None, fr=None):
     fr = fr or frames(model, x, layout)
     a = model.arrays
     skel = x[layout.slices["skeleton"]]
-    local = a.named_c0 + np.where(a.named_skel[:, None] >= 0, skel[np.maximum(a.named_skel, 0)][:, None], 0.0) \
-        * a.named_c1
+    s = np.where(a.named_skel[:, None] >= 0, skel[np.maximum(a.named_skel, 0)][:, None], 0.0)
+    local = a.named_c0 + s * a.named_c1
     return fr.p[a.named_bone] + np.einsum("nij,nj->ni", fr.R[a.named_bone], local)
 
 

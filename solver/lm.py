@@ -285,7 +285,8 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
         if score <= options.restart_tolerance:
             break
         start = best.x.copy()
-        start[3:n_dof] += np.deg2rad(rng.uniform(-options.restart_degrees, options.restart_degrees, n_dof - 3))
+        spread = options.restart_degrees
+        start[3:n_dof] += np.deg2rad(rng.uniform(-spread, spread, n_dof - 3))
         again = _solve_once(model, observations, start, free, options, None)
         s = fit_score(again, options.score_cap)
         if again.status != Status.NO_OBSERVATIONS and s < score:

@@ -18,9 +18,9 @@ from .kinematics import frames
 from .residuals import Terms, pack_geometry, pack_terms, points_pass, rays_pass
 from .state import StateLayout
 
-
 TWISTS = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")
-DISTAL = ("l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_knee", "r_knee", "l_ankle", "r_ankle", "neck", "head")
+DISTAL = ("l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_knee", "r_knee", "l_ankle", "r_ankle", "neck",
+          "head")
 
 
 @dataclass
@@ -150,9 +150,11 @@ class Problem:
         self._m2d = None
         n, m, n_parts, k = observations.points.shape[0], observations.ray_origins.shape[0], model.n_parts, \
             self.terms.max_act
-        self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n), dist=np.zeros(n),
+        self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n),
+                        dist=np.zeros(n),
                         geo=np.zeros(n))
-        self._ry = dict(assign=np.full(m, -1, np.int64), resid=np.zeros(m), weight=np.zeros(m), dist=np.zeros(m),
+        self._ry = dict(assign=np.full(m, -1, np.int64), resid=np.zeros(m), weight=np.zeros(m),
+                        dist=np.zeros(m),
                         t=np.zeros(m), geo=np.zeros(m))
         self._Hp = np.zeros((n_parts, k, k))
         self._gp = np.zeros((n_parts, k))
@@ -198,7 +200,8 @@ class Problem:
                         self._no_rows if rows_p is None else rows_p)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
-                      self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"], R["dist"],
+                      self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
+                      R["dist"],
                       R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
         return sp, sr
 
@@ -240,7 +243,8 @@ class Problem:
         sp, sr = self._run(x, True, True)
         _, _, Pp, Pr = self._scales(sp, sr)
         if o.type_normalisation:
-            self.coef_points = weights.type_coefficient(o.lambda_points, (Pp * sp[:, 2]).sum(), sp[:, 0].sum())
+            self.coef_points = weights.type_coefficient(o.lambda_points, (Pp * sp[:, 2]).sum(),
+                                                        sp[:, 0].sum())
             self.coef_rays = weights.type_coefficient(o.lambda_rays, (Pr * sr[:, 2]).sum(), sr[:, 0].sum())
         else:
             self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
@@ -261,10 +265,12 @@ class Problem:
         return Evaluation(
             cost=cost, H=H, g=g, point_part=self._pt["assign"].copy(), ray_part=self._ry["assign"].copy(),
             point_residual=self._pt["resid"].copy(), ray_residual=self._ry["resid"].copy(),
-            ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(), ray_counts=sr[:, 0].copy(),
+            ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(),
+            ray_counts=sr[:, 0].copy(),
             stats={"point_weight": self._pt["weight"].copy(), "ray_weight": self._ry["weight"].copy(),
                    "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy(),
-                   "point_skin_distance": self._pt["geo"].copy(), "ray_skin_distance": self._ry["geo"].copy()})
+                   "point_skin_distance": self._pt["geo"].copy(),
+                   "ray_skin_distance": self._ry["geo"].copy()})
 
     def rows(self, x, segment=True):
         """Unweighted residuals and dense Jacobian rows over the free parameters, points

@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import SQRT_D_SKIN, closest_part_grouped, local_scaled, ray_closest_part, ray_field_maximum
+from .field import closest_part_grouped, ray_closest_part, ray_field_maximum
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -150,13 +150,14 @@ def pack_terms(t, n_parts, n_prims):
         nslots[bp] = t.prim_slot[prims].max() + 1
     terms = np.ascontiguousarray(np.stack([t.term_kind, t.term_slot, t.term_a, t.term_b, t.term_c], axis=1)
                                  .reshape(-1, 5))
-    idx = np.concatenate([t.part_ptr, t.term_ptr, t.part_prims, t.prim_slot, t.part_nact, nslots]).astype(np.int64)
+    idx = np.concatenate([t.part_ptr, t.term_ptr, t.part_prims, t.prim_slot, t.part_nact, nslots])
+    idx = idx.astype(np.int64)
     return terms, idx
 
 
 @njit(cache=True, nogil=True)
-def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp, want_row,
-                    mode):
+def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
+                    want_row, mode):
     """Residual r (Eq. 15/16) and |grad_X r| at X for part bp; with want_row the compact
     row J (work[J0:J0 + nact]).
 
@@ -247,7 +248,8 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
                 if q == qbest:
                     sl = oW + 3 * idx[o_slot + i]
                     if kind == SKEL_PRIM:
-                        val = 2.0 * (work[sl] * geo[i, 15] + work[sl + 1] * geo[i, 16] + work[sl + 2] * geo[i, 17])
+                        val = 2.0 * (work[sl] * geo[i, 15] + work[sl + 1] * geo[i, 16]
+                                     + work[sl + 2] * geo[i, 17])
                     else:  # dr/dl_a = -n sqrt(d_T) d^-1.5 y_a^2 / l_a, times dl_a/dL_a or dl_a/ds_k
                         ya = work[oY + 3 * q + ax]
                         val = -cn * SQRT_D_COARSE * cd ** -1.5 * ya * ya
@@ -344,7 +346,8 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
 
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
-                segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats, rows):
+                segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
+                rows):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
@@ -363,8 +366,8 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if segment:
-            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o], X0, X1, X2,
-                                          y)
+            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
+                                          X0, X1, X2, y)
             dist[o] = dd
             if dd > reject:
                 bp = -1
@@ -377,16 +380,16 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             geo_dist[o] = np.inf
             continue
         assign[o] = bp
-        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
-                                need_row, mode)
-        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist, H, g,
-                stats, rows)
+        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
+                                maxp, need_row, mode)
+        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
+                H, g, stats, rows)
 
 
 @njit(cache=True, nogil=True)
 def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
-              segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, geo_dist, H, g, stats,
-              rows):
+              segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, geo_dist, H, g,
+              stats, rows):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
     call (the field maximum along the ray, started from tray / the closest primitive)."""
     n_prims = geo.shape[0]
@@ -420,7 +423,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
         tray[o] = t
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
-        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
-                                need_row, mode)
-        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist, H, g,
-                stats, rows)
+        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
+                                maxp, need_row, mode)
+        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
+                H, g, stats, rows)

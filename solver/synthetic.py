@@ -125,7 +125,8 @@ def _max_field(fr, model, O, U, part):
     ptr = np.array([0, sel.size], np.int64)
     only = np.where(a.prim_part == part, 0, -1).astype(np.int64)
     # closest primitive of that part for the start
-    _bp, _dd, t0 = ray_closest_part(fr.prim_R[sel], fr.prim_c[sel], fr.prim_l[sel], only[sel], reach[sel], O, U)
+    _bp, _dd, t0 = ray_closest_part(fr.prim_R[sel], fr.prim_c[sel], fr.prim_l[sel], only[sel], reach[sel],
+                                    O, U)
     t = ray_field_maximum(fr.prim_R, fr.prim_c, fr.prim_l, sel.astype(np.int64), ptr[0], ptr[1], O, U, t0,
                           np.empty((sel.size, 3)))
     X = O + t * U

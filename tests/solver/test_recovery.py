@@ -47,7 +47,8 @@ def _recover(model, known, noise, options, perturb):
     start = perturb(model, known, np.random.default_rng(7), 5.0, 0.03)
     res = solve(model, np.vstack([skin, junk]), start, options=options)
     angle_err = np.rad2deg(np.abs(res.x - known))[3:model.n_dof]
-    joint_err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
+    truth = named_joint_positions(model, known)
+    joint_err = np.linalg.norm(named_joint_positions(model, res.x) - truth, axis=1)
     return res, angle_err, joint_err
 
 
@@ -61,7 +62,8 @@ def test_recovery_noise_free_with_outliers(tracking_model, known, perturbed):
 
 @pytest.mark.slow
 def test_recovery_5mm_noise_with_outliers(tracking_model, known, perturbed):
-    res, angle_err, joint_err = _recover(tracking_model, known, 0.005, Options(part_weighting=False), perturbed)
+    options = Options(part_weighting=False)
+    res, angle_err, joint_err = _recover(tracking_model, known, 0.005, options, perturbed)
     assert res.converged
     assert joint_err.max() <= 0.005, tracking_model.named_joint_names[int(np.argmax(joint_err))]
     clean = synthetic.surface_points(tracking_model, known, 3200, np.random.default_rng(2))
