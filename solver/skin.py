@@ -233,8 +233,9 @@ def polygonise(model, x, step, layout=None):
     vol, origin = field_grid(fr, step)
     V, F = mcubes.marching_cubes(vol, THRESHOLD)
     V = origin + np.asarray(V, float) * step
-    # marching cubes winds faces for increasing values outward; our field decreases outward
-    F = np.asarray(F, np.int64)[:, ::-1]
+    # PyMCubes' triangles face down the field's gradient (toward smaller values), i.e. out of
+    # the body here (tested: tests/solver/test_skin.py)
+    F = np.asarray(F, np.int64)
     V, F = clean_mesh(V, F, weld=step * 1e-4)
     return project(fr, V), F
 

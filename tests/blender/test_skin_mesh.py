@@ -83,6 +83,17 @@ def test_build_skin_follows_the_animation_on_the_isosurface(blender):
         print(f"frame {frame}: RMS {1000 * rms[-1]:.2f} mm, 95% {1000 * np.percentile(d, 95):.2f} mm, "
               f"max {1000 * d.max():.1f} mm")
     print("faces", nf, "vertices", nv, "info", dict(obj["mocap_skin_info"]))
+    # normals point out of the body (down the field) on the deformed mesh
+    scene.frame_set(FRAMES[1])
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    me = ev.to_mesh()
+    n = np.empty(3 * len(me.polygons))
+    c = np.empty(3 * len(me.polygons))
+    me.polygons.foreach_get("normal", n)
+    me.polygons.foreach_get("center", c)
+    ev.to_mesh_clear()
+    _f, g = skin.field_and_gradient(skin._frames(model, states[1]), c.reshape(-1, 3))
+    assert np.mean(np.sum(n.reshape(-1, 3) * g, axis=1) < 0) > 0.98
     # the skin really moves with the armature (not just the rest pose)
     scene.frame_set(FRAMES[0])
     a = scene_skin.evaluated_vertices(obj)
