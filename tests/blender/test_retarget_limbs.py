@@ -66,6 +66,60 @@ def _cmu(bpy):
     return next(o for o in bpy.data.objects if o not in before and o.type == 'ARMATURE')
 
 
+def _mixamo(bpy):
+    """A Mixamo-style rig as FBX imports bring it: "mixamorig:" names, Y-up bones in
+    centimetres under an object rotated +90 degrees about X and scaled 0.01, A-pose arms,
+    arbitrary rolls, end bones."""
+    import math
+
+    rng = np.random.default_rng(3)
+    c, sn = math.cos(math.radians(40)), math.sin(math.radians(40))
+    heads = {"Hips": (0, 100, 0), "Spine": (0, 110, 0), "Spine1": (0, 122, 0), "Spine2": (0, 135, 0),
+             "Neck": (0, 150, 0), "Head": (0, 160, 0), "HeadTop_End": (0, 180, 0)}
+    parents = {"Spine": "Hips", "Spine1": "Spine", "Spine2": "Spine1", "Neck": "Spine2", "Head": "Neck",
+               "HeadTop_End": "Head"}
+    for side, sx in (("Left", 1), ("Right", -1)):
+        arm = np.array([18.0 * sx, 145.0, 0.0])
+        fore = arm + [28 * c * sx, -28 * sn, 0]
+        hand = fore + [25 * c * sx, -25 * sn, 0]
+        heads.update({f"{side}Shoulder": (5 * sx, 145, 0), f"{side}Arm": tuple(arm),
+                      f"{side}ForeArm": tuple(fore), f"{side}Hand": tuple(hand),
+                      f"{side}HandIndex1": tuple(hand + [8 * c * sx, -8 * sn, 0]),
+                      f"{side}UpLeg": (9 * sx, 95, 0), f"{side}Leg": (9 * sx, 52, 1),
+                      f"{side}Foot": (9 * sx, 8, 0), f"{side}ToeBase": (9 * sx, 0, 12),
+                      f"{side}Toe_End": (9 * sx, 0, 20)})
+        parents.update({f"{side}Shoulder": "Spine2", f"{side}Arm": f"{side}Shoulder",
+                        f"{side}ForeArm": f"{side}Arm", f"{side}Hand": f"{side}ForeArm",
+                        f"{side}HandIndex1": f"{side}Hand", f"{side}UpLeg": "Hips",
+                        f"{side}Leg": f"{side}UpLeg",
+                        f"{side}Foot": f"{side}Leg", f"{side}ToeBase": f"{side}Foot",
+                        f"{side}Toe_End": f"{side}ToeBase"})
+    children = {}
+    for b, p in parents.items():
+        children.setdefault(p, []).append(b)
+    data = bpy.data.armatures.new("MixamoRig")
+    obj = bpy.data.objects.new("MixamoRig", data)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode='EDIT')
+    for name, head in heads.items():
+        eb = data.edit_bones.new(f"mixamorig:{name}")
+        eb.head = head
+        kids = children.get(name)
+        if kids and name != "Hips":
+            eb.tail = heads[kids[0]]
+        else:
+            eb.tail = np.array(head) + ([0, 10, 0] if name == "Hips" else [0, 0, 5])
+        eb.roll = float(rng.uniform(-math.pi, math.pi))
+    for name, p in parents.items():
+        data.edit_bones[f"mixamorig:{name}"].parent = data.edit_bones[f"mixamorig:{p}"]
+    bpy.ops.object.mode_set(mode='OBJECT')
+    obj.rotation_euler = (math.pi / 2, 0.0, 0.0)
+    obj.scale = (0.01, 0.01, 0.01)
+    bpy.context.view_layer.update()
+    return obj
+
+
 def _errors(bpy, source, target, info):
     from metaball_mocap.scene import retarget
 
@@ -76,13 +130,13 @@ def _errors(bpy, source, target, info):
     return {limbs[j][0]: float(ang[:, j].max()) for j in range(len(limbs))}
 
 
-@pytest.mark.parametrize("case", ["RIGIFY", "CMU"])
+@pytest.mark.parametrize("case", ["RIGIFY", "CMU", "MIXAMO"])
 def test_retarget_limb_directions(blender, case):
     from metaball_mocap.scene import export, retarget
 
     bpy = blender
     source = _source(bpy)
-    target = _metarig(bpy) if case == "RIGIFY" else _cmu(bpy)
+    target = {"RIGIFY": _metarig, "CMU": _cmu, "MIXAMO": _mixamo}[case](bpy)
     res = bpy.ops.mocap.retarget(target=target.name, mapping=case)
     assert res == {'FINISHED'}
     mapped = {p.source: p.target for p in target.mocap_retarget_pairs}
@@ -99,7 +153,7 @@ def test_retarget_limb_directions(blender, case):
     # the automatic mapping finds the same limbs by names and hierarchy
     auto = retarget.auto_mapping(source, target)
     limbs = {k: v for k, v in PRESET_LIMBS(case).items()}
-    missing = {k: v for k, v in limbs.items() if auto.get(k) != v}
+    missing = {k: v for k, v in limbs.items() if auto.get(k, "").split(":")[-1] != v}
     print(case, "AUTO mapping:", auto, "differs from the preset at", missing)
     assert not missing
     # root motion scaled by leg length
