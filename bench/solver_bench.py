@@ -15,6 +15,7 @@ Reports (see solver/README.md, "Benchmark"):
   jit_compile_s         first solve in a fresh process with an empty numba cache
   iteration_ms          one LM iteration (segmentation + residuals + J^T P J + step) for
                         1k..64k points, 54 and ~230 primitives
+quick=True: 3 frames of 1,000 points, 1 scipy frame, iterations for 1k and 4k points only.
 """
 
 import os
@@ -35,15 +36,17 @@ POSE = {"pelvis.rz": 0.3, "spine1.rx": 0.1, "head.rz": 0.3, "l_shoulder.ry": 1.0
         "r_hip.rx": 0.15, "r_knee.rx": 0.3}
 
 
-def _frame(model, layout, rng):
-    """A random pose near POSE, its 4,000 observations and a 5-degree / 3 cm perturbed start."""
+def _frame(model, layout, rng, n_points=4000):
+    """A random pose near POSE, its observations (80 % skin with 5 mm noise, 20 % outliers)
+    and a 5-degree / 3 cm perturbed start."""
     x = layout.default_state()
     for k, v in POSE.items():
         x[layout.index(k)] = v
     x[3:model.n_dof] += np.deg2rad(rng.uniform(-10, 10, model.n_dof - 3))
     x = np.clip(x, layout.lower, layout.upper)
-    pts = np.vstack([synthetic.surface_points(model, x, 3200, rng, noise=0.005),
-                     synthetic.outliers(800, rng, x[:3])])
+    n_skin = int(0.8 * n_points)
+    pts = np.vstack([synthetic.surface_points(model, x, n_skin, rng, noise=0.005),
+                     synthetic.outliers(n_points - n_skin, rng, x[:3])])
     x0 = x.copy()
     x0[3:model.n_dof] += np.deg2rad(rng.uniform(-5, 5, model.n_dof - 3))
     x0[:3] += rng.uniform(-0.03, 0.03, 3)
@@ -165,8 +168,9 @@ def run(quick=False):
     layout = StateLayout(tracking)
     options = tracking_options()
     rng = np.random.default_rng(42)
-    n_frames = 6 if quick else 30
-    frames_data = [_frame(tracking, layout, rng) for _ in range(n_frames)]
+    n_frames = 3 if quick else 30
+    n_points = 1000 if quick else 4000
+    frames_data = [_frame(tracking, layout, rng, n_points) for _ in range(n_frames)]
     lm.solve(tracking, frames_data[0][1], frames_data[0][2], options=options)  # JIT / cache load
     ours, theirs, ours_err, theirs_err, iters, converged = [], [], [], [], [], 0
     for x, obs, x0 in frames_data:
@@ -184,13 +188,14 @@ def run(quick=False):
         theirs_err.append(float(np.linalg.norm(named_joint_positions(tracking, xs) - J0, axis=1).max()))
     track_ms = float(np.median(ours))
     scipy_ms = float(np.median(theirs))
-    sizes = (1000, 4000, 16000) if quick else (1000, 4000, 16000, 64000)
+    sizes = (1000, 4000) if quick else (1000, 4000, 16000, 64000)
     iteration = {f"{name}_{n // 1000}k": _iteration_ms(model, n, 2 if n > 16000 else 4)
                  for name, model in (("prims54", tracking), (f"prims{shape.n_primitives}", shape))
                  for n in sizes}
     return {
         "track_ms_per_frame": round(track_ms, 3),
         "track_frames": n_frames,
+        "track_points": n_points,
         "track_iterations_median": float(np.median(iters)),
         "track_converged": converged,
         "track_named_joint_err_mm_median": round(1e3 * float(np.median(ours_err)), 2),

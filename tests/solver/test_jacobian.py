@@ -65,3 +65,35 @@ def test_coarse_stage_pose_jacobian(tracking_model):
     errors, _ = max_relative_errors(problem, x)
     for name in problem.layout.slices:
         assert errors[name][0] <= 1e-5, (name, errors[name])
+
+
+def test_normal_equations_match_the_rows(tracking_model):
+    """The per-part accumulation + scatter equals J^T P J / J^T P r built from the dense rows
+    (plain least squares; with §3.7 weights P = P_bp per row), split into pose/shared blocks."""
+    problem, x = _problem(tracking_model, seed=5)
+    for part_weighting in (False, True):
+        problem.options = Options(reject_distance=1.0, robust_sigma=0.0, type_normalisation=False,
+                                  part_weighting=part_weighting)
+        problem.start(x)
+        ne = problem.normal_equations(x)
+        r, J, parts = problem.rows(x)
+        n_pts = problem.obs.points.shape[0]
+        w = np.ones(len(r))
+        if part_weighting:
+            for sl in (slice(0, n_pts), slice(n_pts, len(r))):
+                p = parts[sl]
+                counts = np.bincount(p[p >= 0], minlength=tracking_model.n_parts)
+                used = counts > 0
+                P = np.zeros(tracking_model.n_parts)
+                P[used] = counts.sum() / (used.sum() * counts[used])
+                w[sl] = np.where(p >= 0, P[np.maximum(p, 0)], 0.0)
+        H = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r)
+        ip = np.flatnonzero(np.isin(problem.free, ne["pose_cols"]))
+        is_ = np.flatnonzero(np.isin(problem.free, ne["shared_cols"]))
+        np.testing.assert_allclose(ne["H_pp"], H[np.ix_(ip, ip)], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(ne["H_ps"], H[np.ix_(ip, is_)], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(ne["H_ss"], H[np.ix_(is_, is_)], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.concatenate([ne["g_p"], ne["g_s"]]), np.concatenate([g[ip], g[is_]]),
+                                   rtol=1e-10, atol=1e-10)
+        assert ne["cost"] == pytest.approx(0.5 * float(w @ (r * r)), rel=1e-10)
