@@ -4,9 +4,10 @@ editable mapping list without baking.
 
 The mapping list is ``Object.mocap_retarget_pairs`` (a CollectionProperty of
 `MOCAP_PG_bone_pair` (source, target) on the *target* armature, active index
-``Object.mocap_retarget_index``), shown with the UI list ``MOCAP_UL_bone_pairs``; the scene
-keeps the chosen target in ``Scene.mocap_retarget_target`` (armature objects only).  Every
-run writes the mapping it used into the list, so mapping='CUSTOM' re-runs the edited list.
+``Object.mocap_retarget_index``), shown with the UI list ``MOCAP_UL_bone_pairs``; the
+sidebar's choices (target armature, mapping) are ``Scene.mocap_retarget``
+(`MOCAP_PG_retarget`).  Every run writes the mapping it used into the list, so
+mapping='CUSTOM' re-runs the edited list.  `draw_panel(layout, context)` draws the section.
 """
 
 import bpy
@@ -73,11 +74,24 @@ def _mapping(scene, target_name, mode):
     return source, target, retarget.mapping_for(mode, source, target, pairs)
 
 
-def _target_name(self, context):
-    if not self.target:
-        obj = getattr(context.scene, "mocap_retarget_target", None)
-        if obj is not None:
-            self.target = obj.name
+def _is_armature(_self, obj):
+    return obj.type == 'ARMATURE'
+
+
+class MOCAP_PG_retarget(bpy.types.PropertyGroup):
+    """Retarget settings of the sidebar (Scene.mocap_retarget)."""
+
+    target: PointerProperty(type=bpy.types.Object, name="Target", poll=_is_armature,
+                            description="Armature that mocap.retarget bakes the tracked motion onto")
+    mapping: EnumProperty(name="Mapping", items=MAPPING_ITEMS, default="AUTO")
+
+
+def _from_settings(self, context):
+    settings = getattr(context.scene, "mocap_retarget", None)
+    if settings is None:
+        return
+    if not self.target and settings.target is not None:
+        self.target = settings.target.name
 
 
 class MOCAP_OT_retarget(bpy.types.Operator):
@@ -91,8 +105,14 @@ class MOCAP_OT_retarget(bpy.types.Operator):
     target: StringProperty(name="Target", description="Name of the target armature object")
     mapping: EnumProperty(name="Mapping", items=MAPPING_ITEMS, default="AUTO")
 
+    @classmethod
+    def poll(cls, context):
+        from .common import armature_of
+
+        return armature_of(context.scene) is not None
+
     def invoke(self, context, event):
-        _target_name(self, context)
+        _from_settings(self, context)
         return self.execute(context)
 
     def execute(self, context):
@@ -123,7 +143,7 @@ class MOCAP_OT_retarget_fill(bpy.types.Operator):
     mapping: EnumProperty(name="Mapping", items=MAPPING_ITEMS[:-1], default="AUTO")
 
     def invoke(self, context, event):
-        _target_name(self, context)
+        _from_settings(self, context)
         return self.execute(context)
 
     def execute(self, context):
@@ -136,12 +156,37 @@ class MOCAP_OT_retarget_fill(bpy.types.Operator):
         return {'FINISHED'}
 
 
-def _is_armature(_self, obj):
-    return obj.type == 'ARMATURE'
+def draw_panel(layout, context):
+    """The sidebar's Retarget section (ui/panels.py: ``retarget.draw_panel(self.layout, context)``)."""
+    from .common import armature_of
+
+    settings = context.scene.mocap_retarget
+    col = layout.column()
+    col.prop(settings, "target")
+    col.prop(settings, "mapping")
+    target = settings.target
+    ok = armature_of(context.scene) is not None and target is not None
+    row = col.row(align=True)
+    row.enabled = ok and settings.mapping != "CUSTOM"
+    op = row.operator("mocap.retarget_fill", icon="BONE_DATA")
+    if target is not None:
+        op.target = target.name
+    if settings.mapping != "CUSTOM":
+        op.mapping = settings.mapping
+    if target is not None:
+        col.template_list("MOCAP_UL_bone_pairs", "", target, "mocap_retarget_pairs", target,
+                          "mocap_retarget_index", rows=4)
+    row = col.row()
+    row.enabled = ok and (settings.mapping != "CUSTOM" or len(target.mocap_retarget_pairs) > 0)
+    op = row.operator("mocap.retarget", icon="ARMATURE_DATA")
+    if target is not None:
+        op.target = target.name
+    op.mapping = settings.mapping
 
 
 classes = (
     MOCAP_PG_bone_pair,
+    MOCAP_PG_retarget,
     MOCAP_UL_bone_pairs,
     MOCAP_OT_retarget,
     MOCAP_OT_retarget_fill,
@@ -153,13 +198,11 @@ def register():
         bpy.utils.register_class(cls)
     bpy.types.Object.mocap_retarget_pairs = CollectionProperty(type=MOCAP_PG_bone_pair)
     bpy.types.Object.mocap_retarget_index = IntProperty(name="Active Pair", default=0, min=0)
-    bpy.types.Scene.mocap_retarget_target = PointerProperty(
-        type=bpy.types.Object, name="Retarget Target", poll=_is_armature,
-        description="Armature that mocap.retarget bakes the tracked motion onto")
+    bpy.types.Scene.mocap_retarget = PointerProperty(type=MOCAP_PG_retarget)
 
 
 def unregister():
-    props = ((bpy.types.Scene, "mocap_retarget_target"), (bpy.types.Object, "mocap_retarget_index"),
+    props = ((bpy.types.Scene, "mocap_retarget"), (bpy.types.Object, "mocap_retarget_index"),
              (bpy.types.Object, "mocap_retarget_pairs"))
     for owner, attr in props:
         if hasattr(owner, attr):

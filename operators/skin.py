@@ -6,6 +6,24 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty
 
 from .common import MocapError, fail, require_armature
 
+BIND_ITEMS = (
+    ("MOTION", "Tracked Motion", "Model the skin at the median pose of the tracked frames "
+     "(skinning is most accurate over the motion); the rest pose without tracked frames"),
+    ("REST", "Rest Pose", "Model the skin at the armature's rest (T) pose"),
+)
+
+
+class MOCAP_PG_skin(bpy.types.PropertyGroup):
+    """Skin settings of the sidebar (Scene.mocap_skin); the operator's defaults."""
+
+    resolution: FloatProperty(
+        name="Resolution", default=0.01, min=0.0, soft_max=0.05, subtype='DISTANCE', unit='LENGTH',
+        description="Marching-cubes grid step; a mesh with more than Max Faces is decimated to Max Faces. "
+                    "0 = no decimation, the grid step is chosen for Max Faces")
+    max_faces: IntProperty(name="Max Faces", default=20000, min=100, soft_max=200000,
+                           description="Upper bound on the skin's triangle count")
+    bind_pose: EnumProperty(name="Bind Pose", default="MOTION", items=BIND_ITEMS)
+
 
 class MOCAP_OT_build_skin(bpy.types.Operator):
     """Polygonise the body model's skin at the rest pose into a mesh skinned to the armature"""
@@ -20,17 +38,20 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
                     "0 = no decimation, the grid step is chosen for Max Faces")
     max_faces: IntProperty(name="Max Faces", default=20000, min=100, soft_max=200000,
                            description="Upper bound on the skin's triangle count")
-    bind_pose: EnumProperty(
-        name="Bind Pose", default="MOTION",
-        items=(("MOTION", "Tracked Motion", "Model the skin at the median pose of the tracked frames "
-                "(skinning is most accurate over the motion); the rest pose without tracked frames"),
-               ("REST", "Rest Pose", "Model the skin at the armature's rest (T) pose")))
+    bind_pose: EnumProperty(name="Bind Pose", default="MOTION", items=BIND_ITEMS)
 
     @classmethod
     def poll(cls, context):
         from .common import armature_of
 
         return armature_of(context.scene) is not None
+
+    def invoke(self, context, event):
+        settings = getattr(context.scene, "mocap_skin", None)
+        if settings is not None:
+            self.resolution, self.max_faces, self.bind_pose = (settings.resolution, settings.max_faces,
+                                                               settings.bind_pose)
+        return self.execute(context)
 
     def execute(self, context):
         from ..scene import skin
@@ -50,7 +71,27 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
         return {'FINISHED'}
 
 
+def draw_panel(layout, context):
+    """The sidebar's Skin section (for ui/panels.py: ``skin.draw_panel(self.layout, context)``)."""
+    from ..scene import skin
+    from .common import armature_of
+
+    settings = context.scene.mocap_skin
+    col = layout.column()
+    col.prop(settings, "resolution")
+    col.prop(settings, "max_faces")
+    col.prop(settings, "bind_pose")
+    row = col.row()
+    row.enabled = armature_of(context.scene) is not None
+    row.operator("mocap.build_skin", icon="MOD_SKIN")
+    obj = skin.skin_of(context.scene)
+    if obj is not None and "mocap_skin_info" in obj:
+        info = obj["mocap_skin_info"]
+        col.label(text=f"{obj.name}: {int(info['faces'])} faces, {int(info['vertices'])} vertices")
+
+
 classes = (
+    MOCAP_PG_skin,
     MOCAP_OT_build_skin,
 )
 
@@ -58,8 +99,11 @@ classes = (
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
+    bpy.types.Scene.mocap_skin = bpy.props.PointerProperty(type=MOCAP_PG_skin)
 
 
 def unregister():
+    if hasattr(bpy.types.Scene, "mocap_skin"):
+        del bpy.types.Scene.mocap_skin
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

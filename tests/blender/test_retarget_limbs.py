@@ -203,3 +203,33 @@ def test_custom_mapping_from_the_list_and_errors(blender):
     with pytest.raises(RuntimeError, match="not an armature|no armature|not found"):
         bpy.ops.mocap.retarget(target="NoSuchObject", mapping="AUTO")
     del source
+
+
+class _FakeLayout:
+    """Stands in for UILayout (no UI in background mode): records what a panel draws."""
+
+    def __init__(self, log):
+        self.log = log
+        self.enabled = True
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.log.append((name, args))
+            return _FakeLayout(self.log)
+        return call
+
+
+def test_panel_section_draws(blender):
+    from metaball_mocap.operators import retarget
+
+    bpy = blender
+    log = []
+    _source(bpy)
+    target = _metarig(bpy)
+    bpy.context.scene.mocap_retarget.target = target
+    retarget.draw_panel(_FakeLayout(log), bpy.context)
+    assert ("template_list", ("MOCAP_UL_bone_pairs", "", target, "mocap_retarget_pairs", target,
+                              "mocap_retarget_index")) in log
+    assert bpy.ops.mocap.retarget(target=target.name) == {'FINISHED'}
+    assert len(target.mocap_retarget_pairs) == 19
+    retarget.draw_panel(_FakeLayout(log), bpy.context)

@@ -137,3 +137,29 @@ def test_given_resolution_is_decimated_to_max_faces(blender):
     print(f"8000 faces: decimated 1 cm grid chord RMS {1000 * dec[0]:.2f} mm max {1000 * dec[1]:.1f} mm; "
           f"marching cubes at {auto.step * 1000:.1f} mm RMS {1000 * mc[0]:.2f} mm max {1000 * mc[1]:.1f} mm")
     assert dec[0] < 0.005 and mc[0] < 0.005
+
+
+def test_panel_section_draws(blender):
+    from metaball_mocap.operators import skin
+
+    bpy = blender
+    _animated_body(bpy)
+    log = []
+
+    class Fake:
+        enabled = True
+
+        def __getattr__(self, name):
+            def call(*args, **kwargs):
+                log.append((name, args))
+                return Fake()
+            return call
+
+    assert bpy.context.scene.mocap_skin.max_faces == 20000
+    assert bpy.ops.mocap.build_skin(resolution=0.0, max_faces=3000) == {'FINISHED'}
+    skin.draw_panel(Fake(), bpy.context)
+    assert ("operator", ("mocap.build_skin",)) in log
+    assert any(name == "label" for name, _a in log)
+    from metaball_mocap.scene import skin as scene_skin
+
+    assert len(scene_skin.skin_of().data.polygons) <= 3000
