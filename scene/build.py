@@ -169,35 +169,40 @@ def build_armature(model, x, *, scene=None, name=ARMATURE_NAME, level=None):
     obj = collection.replace_object(name, data, "armature", scene)
     obj.matrix_world = Matrix.Identity(4)
     obj.show_in_front = True
-    view_layer = bpy.context.view_layer
+    ctx_scene = getattr(bpy.context, "scene", None)
+    view_layer = bpy.context.view_layer if ctx_scene == scene else scene.view_layers[0]
     active = view_layer.objects.active
-    hidden = obj.hide_get()
-    obj.hide_set(False)
+    current = getattr(bpy.context, "object", None)
+    if current is not None and current.mode != 'OBJECT':
+        with bpy.context.temp_override(active_object=current, object=current):
+            bpy.ops.object.mode_set(mode='OBJECT')
+    hidden = obj.hide_get(view_layer=view_layer)
+    obj.hide_set(False, view_layer=view_layer)
     view_layer.objects.active = obj
-    mode = bpy.context.object.mode if bpy.context.object else 'OBJECT'
-    if mode != 'OBJECT':
-        bpy.ops.object.mode_set(mode='OBJECT')
-    bpy.ops.object.mode_set(mode='EDIT')
-    try:
-        for art, _first, _last in model.articulations:
-            J = pt["joints"][art]
-            head, tail = J[:3, 3], tails[art]
-            eb = data.edit_bones.new(art)
-            eb.head, eb.tail = tuple(head), tuple(tail)
-            C = _shortest_arc(J[:3, :3].T @ (tail - head))
-            M = np.eye(4)
-            M[:3, :3] = J[:3, :3] @ C
-            M[:3, 3] = head
-            eb.matrix = _mat(M)
-            par = pt["parents"][art]
-            if par is not None:
-                eb.parent = data.edit_bones[par]
-                eb.use_connect = False
-    finally:
-        bpy.ops.object.mode_set(mode='OBJECT')
-        keep = active is not None and active.name in view_layer.objects
-        view_layer.objects.active = active if keep else obj
-        obj.hide_set(hidden)
+    override = dict(scene=scene, view_layer=view_layer, active_object=obj, object=obj, selected_objects=[obj],
+                    selected_editable_objects=[obj])
+    with bpy.context.temp_override(**override):
+        bpy.ops.object.mode_set(mode='EDIT')
+        try:
+            for art, _first, _last in model.articulations:
+                J = pt["joints"][art]
+                head, tail = J[:3, 3], tails[art]
+                eb = data.edit_bones.new(art)
+                eb.head, eb.tail = tuple(head), tuple(tail)
+                C = _shortest_arc(J[:3, :3].T @ (tail - head))
+                M = np.eye(4)
+                M[:3, :3] = J[:3, :3] @ C
+                M[:3, 3] = head
+                eb.matrix = _mat(M)
+                par = pt["parents"][art]
+                if par is not None:
+                    eb.parent = data.edit_bones[par]
+                    eb.use_connect = False
+        finally:
+            bpy.ops.object.mode_set(mode='OBJECT')
+    keep = active is not None and active.name in view_layer.objects
+    view_layer.objects.active = active if keep else obj
+    obj.hide_set(hidden, view_layer=view_layer)
     for pb in obj.pose.bones:
         pb.rotation_mode = 'QUATERNION'
     obj["metaball_mocap_armature"] = True
@@ -524,28 +529,37 @@ def save_results(result, out_dir):
     from . import export
 
     os.makedirs(out_dir, exist_ok=True)
-    window = bpy.context.window
-    previous = bpy.context.scene
-    scene = bpy.data.scenes.new("Metaball Mocap Result")
-    paths = {}
-    try:
-        if window is not None:
-            window.scene = scene      # exporters and save read the window's scene
-            override = contextlib.nullcontext()
-        else:
-            override = bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0])
-        with override:
-            arm = result_to_scene(result, scene)
-            for name in ("result.glb", "result.fbx"):
-                path = os.path.join(out_dir, name)
-                export.export_animation(path, arm, (), scene=scene)
-                paths[name] = path
-            blend = os.path.join(out_dir, "result.blend")
-            bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
-            paths["result.blend"] = blend
-    finally:
-        if window is not None and previous is not None:
-            window.scene = previous
-        collection.clear_all(scene)
-        bpy.data.scenes.remove(scene)
+    # The exporters (glTF sets `context.window.scene`) and saving read the window's scene: use
+    # the context's window, else the window manager's first (blender --background --command
+    # has windows in the file but none in the context); only without any window an override.
+    window = getattr(bpy.context, "window", None)
+    wm = bpy.context.window_manager
+    outer = contextlib.nullcontext()
+    if window is None and wm is not None and len(wm.windows):
+        window = wm.windows[0]
+        outer = bpy.context.temp_override(window=window)
+    with outer:
+        previous = window.scene if window is not None else bpy.context.scene
+        scene = bpy.data.scenes.new("Metaball Mocap Result")
+        paths = {}
+        try:
+            if window is not None:
+                window.scene = scene
+                override = contextlib.nullcontext()
+            else:
+                override = bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0])
+            with override:
+                arm = result_to_scene(result, scene)
+                for name in ("result.glb", "result.fbx"):
+                    path = os.path.join(out_dir, name)
+                    export.export_animation(path, arm, (), scene=scene)
+                    paths[name] = path
+                blend = os.path.join(out_dir, "result.blend")
+                bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
+                paths["result.blend"] = blend
+        finally:
+            if window is not None and previous is not None:
+                window.scene = previous
+            collection.clear_all(scene)
+            bpy.data.scenes.remove(scene)
     return paths

@@ -231,7 +231,9 @@ def test_save_results_writes_blend_glb_fbx(blender, sequence, tmp_path):
     user = _user_object(bpy)
     scenes = set(bpy.data.scenes)
     result = pipeline.run(str(sequence), pipeline.Options(frames=f"0:{FRAMES}", fit=False))
-    paths = build.save_results(result, tmp_path / "out")
+    # as from `blender --background --command mocap track`: no window in the context
+    with bpy.context.temp_override(window=None):
+        paths = build.save_results(result, tmp_path / "out")
     assert sorted(paths) == ["result.blend", "result.fbx", "result.glb"]
     for p in paths.values():
         assert (tmp_path / "out" / p.split("/")[-1]).stat().st_size > 1000
