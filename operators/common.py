@@ -1,6 +1,8 @@
 """Helpers shared by the operators: finding the add-on's armature, opening sequences,
 reporting errors.  Nothing heavy is imported at module level."""
 
+import contextlib
+
 import bpy
 
 from ..errors import InputError, MocapError
@@ -40,3 +42,24 @@ def open_sequence(directory):
 def fail(operator, err):
     operator.report({'ERROR'}, str(err))
     return {'CANCELLED'}
+
+
+@contextlib.contextmanager
+def window_context(context):
+    """Give Blender's exporters a window showing the context's scene when the context has no
+    window (as in `blender --background` scripts, whose window manager still has the file's
+    windows); the window's scene is put back afterwards."""
+    wm = context.window_manager
+    if getattr(context, "window", None) is not None or wm is None or not len(wm.windows):
+        yield
+        return
+    window, scene = wm.windows[0], context.scene
+    previous = window.scene
+    if previous != scene:
+        window.scene = scene
+    try:
+        with context.temp_override(window=window):
+            yield
+    finally:
+        if window.scene != previous:
+            window.scene = previous

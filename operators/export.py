@@ -7,7 +7,7 @@ import os
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
-from .common import MocapError, fail, require_armature
+from .common import MocapError, fail, require_armature, window_context
 
 EXTENSIONS = {"GLTF": (".glb", ".gltf"), "FBX": (".fbx",), "BVH": (".bvh",)}
 
@@ -54,7 +54,8 @@ class MOCAP_OT_export(bpy.types.Operator):
             folder = os.path.dirname(path)
             if folder and not os.path.isdir(folder):
                 raise MocapError(f"export folder not found: {folder}")
-            export.export_animation(path, arm, (), scene=scene)
+            with window_context(context):
+                export.export_animation(path, arm, (), scene=scene)
         except MocapError as err:
             return fail(self, err)
         settings = scene.mocap.export

@@ -284,3 +284,16 @@ def test_a_run_stopped_before_any_frame_keeps_the_previous_keys(blender, sequenc
     action = run.arm.animation_data.action
     assert action is not None and not action.use_fake_user
     assert set(animation.keyframe_counts(action, run.arm).values()) == {2}
+
+
+def test_operators_without_a_window_in_the_context(blender, sequence, tmp_path):
+    """As in `blender --background --python`: the context has no window."""
+    bpy = blender
+    with bpy.context.temp_override(window=None):
+        assert bpy.context.window is None
+        assert bpy.ops.mocap.import_sequence(directory=str(sequence), show_points=False) == {'FINISHED'}
+        assert bpy.ops.mocap.create_body(model='SIMPLE') == {'FINISHED'}
+        assert bpy.ops.mocap.track(frame_start=1, frame_end=2) == {'FINISHED'}
+        for fmt, ext in (("GLTF", ".glb"), ("BVH", ".bvh")):
+            assert bpy.ops.mocap.export(filepath=str(tmp_path / f"m{ext}"), format=fmt) == {'FINISHED'}
+            assert (tmp_path / f"m{ext}").stat().st_size > 1000
