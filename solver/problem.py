@@ -64,7 +64,7 @@ class Options:
 def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
     one narrow coarse stage, looser cost tolerance."""
-    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-5)
+    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2)
     kw.update(overrides)
     return Options(**kw)
 
