@@ -36,7 +36,9 @@ TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
 
 @dataclass
 class TrackOptions:
-    solver: object = field(default_factory=tracking_options)   # problem.Options
+    # problem.Options: from the previous frame or the prediction the start is close, and a
+    # few iterations per frame suffice (more let unobserved limbs drift; measured on the demo)
+    solver: object = field(default_factory=lambda: tracking_options(max_iterations=10, coarse_iterations=5))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # A frame is lost when its median inlier distance to the model exceeds both max_distance
