@@ -86,14 +86,22 @@ def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, f
     return part, best
 
 
+@njit(cache=True, nogil=True)
 def part_spheres(prim_c, reach, part_ptr, part_prims):
     """[n_parts, 4] bounding spheres (centre, radius) of each part's lone-primitive skins."""
-    out = np.zeros((part_ptr.size - 1, 4))
-    for bp in range(part_ptr.size - 1):
-        sel = part_prims[part_ptr[bp]:part_ptr[bp + 1]]
-        c = prim_c[sel].mean(axis=0)
-        out[bp, :3] = c
-        out[bp, 3] = float(np.max(np.linalg.norm(prim_c[sel] - c, axis=1) + reach[sel]))
+    n_parts = part_ptr.shape[0] - 1
+    out = np.zeros((n_parts, 4))
+    for bp in range(n_parts):
+        lo, hi = part_ptr[bp], part_ptr[bp + 1]
+        for q in range(lo, hi):
+            for k in range(3):
+                out[bp, k] += prim_c[part_prims[q], k] / (hi - lo)
+        r = 0.0
+        for q in range(lo, hi):
+            i = part_prims[q]
+            dx, dy, dz = prim_c[i, 0] - out[bp, 0], prim_c[i, 1] - out[bp, 1], prim_c[i, 2] - out[bp, 2]
+            r = max(r, math.sqrt(dx * dx + dy * dy + dz * dz) + reach[i])
+        out[bp, 3] = r
     return out
 
 

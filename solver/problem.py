@@ -183,7 +183,8 @@ class Problem:
         for buf in (self._Hp, self._gp, self._Hr, self._gr):
             buf[...] = 0.0
         geo, dofg = pack_geometry(fr)
-        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims)
+        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims) if segment \
+            else np.zeros((n_parts, 4))
         common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
                   a.prim_part, reach, sphere)
         P, R = self._pt, self._ry

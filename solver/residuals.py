@@ -132,14 +132,29 @@ class Terms:
 
 def pack_geometry(fr):
     """geo and dofg (see above) from kinematics.Frames."""
-    n = fr.prim_c.shape[0]
-    geo = np.empty((n, 18))
-    geo[:, 0:9] = fr.prim_R.reshape(n, 9)
-    geo[:, 9:12] = fr.prim_c
-    geo[:, 12:15] = fr.prim_l
-    geo[:, 15:18] = fr.prim_c1
-    dofg = np.concatenate([fr.w, fr.p, fr.tdir, np.cross(fr.w, fr.p)], axis=1)
-    return geo, np.ascontiguousarray(dofg)
+    geo = np.empty((fr.prim_c.shape[0], 18))
+    dofg = np.empty((fr.w.shape[0], 12))
+    _pack(fr.prim_R, fr.prim_c, fr.prim_l, fr.prim_c1, fr.w, fr.p, fr.tdir, geo, dofg)
+    return geo, dofg
+
+
+@njit(cache=True, nogil=True)
+def _pack(Rw, cw, lw, c1w, w, p, tdir, geo, dofg):
+    for i in range(cw.shape[0]):
+        for r in range(3):
+            for c in range(3):
+                geo[i, 3 * r + c] = Rw[i, r, c]
+            geo[i, 9 + r] = cw[i, r]
+            geo[i, 12 + r] = lw[i, r]
+            geo[i, 15 + r] = c1w[i, r]
+    for k in range(w.shape[0]):
+        for r in range(3):
+            dofg[k, r] = w[k, r]
+            dofg[k, 3 + r] = p[k, r]
+            dofg[k, 6 + r] = tdir[k, r]
+        dofg[k, 9] = w[k, 1] * p[k, 2] - w[k, 2] * p[k, 1]
+        dofg[k, 10] = w[k, 2] * p[k, 0] - w[k, 0] * p[k, 2]
+        dofg[k, 11] = w[k, 0] * p[k, 1] - w[k, 1] * p[k, 0]
 
 
 def pack_terms(t, n_parts, n_prims):

@@ -15,12 +15,21 @@ from numba import njit
 
 def part_weights(counts):
     """§3.7: P_bp = nobs / (rho * omega_bp) for parts with omega_bp > 0, else 0."""
-    counts = np.asarray(counts, float)
-    used = counts > 0
-    rho = int(used.sum())
+    return _part_weights(np.ascontiguousarray(counts, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _part_weights(counts):
+    rho = 0
+    nobs = 0.0
+    for c in counts:
+        if c > 0:
+            rho += 1
+            nobs += c
     P = np.zeros_like(counts)
-    if rho:
-        P[used] = counts.sum() / (rho * counts[used])
+    for bp in range(counts.shape[0]):
+        if counts[bp] > 0:
+            P[bp] = nobs / (rho * counts[bp])
     return P
 
 
