@@ -2,7 +2,7 @@
 bone's share of the field, Armature modifier) that follows the armature's animation."""
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from .common import MocapError, fail, require_armature
 
@@ -11,6 +11,10 @@ BIND_ITEMS = (
      "(skinning is most accurate over the motion); the rest pose without tracked frames"),
     ("REST", "Rest Pose", "Model the skin at the armature's rest (T) pose"),
 )
+
+
+FIT_DOC = ("Refine weights and rest positions so the skinned mesh lands on the model's skin at "
+           "tracked frames (with the Tracked Motion bind pose)")
 
 
 class MOCAP_PG_skin(bpy.types.PropertyGroup):
@@ -23,6 +27,7 @@ class MOCAP_PG_skin(bpy.types.PropertyGroup):
     max_faces: IntProperty(name="Max Faces", default=20000, min=100, soft_max=200000,
                            description="Upper bound on the skin's triangle count")
     bind_pose: EnumProperty(name="Bind Pose", default="MOTION", items=BIND_ITEMS)
+    fit_motion: BoolProperty(name="Fit to Motion", default=True, description=FIT_DOC)
 
 
 class MOCAP_OT_build_skin(bpy.types.Operator):
@@ -39,6 +44,7 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
     max_faces: IntProperty(name="Max Faces", default=20000, min=100, soft_max=200000,
                            description="Upper bound on the skin's triangle count")
     bind_pose: EnumProperty(name="Bind Pose", default="MOTION", items=BIND_ITEMS)
+    fit_motion: BoolProperty(name="Fit to Motion", default=True, description=FIT_DOC)
 
     @classmethod
     def poll(cls, context):
@@ -49,8 +55,8 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
     def invoke(self, context, event):
         settings = getattr(context.scene, "mocap_skin", None)
         if settings is not None:
-            self.resolution, self.max_faces, self.bind_pose = (settings.resolution, settings.max_faces,
-                                                               settings.bind_pose)
+            self.resolution, self.max_faces = settings.resolution, settings.max_faces
+            self.bind_pose, self.fit_motion = settings.bind_pose, settings.fit_motion
         return self.execute(context)
 
     def execute(self, context):
@@ -62,7 +68,7 @@ class MOCAP_OT_build_skin(bpy.types.Operator):
             if context.object is not None and context.object.mode != 'OBJECT':
                 bpy.ops.object.mode_set(mode='OBJECT')
             obj = skin.build_skin(arm, resolution=self.resolution, max_faces=self.max_faces, scene=scene,
-                                   bind=self.bind_pose)
+                                   bind=self.bind_pose, fit=self.fit_motion)
         except MocapError as err:
             return fail(self, err)
         info = obj["mocap_skin_info"]
@@ -81,6 +87,7 @@ def draw_panel(layout, context):
     col.prop(settings, "resolution")
     col.prop(settings, "max_faces")
     col.prop(settings, "bind_pose")
+    col.prop(settings, "fit_motion")
     row = col.row()
     row.enabled = armature_of(context.scene) is not None
     row.operator("mocap.build_skin", icon="MOD_SKIN")

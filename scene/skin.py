@@ -18,6 +18,11 @@ modifier, so it follows the tracked animation.
   then exact at that pose and the error over the motion smallest (walk, arms hanging:
   skin-to-isosurface RMS 3-5 mm instead of 9-10 mm when modelled in the T-pose; the T-pose
   itself is then ~13 mm RMS off).  ``bind="REST"`` (or no stored states): the rest pose.
+* Fit to the motion (``fit=True``, with ``bind="MOTION"``): solver.skin.fit_to_poses refines
+  the weights (same <= 4 bones per vertex) and rest positions so that skinning to
+  ``FIT_FRAMES`` evenly spread tracked states (+ the bind pose) lands on each state's
+  isosurface.  Held-out frames of a walk (SIMPLE): worst frame RMS 13.9 -> ~7 mm; CMU
+  motion 13 -> ~9 mm; DETAILED walk 11.9 -> 6.5 mm (mesh slightly less regular).
 * Vertex groups: the bones' names (articulations), at most 4 influences per vertex,
   normalised; UV map "UVMap" (per-part cylindrical atlas); smooth shading.
 """
@@ -34,6 +39,8 @@ KIND = "skin"
 RESOLUTION = 0.01           # m, marching-cubes grid step before decimation
 #: The skin is modelled at this fraction of the tracked motion's median pose (see README).
 BIND_FRACTION = 1.0
+#: Tracked frames (evenly spread) the weights and rest positions are fitted to.
+FIT_FRAMES = 16
 
 
 def _rest(arm):
@@ -85,8 +92,19 @@ def tracked_states(arm, model):
 
 
 def compute_skin(arm, resolution=RESOLUTION, max_faces=20000, smooth_iterations=6, scene=None, bind="MOTION",
-                 bind_fraction=BIND_FRACTION):
+                 bind_fraction=BIND_FRACTION, fit=True, fit_frames=FIT_FRAMES):
     """solver.skin.Skin of the armature's body at its rest pose (see the module docstring)."""
+    out, model, rest, x_bind, states = _bound(arm, resolution, max_faces, smooth_iterations, scene, bind,
+                                              bind_fraction)
+    if fit and states is not None and bind == "MOTION":
+        from ..solver import skin as sk
+
+        poses = [x_bind] + [states[i] for i in sk.fit_frames(len(states), fit_frames)]
+        out, _info = sk.fit_to_poses(model, rest, out, poses)
+    return out
+
+
+def _bound(arm, resolution, max_faces, smooth_iterations, scene, bind, bind_fraction):
     from ..solver import skin as sk
     from ..solver.state import StateLayout
 
@@ -101,7 +119,7 @@ def compute_skin(arm, resolution=RESOLUTION, max_faces=20000, smooth_iterations=
     if not resolution:
         out = sk.bound_skin(model, rest, x_bind, None, max_faces, smooth_iterations)
         out.info["decimated"] = False
-        return out
+        return out, model, rest, x_bind, states
     if resolution < 0.002:
         raise InputError(f"resolution {resolution} m is too fine (>= 0.002 m)")
     layout = StateLayout(model)
@@ -113,7 +131,7 @@ def compute_skin(arm, resolution=RESOLUTION, max_faces=20000, smooth_iterations=
                     layout=layout)
     out = sk.to_rest(model, rest, x_bind, out)
     out.info["decimated"] = decimated
-    return out
+    return out, model, rest, x_bind, states
 
 
 def skin_to_mesh(skin, name=SKIN_NAME):
@@ -146,13 +164,14 @@ def add_vertex_groups(obj, skin):
 
 
 def build_skin(arm, *, resolution=RESOLUTION, max_faces=20000, smooth_iterations=6, scene=None,
-               name=SKIN_NAME, bind="MOTION", bind_fraction=BIND_FRACTION):
+               name=SKIN_NAME, bind="MOTION", bind_fraction=BIND_FRACTION, fit=True, fit_frames=FIT_FRAMES):
     """The skinned mesh object of the add-on's armature `arm` (replaces the previous one).
     Returns the object; ``obj["mocap_skin_info"]`` has faces, vertices, step and rest RMS."""
     if arm is None or arm.type != 'ARMATURE':
         raise InputError("no armature: create the body (mocap.create_body) first")
     scene = scene if scene is not None else bpy.context.scene
-    skin = compute_skin(arm, resolution, max_faces, smooth_iterations, scene, bind, bind_fraction)
+    skin = compute_skin(arm, resolution, max_faces, smooth_iterations, scene, bind, bind_fraction, fit,
+                        fit_frames)
     missing = [n for n in skin.bone_names if n not in arm.data.bones]
     if missing:
         raise InputError(f"armature {arm.name!r} lacks bones {missing}: create the body again")
@@ -168,7 +187,7 @@ def build_skin(arm, *, resolution=RESOLUTION, max_faces=20000, smooth_iterations
     mod.use_bone_envelopes = False
     obj["metaball_mocap_skin"] = True
     obj["mocap_skin_info"] = {k: (float(v) if not isinstance(v, bool) else int(v)) for k, v in
-                              dict(skin.info, step=skin.step).items()}
+                              dict(skin.info, step=skin.step).items() if np.isscalar(v)}
     return obj
 
 

@@ -38,6 +38,7 @@ from .state import StateLayout
 D_CUT = 7.0                          # exp(-2 * 7) < 1e-6: contributions beyond are dropped
 D_BOX = math.log(400.0) / 2.0        # f >= 0.5 needs some d_i <= ln(2 n) / 2 (n <= 200 prims)
 MAX_INFLUENCES = 4
+CONTACT_DISTANCE = 3             # bones this many joints apart must not share skin (bind pose)
 ATLAS = 4                            # parts in a 4 x 4 grid of UV tiles
 UV_MARGIN = 0.01                     # per tile, in atlas units
 
@@ -247,9 +248,10 @@ def bone_names(model):
     return [name for name, _f, _l in model.articulations]
 
 
-def bone_weights(model, fr, V, max_influences=MAX_INFLUENCES):
+def bone_weights(model, fr, V, max_influences=MAX_INFLUENCES, local=True):
     """(index [V, k], weight [V, k]): each bone's share of the field at V (w_b ∝ sum of
-    exp(-2 d_i) over the bone's primitives), the k largest, normalised to sum 1."""
+    exp(-2 d_i) over the bone's primitives), the k largest, normalised to sum 1; with
+    `local`, only bones fewer than CONTACT_DISTANCE joints from the vertex's dominant bone."""
     names = bone_names(model)
     bone_to_art = {last: j for j, (_n, _f, last) in enumerate(model.articulations)}
     prim_art = np.array([bone_to_art[int(b)] for b in model.arrays.prim_bone])
@@ -259,6 +261,11 @@ def bone_weights(model, fr, V, max_influences=MAX_INFLUENCES):
         cols = np.flatnonzero(prim_art == j)
         if cols.size:
             W[:, j] = pp[:, cols].sum(axis=1)
+    if local:
+        # only bones near the dominant one along the skeleton: skin where two distant limbs
+        # touch (fused) must not be stretched between them when they part
+        D = bone_distances(model)
+        W = np.where(D[np.argmax(W, axis=1)] < CONTACT_DISTANCE, W, 0.0)
     k = min(max_influences, len(names))
     idx = np.argsort(-W, axis=1)[:, :k]
     w = np.take_along_axis(W, idx, axis=1)
@@ -380,15 +387,79 @@ def linear_blend(skin_idx, skin_w, mats, names, V):
     return np.einsum("nij,nj->ni", A[:, :3, :3], V) + A[:, :3, 3], A
 
 
-def bind_pose(model, x_rest, states=None, fraction=1.0):
+def bone_distances(model):
+    """[B, B] number of joints between two bones along the skeleton (0 = same bone)."""
+    from .kinematics import pose_transforms
+
+    names = bone_names(model)
+    parents = pose_transforms(model, np.array(StateLayout(model).default_state()))["parents"]
+    index = {n: i for i, n in enumerate(names)}
+    B = len(names)
+    D = np.full((B, B), B, int)
+    adj = [[] for _ in range(B)]
+    for n, p in parents.items():
+        if p is not None:
+            adj[index[n]].append(index[p])
+            adj[index[p]].append(index[n])
+    for s in range(B):
+        D[s, s] = 0
+        frontier = [s]
+        while frontier:
+            nxt = []
+            for a in frontier:
+                for b in adj[a]:
+                    if D[s, b] > D[s, a] + 1:
+                        D[s, b] = D[s, a] + 1
+                        nxt.append(b)
+            frontier = nxt
+    return D
+
+
+def contacts(model, x, step=0.03, share=0.1, min_distance=CONTACT_DISTANCE):
+    """{(bone a, bone b): number of skin points} at state `x` (coarse polygonisation) where
+    two bones at least `min_distance` joints apart both have >= `share` of the field: limbs
+    touching and fused (e.g. the two ankles, a hand on the thigh)."""
+    layout = StateLayout(model)
+    V, _F = polygonise(model, x, step, layout)
+    fr = _frames(model, x, layout)
+    idx, w = bone_weights(model, fr, V, local=False)
+    D = bone_distances(model)
+    out = {}
+    k = idx.shape[1]
+    for a in range(k):
+        for b in range(a + 1, k):
+            ia, ib = np.maximum(idx[:, a], 0), np.maximum(idx[:, b], 0)
+            ok = (idx[:, a] >= 0) & (idx[:, b] >= 0) & (w[:, a] >= share) & (w[:, b] >= share)
+            ok &= D[ia, ib] >= min_distance
+            for p, q in zip(ia[ok], ib[ok], strict=True):
+                key = (int(min(p, q)), int(max(p, q)))
+                out[key] = out.get(key, 0) + 1
+    return out
+
+
+def new_contacts(model, x_rest, x, min_points=3):
+    """Contacts of `x` (see `contacts`) that the rest pose does not have: {pair: points}."""
+    base = contacts(model, x_rest)
+    return {k: n for k, n in contacts(model, x).items() if n >= min_points and k not in base}
+
+
+def bind_pose(model, x_rest, states=None, fraction=1.0, fractions=(1.0, 0.75, 0.5, 0.25)):
     """A bind pose for the skin: the rest state with the joint angles at `fraction` of the
     per-DoF median of the tracked `states` (the pose the skin is modelled at, so linear blend
-    skinning is exact there and smallest on average over the motion); `x_rest` without states."""
+    skinning is exact there and smallest on average over the motion), pulled further towards
+    the rest (the next of `fractions`) while limbs that are not neighbours touch and fuse in
+    it (`contacts`: e.g. the ankles of a median walk); `x_rest` without states or when every
+    fraction has contacts."""
     x = np.array(x_rest, float, copy=True)
     if states is None or not len(states):
         return x
     S = np.asarray(states, float)
-    x[6:model.n_dof] = fraction * np.median(S[:, 6:model.n_dof], axis=0)
+    median = np.median(S[:, 6:model.n_dof], axis=0)
+    for frac in [f for f in fractions if f <= fraction] or [fraction]:
+        y = x.copy()
+        y[6:model.n_dof] = frac * median
+        if not new_contacts(model, x_rest, y):
+            return y
     return x
 
 
@@ -411,6 +482,110 @@ def to_rest(model, x_rest, x_bind, out):
     out.vertices = np.einsum("nij,nj->ni", Ainv[:, :3, :3], out.vertices) + Ainv[:, :3, 3]
     out.info["bind_pose"] = True
     return out
+
+
+def fit_frames(n, max_frames):
+    """Indices of at most `max_frames` of `n` frames, evenly spread (first and last included)."""
+    if n <= max_frames:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max_frames)).astype(int))
+
+
+def fit_to_poses(model, x_rest, out, poses, iterations=4, smooth=0.25, robust=0.01, max_step=0.01,
+                 max_move=0.02, layout=None):
+    """Refine a bound `Skin` (rest vertices + weights) so that linear blend skinning to each
+    state of `poses` lands on that pose's isosurface (example-based skinning):
+
+    alternately, per vertex, with q_f the Newton projection of the skinned vertex onto the
+    skin f = 0.5 at pose f:  (1) weights on the vertex's (<= 4) bones minimising
+    sum_f |sum_k w_k T_k(f) v - q_f|^2 with sum w = 1 (Lagrange; Tikhonov towards the current
+    weights; negatives clipped), smoothed over the mesh neighbours by `smooth`; (2) the rest
+    position v minimising the same sum (3 x 3 normal equations), moved at most `max_step` per
+    iteration and `max_move` in all.  Both solves weight each (vertex, pose) by Cauchy
+    1 / (1 + d^2 / robust^2) of its current distance d, so a pose where the vertex is far
+    inside merged skin (e.g. an arm pressed to the torso) does not drag it.  Returns
+    (Skin, info) with the RMS skinning error at the poses before and after."""
+    layout = layout or StateLayout(model)
+    poses = [np.asarray(x, float) for x in poses]
+    names = out.bone_names
+    idx = out.weight_index.copy()
+    w = out.weight_value.copy()
+    V = out.vertices.copy()
+    valid = idx >= 0
+    safe = np.maximum(idx, 0)
+    frs = [_frames(model, x, layout) for x in poses]
+    Ms = [np.stack([m[n] for n in names]) for m in (skinning_matrices(model, x_rest, x) for x in poses)]
+    E = np.concatenate([out.faces[:, [0, 1]], out.faces[:, [1, 2]], out.faces[:, [2, 0]]])
+    E = np.unique(np.concatenate([E, E[:, ::-1]]), axis=0)
+    deg = np.maximum(np.bincount(E[:, 0], minlength=len(V)), 1).astype(float)
+
+    def bone_points(V):
+        # P[f, n, k, 3] = T_{idx[n,k]}(f) v_n
+        return np.stack([np.einsum("nkij,nj->nki", M[safe][:, :, :3, :3], V) + M[safe][:, :, :3, 3]
+                         for M in Ms])
+
+    def errors(V, w):
+        P = bone_points(V)
+        X = np.einsum("nk,fnki->fni", w, P)
+        Q = np.stack([project(fr, X[f], iterations=12, max_step=0.01) for f, fr in enumerate(frs)])
+        d2 = np.sum((X - Q) ** 2, axis=2)
+        return P, Q, np.sqrt(np.mean(d2)), 1.0 / (1.0 + d2 / robust ** 2)     # Cauchy weights [F, n]
+
+    V0 = V.copy()
+    P, Q, before, rho = errors(V, w)
+    history = [float(before)]
+    k = idx.shape[1]
+    for _ in range(iterations):
+        # (1) weights
+        Pm = np.where(valid[None, :, :, None], P, 0.0) * np.sqrt(rho)[:, :, None, None]
+        Qm = Q * np.sqrt(rho)[:, :, None]
+        H = np.einsum("fnki,fnli->nkl", Pm, Pm)
+        g = np.einsum("fnki,fni->nk", Pm, Qm)
+        alpha = 1e-3 * np.trace(H, axis1=1, axis2=2)[:, None, None] / k + 1e-12
+        Hr = H + alpha * np.eye(k)
+        gr = g + alpha[:, :, 0] * w
+        K = np.zeros((len(V), k + 1, k + 1))
+        K[:, :k, :k] = Hr
+        K[:, :k, k] = K[:, k, :k] = valid.astype(float)
+        K[:, :k, :k] += np.where(valid, 0.0, 1.0)[:, :, None] * np.eye(k)[None]    # pin invalid to 0
+        rhs = np.concatenate([np.where(valid, gr, 0.0), np.ones((len(V), 1))], axis=1)
+        sol = np.linalg.solve(K, rhs[:, :, None])[:, :k, 0]
+        sol = np.where(valid, np.maximum(sol, 0.0), 0.0)
+        if smooth:
+            # blend with the neighbours' weights for the same bones
+            acc = np.zeros_like(sol)
+            nb = idx[E[:, 1]]
+            for kk in range(k):
+                bone = idx[E[:, 0], kk]
+                match = (nb == bone[:, None]) & (bone[:, None] >= 0)
+                np.add.at(acc[:, kk], E[:, 0], np.sum(np.where(match, sol[E[:, 1]], 0.0), axis=1))
+            sol = (1.0 - smooth) * sol + smooth * acc / deg[:, None]
+        tot = sol.sum(axis=1, keepdims=True)
+        w = np.where(tot > 1e-9, sol / np.maximum(tot, 1e-12), w)
+        # (2) rest positions (robust least squares, bounded moves)
+        P = bone_points(V)
+        A = np.einsum("nk,fnkij->fnij", w, np.stack([M[safe] for M in Ms]))        # [F, n, 4, 4]
+        R, t = A[:, :, :3, :3], A[:, :, :3, 3]
+        lhs = np.einsum("fn,fnji,fnjk->nik", rho, R, R) + 1e-6 * np.eye(3)
+        r = np.einsum("fn,fnji,fnj->ni", rho, R, Q - t) + 1e-6 * V
+        Vn = np.linalg.solve(lhs, r[:, :, None])[:, :, 0]
+        step = Vn - V
+        n = np.linalg.norm(step, axis=1, keepdims=True)
+        V = V + step * np.minimum(1.0, max_step / np.maximum(n, 1e-12))
+        off = V - V0
+        n = np.linalg.norm(off, axis=1, keepdims=True)
+        V = V0 + off * np.minimum(1.0, max_move / np.maximum(n, 1e-12))
+        P, Q, err, rho = errors(V, w)
+        history.append(float(err))
+    w = np.where(w < 1e-4, 0.0, w)
+    w = w / w.sum(axis=1, keepdims=True)
+    idx = np.where(w > 0.0, idx, -1)
+    out = Skin(vertices=V, faces=out.faces, bone_names=names, weight_index=idx, weight_value=w, uv=out.uv,
+               face_part=out.face_part, step=out.step, info=dict(out.info))
+    info = {"fit_rms_before_m": history[0], "fit_rms_after_m": history[-1], "fit_history_m": history,
+            "fit_poses": len(poses)}
+    out.info.update(info)
+    return out, info
 
 
 def chord_error(model, x, V, F, samples=((1 / 3, 1 / 3), (0.5, 0.5), (0.5, 0.0), (0.0, 0.5)), layout=None):

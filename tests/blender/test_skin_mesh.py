@@ -6,7 +6,8 @@ import pytest
 
 pytestmark = pytest.mark.blender
 
-FRAMES = [1, 2, 3, 4, 5, 6]
+N_TRACKED = 25                                   # tracked frames 1..25 (a walk, 2 motion frames apart)
+FRAMES = list(range(1, N_TRACKED + 1))
 RMS_TOL = 0.01          # m
 
 
@@ -28,7 +29,7 @@ def blender(blender):
 def _walk(model, x0):
     from metaball_mocap.synth import motions
 
-    return motions.make_motion("walk", model, x0, [0, 4, 8, 12, 16, 20]).states
+    return motions.make_motion("walk", model, x0, [2 * i for i in range(N_TRACKED)]).states
 
 
 def _animated_body(bpy, level="SIMPLE"):
@@ -74,14 +75,19 @@ def test_build_skin_follows_the_animation_on_the_isosurface(blender):
     assert np.allclose(sums, 1.0, atol=1e-5)
 
     scene = bpy.context.scene
+    fitted = set(skin.fit_frames(N_TRACKED, scene_skin.FIT_FRAMES).tolist())
+    held_out = [i for i in range(N_TRACKED) if i not in fitted]
+    assert len(held_out) >= 6
+    check = sorted(set(held_out[::2]) | {0, 12, 24})
     rms = []
-    for frame, x in zip(FRAMES, states, strict=True):
-        scene.frame_set(frame)
+    for i in check:
+        scene.frame_set(FRAMES[i])
         V = scene_skin.evaluated_vertices(obj)
-        d = skin.distance_to_skin(model, x, V)
+        d = skin.distance_to_skin(model, states[i], V)
         rms.append(float(np.sqrt(np.mean(d ** 2))))
-        print(f"frame {frame}: RMS {1000 * rms[-1]:.2f} mm, 95% {1000 * np.percentile(d, 95):.2f} mm, "
-              f"max {1000 * d.max():.1f} mm")
+        kind = "held out" if i in held_out else "fitted"
+        print(f"frame {FRAMES[i]} ({kind}): RMS {1000 * rms[-1]:.2f} mm, "
+              f"95% {1000 * np.percentile(d, 95):.2f} mm, max {1000 * d.max():.1f} mm")
     print("faces", nf, "vertices", nv, "info", dict(obj["mocap_skin_info"]))
     # normals point out of the body (down the field) on the deformed mesh
     scene.frame_set(FRAMES[1])
@@ -92,12 +98,13 @@ def test_build_skin_follows_the_animation_on_the_isosurface(blender):
     me.polygons.foreach_get("normal", n)
     me.polygons.foreach_get("center", c)
     ev.to_mesh_clear()
-    _f, g = skin.field_and_gradient(skin._frames(model, states[1]), c.reshape(-1, 3))
+    _f, g = skin.field_and_gradient(skin._frames(model, states[FRAMES.index(scene.frame_current)]),
+                                    c.reshape(-1, 3))
     assert np.mean(np.sum(n.reshape(-1, 3) * g, axis=1) < 0) > 0.98
     # the skin really moves with the armature (not just the rest pose)
     scene.frame_set(FRAMES[0])
     a = scene_skin.evaluated_vertices(obj)
-    scene.frame_set(FRAMES[2])
+    scene.frame_set(FRAMES[8])
     assert np.linalg.norm(scene_skin.evaluated_vertices(obj) - a, axis=1).max() > 0.05
     assert max(rms) < RMS_TOL, rms
 
