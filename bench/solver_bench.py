@@ -15,7 +15,8 @@ Reports (see solver/README.md, "Benchmark"):
   jit_compile_s         first solve in a fresh process with an empty numba cache
   iteration_ms          one LM iteration (segmentation + residuals + J^T P J + step) for
                         1k..64k points, 54 and ~230 primitives
-quick=True: 3 frames of 1,000 points, 1 scipy frame, iterations for 1k and 4k points only.
+quick=True: 3 frames of 1,000 points, 1 scipy frame stopped after 8 evaluations (so its
+time and the speedup are lower bounds), iterations for 1k and 4k points only.
 """
 
 import os
@@ -53,7 +54,7 @@ def _frame(model, layout, rng, n_points=4000):
     return x, make_observations(pts), np.clip(x0, layout.lower, layout.upper)
 
 
-def _scipy_track(model, layout, obs, x0, options):
+def _scipy_track(model, layout, obs, x0, options, max_nfev=None):
     """The same tracking problem in numpy + scipy least_squares (trf, 2-point Jacobian)."""
     from scipy.optimize import least_squares
 
@@ -87,7 +88,7 @@ def _scipy_track(model, layout, obs, x0, options):
     t = time.perf_counter()
     res = least_squares(residuals, x0[free], method="trf", loss="cauchy", f_scale=c,
                         bounds=(layout.lower[free], layout.upper[free]), ftol=options.ftol, xtol=options.xtol,
-                        x_scale="jac")
+                        x_scale="jac", max_nfev=max_nfev)
     ms = 1e3 * (time.perf_counter() - t)
     x = x0.copy()
     x[free] = res.x
@@ -182,7 +183,7 @@ def run(quick=False):
         J0 = named_joint_positions(tracking, x)
         ours_err.append(float(np.linalg.norm(named_joint_positions(tracking, res.x) - J0, axis=1).max()))
     for x, obs, x0 in frames_data[:1 if quick else 3]:
-        ms, xs = _scipy_track(tracking, layout, obs, x0, options)
+        ms, xs = _scipy_track(tracking, layout, obs, x0, options, max_nfev=8 if quick else None)
         theirs.append(ms)
         J0 = named_joint_positions(tracking, x)
         theirs_err.append(float(np.linalg.norm(named_joint_positions(tracking, xs) - J0, axis=1).max()))
@@ -201,6 +202,7 @@ def run(quick=False):
         "track_named_joint_err_mm_median": round(1e3 * float(np.median(ours_err)), 2),
         "scipy_ms_per_frame": round(scipy_ms, 3),
         "scipy_frames": len(theirs),
+        "scipy_max_nfev": 8 if quick else None,
         "scipy_named_joint_err_mm_median": round(1e3 * float(np.median(theirs_err)), 2),
         "speedup_vs_scipy": round(scipy_ms / track_ms, 2),
         "jacobian_max_rel_err": _jacobian_error(tracking),
