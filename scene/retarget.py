@@ -39,6 +39,7 @@ import re
 
 import bpy
 import numpy as np
+from mathutils import Matrix
 
 from ..errors import InputError
 from . import animation
@@ -514,11 +515,8 @@ def retarget(source, target, mapping, *, frame_range=None, scene=None, action_na
     bones = sorted(target.data.bones, key=_depth)
     B = {b.name: _np(b.matrix_local) for b in bones}
     Wt_inv = np.linalg.inv(Wt)
-    tscale = float(np.linalg.norm(Wt[:3, 0]))
     rots = {b.name: np.empty((F, 4)) for b in bones}
     locs = np.zeros((F, 3))
-    from mathutils import Matrix
-
     for i in range(F):
         M = {}
         for b in bones:
@@ -551,7 +549,6 @@ def retarget(source, target, mapping, *, frame_range=None, scene=None, action_na
                                             root_space="LOCAL",
                                             action_name=action_name or f"{target.name} Retarget")
     action["metaball_mocap"] = True
-    del tscale
     return action, {"frames": frames, "mapped": dict(mapping), "root": (src_root, tgt_root), "scale": k}
 
 
