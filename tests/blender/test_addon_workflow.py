@@ -210,11 +210,13 @@ def test_hand_correction_restarts_tracking_from_the_corrected_pose(blender, sequ
     k = layout.index("head.rz")
     old = run.results[-1].state.copy()
     pb = arm.pose.bones["head"]
-    # turn the head: the joint's z axis is the bone's Y (bone rest = joint frame @ C, C: +Y -> +Z)
-    pb.rotation_quaternion = pb.rotation_quaternion @ Quaternion((0, 1, 0), 0.3)
+    # turn the head, away from the nearer limit: the joint's z axis is the bone's Y (bone rest =
+    # joint frame @ C, C: +Y -> +Z)
+    turn = 0.3 if old[k] + 0.3 <= layout.upper[k] else -0.3
+    pb.rotation_quaternion = pb.rotation_quaternion @ Quaternion((0, 1, 0), turn)
     run.correct_last()
     new = run.results[-1].state
-    assert new[k] == pytest.approx(old[k] + 0.3, abs=1e-4)
+    assert new[k] == pytest.approx(old[k] + turn, abs=1e-4)
     assert np.allclose(np.delete(new[:layout.n_pose], k), np.delete(old[:layout.n_pose], k), atol=1e-5)
     assert np.array_equal(run.tracker.state, new)     # the tracker restarts from it
     run.step()
