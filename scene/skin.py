@@ -2,9 +2,9 @@
 armature's rest pose as a mesh object with UVs, one vertex group per bone and an Armature
 modifier, so it follows the tracked animation.
 
-* The mesh object sits at the world origin, parented to the armature (identity parent
-  inverse; the armature of scene.build is at the origin too), in the add-on's "skin"
-  collection (``Mocap Skin``); re-building replaces it.
+* The mesh's vertices are in armature space; the object is parented to the armature with
+  identity offsets (so it sits on the armature wherever the user moved it), in the add-on's
+  "skin" collection (``Mocap Skin``); re-building replaces it.
 * ``resolution`` (m) is the marching-cubes grid step (default 1 cm).  A mesh with more than
   ``max_faces`` triangles is reduced with Blender's Decimate (collapse) modifier, applied,
   and the result re-projected onto the skin and relaxed before weights and UVs.  0 = no
@@ -177,10 +177,11 @@ def build_skin(arm, *, resolution=RESOLUTION, max_faces=20000, smooth_iterations
         raise InputError(f"armature {arm.name!r} lacks bones {missing}: create the body again")
     mesh = skin_to_mesh(skin, name)
     obj = collection.replace_object(name, mesh, KIND, scene)
-    obj.matrix_world = Matrix.Identity(4)
     add_vertex_groups(obj, skin)
+    # vertices are in armature space: the object sits on the armature (identity offsets)
     obj.parent = arm
-    obj.matrix_parent_inverse = arm.matrix_world.inverted()
+    obj.matrix_parent_inverse = Matrix.Identity(4)
+    obj.matrix_basis = Matrix.Identity(4)
     mod = obj.modifiers.new("Armature", 'ARMATURE')
     mod.object = arm
     mod.use_vertex_groups = True

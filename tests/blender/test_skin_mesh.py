@@ -121,6 +121,15 @@ def test_build_skin_replaces_itself_and_reports_errors(blender):
     skins = [o for o in bpy.data.objects if o.get("metaball_mocap_skin")]
     assert len(skins) == 1 and skins[0] == scene_skin.skin_of()
     assert len(skins[0].data.polygons) <= 4000
+    # a moved armature carries the skin along (vertices in armature space)
+    arm = skins[0].parent
+    rest = scene_skin.evaluated_vertices(skins[0])
+    arm.location = (1.0, -2.0, 0.5)
+    bpy.context.view_layer.update()
+    moved = scene_skin.evaluated_vertices(skins[0])
+    assert np.allclose(moved - rest, (1.0, -2.0, 0.5), atol=1e-6)
+    assert bpy.ops.mocap.build_skin(resolution=0.0, max_faces=4000) == {'FINISHED'}
+    assert np.allclose(scene_skin.evaluated_vertices(scene_skin.skin_of()), moved, atol=1e-6)
 
 
 def test_given_resolution_is_decimated_to_max_faces(blender):
