@@ -1,11 +1,41 @@
-"""`./mocap test`: ruff check, then the whole pytest suite, on the .venv."""
+"""`./mocap test`: ruff check, the whole pytest suite on bpy 5.0.1 (.venv), then the
+Blender tier (tests/blender) again on bpy 4.2 LTS (.venv-bpy42, made on first use from
+requirements-bpy42.txt), whose animation API differs.  MOCAP_SKIP_BPY42=1 skips that tier;
+extra arguments go to the first pytest run."""
 
+import hashlib
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+VENV42 = ROOT / ".venv-bpy42"
+REQUIREMENTS42 = ROOT / "requirements-bpy42.txt"
+
+
+def _env(cache):
+    env = dict(os.environ)
+    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".cache" / cache))
+    return env
+
+
+def ensure_bpy42():
+    """The bpy 4.2 venv, (re)installed when requirements-bpy42.txt changed; returns its python."""
+    python = VENV42 / "bin" / "python"
+    stamp = VENV42 / ".requirements.sha256"
+    want = hashlib.sha256(REQUIREMENTS42.read_bytes()).hexdigest()
+    if not python.exists() or not stamp.exists() or stamp.read_text().strip() != want:
+        print(f"mocap test: setting up {VENV42} (Blender 4.2 LTS as a Python module) ...", file=sys.stderr)
+        subprocess.run([sys.executable, "-m", "venv", str(VENV42)], check=True)
+        subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r",
+                        str(REQUIREMENTS42)], check=True)
+        stamp.write_text(want)
+    # the repo root is importable as `metaball_mocap`, as in .venv (./mocap links it)
+    site = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    Path(site, "metaball_mocap_root.pth").write_text(str(ROOT / ".venv" / "pkgroot") + "\n")
+    return python
 
 
 def test_main(args):
@@ -14,7 +44,10 @@ def test_main(args):
         print("mocap test: ruff check failed", file=sys.stderr)
         return ruff.returncode
     extra = [a for a in (args.pytest_args or []) if a != "--"]
-    env = dict(os.environ)
-    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".cache" / "numba"))
-    return subprocess.run([sys.executable, "-m", "pytest", "-q", *extra],
-                          cwd=ROOT, env=env).returncode
+    main = subprocess.run([sys.executable, "-m", "pytest", "-q", *extra], cwd=ROOT, env=_env("numba"))
+    if main.returncode != 0 or os.environ.get("MOCAP_SKIP_BPY42") or extra:
+        return main.returncode
+    print("mocap test: the Blender tier on Blender 4.2 LTS (bpy 4.2)", file=sys.stderr)
+    python = ensure_bpy42()
+    return subprocess.run([str(python), "-m", "pytest", "-q", "tests/blender"], cwd=ROOT,
+                          env=_env("numba-bpy42")).returncode

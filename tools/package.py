@@ -19,7 +19,7 @@ from ..errors import InputError
 
 ROOT = Path(__file__).resolve().parent.parent
 WHEELS = ROOT / "wheels"
-STAGE_IGNORE = shutil.ignore_patterns(".git", ".venv", ".cache", "dist", "out", "wheels",
+STAGE_IGNORE = shutil.ignore_patterns(".git", ".venv", ".venv-bpy42", ".cache", "dist", "out", "wheels",
                                       "__pycache__", "*.pyc", ".pytest_cache", ".ruff_cache")
 
 
