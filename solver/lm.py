@@ -268,7 +268,8 @@ def fit_score(result, cap):
 
 def solve(model, observations, state, free="pose", options=None, progress=None):
     """Fit `model` to one frame's observations from full state `state` (with
-    `options.restarts`, also from perturbed copies of the best solution; the best fit_score wins).
+    `options.restarts`, also from perturbed copies of the start, or of the best solution so
+    far, see Options.restart_from; the best fit_score wins).
 
     observations: an Observations (make_observations) or an [n, 3] array of points.
     free: "pose" (tracking), "fit" (pose + skeleton + shape), or any StateLayout.select input.
@@ -281,10 +282,11 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     score = fit_score(best, options.score_cap)
     rng = np.random.default_rng(0)
     n_dof = model.n_dof
-    for _ in range(options.restarts):
+    for k in range(options.restarts):
         if score <= options.restart_tolerance:
             break
-        start = best.x.copy()
+        from_best = options.restart_from == "best" or (options.restart_from == "alternate" and k % 2 == 1)
+        start = best.x.copy() if from_best else np.array(state, float, copy=True)
         spread = options.restart_degrees
         start[3:n_dof] += np.deg2rad(rng.uniform(-spread, spread, n_dof - 3))
         again = _solve_once(model, observations, start, free, options, None)

@@ -38,10 +38,12 @@ class Options:
     xtol: float = 1e-6  # relative step
     gtol: float = 1e-8  # max |gradient| (scaled, see lm.py)
     mu0: float = 1e-3  # initial damping relative to the scaled diagonal
-    # restarts (lm.solve): re-solve from the best solution with every joint perturbed by up
-    # to +-restart_degrees, keep the best fit score; stop once the score (RMS distance of the
+    # restarts (lm.solve): re-solve from the start ("start"), the best solution so far
+    # ("best") or alternately ("alternate") with every joint perturbed by up to
+    # +-restart_degrees, keep the best fit score; stop once the score (RMS distance of the
     # points to the skin, truncated at score_cap) is below restart_tolerance
     restarts: int = 0
+    restart_from: str = "start"
     restart_degrees: float = 15.0
     restart_tolerance: float = 0.0
     score_cap: float = 0.05

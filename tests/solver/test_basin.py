@@ -6,9 +6,10 @@ Issue target: >= 95 % of 100 starts perturbed by up to +-20 degrees on every joi
 - default options (one solve: 3 coarse stages, then Eq. 15): measured 91 % at +-20 degrees
   (the failures are limb-level local minima: a humeral or hip twist that swings the
   forearm / shin onto another limb's points) and 100 % at +-10 degrees;
-- with restarts (Options.restarts=3, re-solving from the best solution perturbed by up to
-  +-15 degrees when its fit score, the RMS distance of the points to the skin, exceeds
-  9 mm; noise-free successes score ~7.7 mm, failures 11-18 mm): measured 95 %.
+- with restarts (Options.restarts=5: while the fit score, the RMS distance of the points to
+  the skin, exceeds 9 mm, re-solve from the start perturbed by up to +-15 degrees and keep
+  the best score; noise-free successes score ~7.7 mm, failures 11-18 mm): measured 100 %
+  (97 % with 3 restarts).
 """
 
 import numpy as np
@@ -51,7 +52,7 @@ def test_basin_20_degrees(tracking_model, known, basin_points, perturbed):
 
 @pytest.mark.slow
 def test_basin_20_degrees_with_restarts(tracking_model, known, basin_points, perturbed):
-    options = Options(restarts=3, restart_tolerance=0.009)
+    options = Options(restarts=5, restart_tolerance=0.009)
     rate = _rate(tracking_model, known, basin_points, perturbed, 20.0, 0.10, 100, options)
     print(f"basin +-20 deg with restarts: {rate:.0%}")
     assert rate >= 0.95
