@@ -35,7 +35,8 @@ def crb_degrees(model, x, points, noise):
         d[k] = h
         diff = field.part_fields(model, x, points + d) - field.part_fields(model, x, points - d)
         grad[:, k] = diff[np.arange(len(points)), parts] / (2 * h)
-    Jg = J / (noise * np.linalg.norm(grad, axis=1))[:, None]
+    ok = (parts >= 0) & (np.linalg.norm(grad, axis=1) > 0)
+    Jg = J[ok] / (noise * np.linalg.norm(grad[ok], axis=1))[:, None]
     cov = np.linalg.inv(Jg.T @ Jg)
     return np.rad2deg(np.sqrt(np.diag(cov)))[3:model.n_dof]
 
