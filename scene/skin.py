@@ -13,16 +13,19 @@ modifier, so it follows the tracked animation.
   decimated RMS 0.25 mm / max 2.1 mm vs marching cubes at 17.8 mm RMS 0.40 / max 4.1 mm;
   5000 faces: 0.81 / 3.8 mm vs 1.63 / 23.5 mm — so decimation is the default.
 * Bind pose (``bind="MOTION"``): the skin is modelled at the per-DoF median pose of the
-  armature's stored tracked states (scene.build.store_states) with weights from the field
-  there, and carried back to the rest pose by inverse linear blend skinning; skinning is
-  then exact at that pose and the error over the motion smallest (walk, arms hanging:
-  skin-to-isosurface RMS 3-5 mm instead of 9-10 mm when modelled in the T-pose; the T-pose
-  itself is then ~13 mm RMS off).  ``bind="REST"`` (or no stored states): the rest pose.
+  armature's stored tracked states (scene.build.store_states) — pulled towards the rest
+  while limbs that are not skeleton neighbours touch in it (solver.skin.new_contacts, e.g.
+  the ankles of a median walk) — with weights from the field there, and carried back to
+  the rest pose by inverse linear blend skinning; skinning is then exact at that pose and
+  the error over the motion smaller than when modelled in the T-pose (whose skin is then
+  ~1 cm RMS off the T-pose isosurface).  ``bind="REST"`` (or no stored states): the rest pose.
 * Fit to the motion (``fit=True``, with ``bind="MOTION"``): solver.skin.fit_to_poses refines
   the weights (same <= 4 bones per vertex) and rest positions so that skinning to
   ``FIT_FRAMES`` evenly spread tracked states (+ the bind pose) lands on each state's
-  isosurface.  Held-out frames of a walk (SIMPLE): worst frame RMS 13.9 -> ~7 mm; CMU
-  motion 13 -> ~9 mm; DETAILED walk 11.9 -> 6.5 mm (mesh slightly less regular).
+  isosurface (8 robust iterations, rest positions moved <= 5 cm).  Held-out frames, SIMPLE
+  model, RMS skin-to-isosurface: walk 8.2-9.7 mm bound only -> 2.4-4.2 mm fitted; CMU motion
+  7.1-12.5 -> 2.2-8.8 mm (mesh roughness +12 %).  A really tracked tiny sequence with
+  extreme poses (tests/blender/test_skin_workflow.py): 4.9-11.1 mm.
 * Vertex groups: the bones' names (articulations), at most 4 influences per vertex,
   normalised; UV map "UVMap" (per-part cylindrical atlas); smooth shading.
 """

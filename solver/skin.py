@@ -491,8 +491,8 @@ def fit_frames(n, max_frames):
     return np.unique(np.round(np.linspace(0, n - 1, max_frames)).astype(int))
 
 
-def fit_to_poses(model, x_rest, out, poses, iterations=4, smooth=0.25, robust=0.01, max_step=0.01,
-                 max_move=0.02, layout=None):
+def fit_to_poses(model, x_rest, out, poses, iterations=8, smooth=0.25, robust=0.05, max_step=0.01,
+                 max_move=0.05, layout=None):
     """Refine a bound `Skin` (rest vertices + weights) so that linear blend skinning to each
     state of `poses` lands on that pose's isosurface (example-based skinning):
 
