@@ -37,7 +37,7 @@ def test_silhouettes_stop_the_arms_inflating(tracking_model):
 
     points_only = solve(model, make_observations(P), start, free=free, options=opts)
     assert points_only.converged
-    assert np.all(points_only.x[widths] > 1.2)  # inflated by more than 20 %
+    assert np.all(points_only.x[widths] > 1.1)  # inflated (measured 35 % and 77 %; 15-77 % over seeds 3-8)
     # ... and pushed away from the cloud (the camera looks along +Y)
     assert points_only.x[layout.index("l_shoulder.rz")] > x[layout.index("l_shoulder.rz")] + 0.1
 
