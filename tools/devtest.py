@@ -49,5 +49,8 @@ def test_main(args):
         return main.returncode
     print("mocap test: the Blender tier on Blender 4.2 LTS (bpy 4.2)", file=sys.stderr)
     python = ensure_bpy42()
-    return subprocess.run([str(python), "-m", "pytest", "-q", "tests/blender"], cwd=ROOT,
-                          env=_env("numba-bpy42")).returncode
+    # bpy 4.2 can crash while the interpreter shuts down, after every test has passed: leave
+    # with os._exit once pytest has reported
+    runner = ("import os, sys, pytest; rc = int(pytest.main(['-q', 'tests/blender'])); "
+              "sys.stdout.flush(); sys.stderr.flush(); os._exit(rc)")
+    return subprocess.run([str(python), "-c", runner], cwd=ROOT, env=_env("numba-bpy42")).returncode
