@@ -49,6 +49,7 @@ class Options:
     fit_points: int = 1500  # points per frame used by the fit (subsampled)
     informative_frames: int = 40  # longer sequences estimate the body from that many frames
     smoothness: float = 0.5  # relative weight of velocity + acceleration terms in the fit
+    body_prior: float = 0.3  # relative weight keeping the body near its start (measured on bench accuracy)
 
 
 @dataclass
@@ -278,6 +279,7 @@ def run(sequence_dir, options=None, progress=None):
             max_iterations=o.fit_iterations,
             velocity=o.smoothness,
             acceleration=o.smoothness,
+            shared_prior=o.body_prior,
             informative_frames=o.informative_frames if len(frames) > o.informative_frames else 0,
         )
         result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options, progress=stage("fit"))

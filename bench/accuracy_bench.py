@@ -8,9 +8,11 @@ limb joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, 
 frames and stage timings; for tracking alone and after the fit.
 """
 
+import contextlib
 import hashlib
 import json
 import os
+import sys
 import tempfile
 import time
 
@@ -46,9 +48,24 @@ def sequence(name, quick):
     if not os.path.isfile(os.path.join(folder, "ground_truth", "joints3d.json")):
         os.makedirs(CACHE, exist_ok=True)
         tmp = tempfile.mkdtemp(prefix=f"{name}-", dir=CACHE)
-        generate(tmp, **params)
+        with _stdout_to_stderr():  # Blender prints "Saved: ..." per render; keep --json clean
+            generate(tmp, **params)
         os.replace(tmp, folder)
     return folder
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Route file descriptor 1 (where Blender's C code prints) to stderr for a while."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def bone_errors(result, truth_body):
