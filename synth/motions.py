@@ -33,7 +33,10 @@ from ..solver.state import StateLayout
 from . import bvh as bvh_io
 
 MOTIONS = ("walk", "arms", "fast", "cmu")
-CMU_BVH = os.environ.get("METABALL_MOCAP_CMU_BVH", "/work/shared/data/cmu_mocap/01_01.bvh")
+# The real CMU motion 01_01 (B. Hahne's BVH conversion; CMU: free for research and commercial
+# use, see data/cmu_01_01.SOURCE.txt), bundled with the generator.
+CMU_BVH = os.environ.get("METABALL_MOCAP_CMU_BVH",
+                         os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "cmu_01_01.bvh"))
 FAST_SPEED = 3.0
 
 # bones of the named-joint tree used to build targets: (parent, child), parents first

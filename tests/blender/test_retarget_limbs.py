@@ -8,9 +8,10 @@ import os
 import numpy as np
 import pytest
 
+from metaball_mocap.synth.motions import CMU_BVH as BVH  # the bundled CMU 01_01
+
 pytestmark = pytest.mark.blender
 
-BVH = "/work/shared/data/cmu_mocap/01_01.bvh"
 FRAMES = [1, 2, 3, 4, 5, 6, 7, 8]
 TOL_DEG = 5.0
 
@@ -58,8 +59,6 @@ def _metarig(bpy):
 
 
 def _cmu(bpy):
-    if not os.path.exists(BVH):
-        pytest.skip("CMU BVH not available")
     before = set(bpy.data.objects)
     bpy.ops.import_anim.bvh(filepath=BVH, global_scale=0.056, update_scene_fps=False,
                             update_scene_duration=False)
