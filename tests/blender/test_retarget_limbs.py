@@ -3,8 +3,6 @@ disconnected shoulders) and on the skeleton of a real CMU BVH imported with Blen
 importer (zero-length bones, different units): per frame, every mapped limb points the
 same way as the source's within 5 degrees; root motion scaled by leg length."""
 
-import os
-
 import numpy as np
 import pytest
 
