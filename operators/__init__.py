@@ -10,10 +10,10 @@ add-on's collection (plus the scene's frame range / fps and its "lost N" / "reco
 timeline markers) and replaces its own previous result when run again.
 """
 
-from . import body, export, fit, sequence, system, track
+from . import body, export, fit, retarget, sequence, skin, system, track
 
 # Registered in this order, unregistered in reverse.
-_MODULES = (system, sequence, body, track, fit, export)
+_MODULES = (system, sequence, body, track, fit, skin, retarget, export)
 
 
 def register():
