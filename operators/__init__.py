@@ -2,7 +2,8 @@
 write results through scene/ (scene.build).  Idnames are a public API:
 
     mocap.check_dependencies, mocap.import_sequence, mocap.create_body, mocap.track
-    (+ mocap.track_pause, mocap.track_stop for the modal run), mocap.fit, mocap.export
+    (+ mocap.track_pause, mocap.track_stop for the modal run), mocap.fit, mocap.build_skin,
+    mocap.retarget (+ mocap.retarget_fill for the mapping list), mocap.export
 
 Each takes keyword arguments, runs synchronously with EXEC_DEFAULT (and in background
 mode), reports MocapErrors as {'ERROR'} + {'CANCELLED'}, supports undo, only touches the

@@ -54,8 +54,11 @@ class MOCAP_OT_export(bpy.types.Operator):
             folder = os.path.dirname(path)
             if folder and not os.path.isdir(folder):
                 raise MocapError(f"export folder not found: {folder}")
+            from ..scene import skin as scene_skin
+
+            body = scene_skin.skin_of(scene)           # the skinned mesh, when built (BVH ignores it)
             with window_context(context):
-                export.export_animation(path, arm, (), scene=scene)
+                export.export_animation(path, arm, (body,) if body is not None else (), scene=scene)
         except MocapError as err:
             return fail(self, err)
         settings = scene.mocap.export

@@ -126,11 +126,25 @@ class MOCAP_PT_skin(_Panel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        self.layout.label(text="Not available yet (a later release)", icon="INFO")
+        from ..operators import skin
+
+        skin.draw_panel(self.layout, context)
+
+
+class MOCAP_PT_retarget(_Panel, bpy.types.Panel):
+    bl_label = "6. Retarget"
+    bl_idname = "MOCAP_PT_retarget"
+    bl_parent_id = "MOCAP_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        from ..operators import retarget
+
+        retarget.draw_panel(self.layout, context)
 
 
 class MOCAP_PT_export(_Panel, bpy.types.Panel):
-    bl_label = "6. Export"
+    bl_label = "7. Export"
     bl_idname = "MOCAP_PT_export"
     bl_parent_id = "MOCAP_PT_main"
 
@@ -153,6 +167,7 @@ classes = (
     MOCAP_PT_track,
     MOCAP_PT_fit,
     MOCAP_PT_skin,
+    MOCAP_PT_retarget,
     MOCAP_PT_export,
 )
 

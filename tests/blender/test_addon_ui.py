@@ -18,6 +18,10 @@ class _Layout:
 
     row = column = box = split = _sub
 
+    def template_list(self, list_type, list_id, data, prop, active_data, active_prop, **kwargs):
+        assert prop in data.bl_rna.properties and active_prop in active_data.bl_rna.properties
+        self._log.append(("list", list_type))
+
     def label(self, text="", **kwargs):
         self._log.append(("label", text))
 
@@ -63,13 +67,15 @@ def test_panels_follow_the_workflow(blender, tmp_path):
     assert _enabled(log, "mocap.fit") == [False]
     assert _enabled(log, "mocap.export") == [False]
     assert _enabled(log, "mocap.create_body") == [True]               # a rest-pose body needs nothing
+    assert _enabled(log, "mocap.build_skin") == [False]               # no body yet
+    assert _enabled(log, "mocap.retarget") == [False]
     assert bpy.ops.mocap.create_body(model='SIMPLE') == {'FINISHED'}
     bpy.context.scene.mocap.sequence.directory = str(tmp_path)
     log = _draw_all(bpy)
     assert _enabled(log, "mocap.import_sequence") == [True]
     assert _enabled(log, "mocap.track") == [False]                    # not imported yet
-    labels = [t for kind, t, *_ in log if kind == "label"]
-    assert any("Not available yet" in t for t in labels)              # Skin: a placeholder only
+    assert _enabled(log, "mocap.build_skin") == [True]                # Skin: the body exists
+    assert _enabled(log, "mocap.retarget") == [False]                 # Retarget: no target chosen
 
 
 def test_panels_show_status_once_tracked(blender):
