@@ -4,62 +4,20 @@ marching cubes (PyMCubes).  Per vertex: the body part and bone of the dominant p
 and the vertex's rest-pose position in that bone (texture coordinates that follow the body).
 """
 
-import math
 
 import numpy as np
-from numba import njit
 
+from ..solver import skin
 from ..solver.field import THRESHOLD, field
 from ..solver.kinematics import frames
 from ..solver.state import StateLayout
 
-D_CUT = 7.0              # exp(-2 * 7) < 1e-6: contributions beyond are dropped
-D_BOX = math.log(200.0) / 2.0   # f >= 0.5 needs some d_i <= ln(2 n) / 2 (n <= 100 prims)
-
-
-@njit(cache=True, nogil=True)
-def _grid_field(Rw, cw, lw, origin, step, shape, d_cut, out):
-    nx, ny, nz = shape[0], shape[1], shape[2]
-    for i in range(cw.shape[0]):
-        # axis-aligned extent of the ellipsoid d <= d_cut
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        for k in range(3):
-            e = 0.0
-            for j in range(3):
-                e += (Rw[i, k, j] * lw[i, j]) ** 2
-            e = math.sqrt(e * d_cut)
-            lo[k] = max(0, int(math.floor((cw[i, k] - e - origin[k]) / step)))
-            hi[k] = min(shape[k] - 1, int(math.ceil((cw[i, k] + e - origin[k]) / step)))
-        for a in range(lo[0], hi[0] + 1):
-            dx = origin[0] + a * step - cw[i, 0]
-            for b in range(lo[1], hi[1] + 1):
-                dy = origin[1] + b * step - cw[i, 1]
-                for c in range(lo[2], hi[2] + 1):
-                    dz = origin[2] + c * step - cw[i, 2]
-                    y0 = (Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz) / lw[i, 0]
-                    y1 = (Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz) / lw[i, 1]
-                    y2 = (Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz) / lw[i, 2]
-                    d = y0 * y0 + y1 * y1 + y2 * y2
-                    if d < d_cut:
-                        out[a, b, c] += math.exp(-2.0 * d)
-    return nx * ny * nz
-
-
-def body_box(fr, margin=0.03):
-    """Axis-aligned box (lo, hi) holding the whole skin."""
-    e = np.sqrt(np.einsum("nkj,nj->nk", fr.prim_R ** 2, fr.prim_l ** 2) * D_BOX)
-    return (fr.prim_c - e).min(axis=0) - margin, (fr.prim_c + e).max(axis=0) + margin
-
 
 def field_grid(model, x, step=0.01, layout=None):
-    """(volume [nx, ny, nz], origin (3,), step) of f over the body's box."""
+    """(volume [nx, ny, nz], origin (3,), frames) of f over the body's box (solver/skin.py)."""
     layout = layout or StateLayout(model)
     fr = frames(model, layout.check(x), layout)
-    lo, hi = body_box(fr)
-    shape = np.ceil((hi - lo) / step).astype(np.int64) + 1
-    vol = np.zeros(tuple(shape))
-    _grid_field(fr.prim_R, fr.prim_c, fr.prim_l, lo, float(step), shape, D_CUT, vol)
+    vol, lo = skin.field_grid(fr, step)
     return vol, lo, fr
 
 
