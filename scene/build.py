@@ -518,8 +518,9 @@ def result_to_scene(result, scene=None, level=None):
     return arm
 
 
-def save_results(result, out_dir):
-    """Build the result in a fresh scene and write OUT/result.blend, result.glb, result.fbx.
+def save_results(result, out_dir, skin=True):
+    """Build the result in a fresh scene (armature, metaballs, keyframes and, with `skin`,
+    the skinned mesh) and write OUT/result.blend, result.glb, result.fbx.
 
     Returns {name: path}.  The current file's scenes are left as they were (a new scene is
     made, saved with `bpy.ops.wm.save_as_mainfile(copy=True)`, then removed)."""
@@ -550,9 +551,15 @@ def save_results(result, out_dir):
                 override = bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0])
             with override:
                 arm = result_to_scene(result, scene)
+                meshes = ()
+                if skin:
+                    from . import skin as scene_skin
+
+                    # the layered model's third layer: the skin over the metaballs (§2.1)
+                    meshes = (scene_skin.build_skin(arm, scene=scene),)
                 for name in ("result.glb", "result.fbx"):
                     path = os.path.join(out_dir, name)
-                    export.export_animation(path, arm, (), scene=scene)
+                    export.export_animation(path, arm, meshes, scene=scene)
                     paths[name] = path
                 blend = os.path.join(out_dir, "result.blend")
                 bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
