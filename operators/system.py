@@ -8,16 +8,17 @@ from ..errors import MocapError
 def dependency_versions():
     """Import the heavy bundled dependencies (only here, never at register time)."""
     import cv2
+    import mcubes  # PyMCubes: the skin's marching cubes
     import numba
     import numpy
     import scipy
 
-    return {"numpy": numpy.__version__, "numba": numba.__version__,
-            "scipy": scipy.__version__, "opencv": cv2.__version__}
+    return {"numpy": numpy.__version__, "numba": numba.__version__, "scipy": scipy.__version__,
+            "opencv": cv2.__version__, "PyMCubes": mcubes.__version__}
 
 
 class MOCAP_OT_check_dependencies(bpy.types.Operator):
-    """Load numba, scipy and OpenCV from the extension's bundled wheels and report versions"""
+    """Load numba, scipy, OpenCV and PyMCubes from the extension's bundled wheels and report versions"""
 
     bl_idname = "mocap.check_dependencies"
     bl_label = "Check Dependencies"

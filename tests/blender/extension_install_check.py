@@ -66,7 +66,8 @@ def main(zip_path):
         disabled = registered_state()
         disabled["is_enabled"] = MODULE in bpy.context.preferences.addons
         report["cycles"].append({"enabled": enabled, "disabled": disabled})
-    report["imported_from"] = {name: sys.modules[name].__file__ for name in ("numba", "scipy", "cv2")}
+    bundled = ("numba", "scipy", "cv2", "mcubes")
+    report["imported_from"] = {name: sys.modules[name].__file__ for name in bundled}
     print("REPORT" + json.dumps(report))
 
 
