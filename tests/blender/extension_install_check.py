@@ -68,8 +68,10 @@ def main(zip_path):
         report["cycles"].append({"enabled": enabled, "disabled": disabled})
     bundled = ("numba", "scipy", "cv2", "mcubes")
     report["imported_from"] = {name: sys.modules[name].__file__ for name in bundled}
-    print("REPORT" + json.dumps(report))
+    print("REPORT" + json.dumps(report), flush=True)
 
 
 if __name__ == "__main__":
     main(sys.argv[1])
+    sys.stderr.flush()
+    os._exit(0)  # bpy 4.2 can crash while the interpreter shuts down; the report is out
