@@ -17,8 +17,8 @@ FIT_DOC = ("Refine weights and rest positions so the skinned mesh lands on the m
            "tracked frames (with the Tracked Motion bind pose)")
 
 
-class MOCAP_PG_skin(bpy.types.PropertyGroup):
-    """Skin settings of the sidebar (Scene.mocap_skin); the operator's defaults."""
+class _SkinSettings:
+    """The skin's settings, shared by the sidebar's property group and the operator."""
 
     resolution: FloatProperty(
         name="Resolution", default=0.01, min=0.0, soft_max=0.05, subtype='DISTANCE', unit='LENGTH',
@@ -30,21 +30,16 @@ class MOCAP_PG_skin(bpy.types.PropertyGroup):
     fit_motion: BoolProperty(name="Fit to Motion", default=True, description=FIT_DOC)
 
 
-class MOCAP_OT_build_skin(bpy.types.Operator):
+class MOCAP_PG_skin(_SkinSettings, bpy.types.PropertyGroup):
+    """Skin settings of the sidebar (Scene.mocap_skin); the operator's defaults."""
+
+
+class MOCAP_OT_build_skin(_SkinSettings, bpy.types.Operator):
     """Polygonise the body model's skin at the rest pose into a mesh skinned to the armature"""
 
     bl_idname = "mocap.build_skin"
     bl_label = "Build Skin"
     bl_options = {'REGISTER', 'UNDO'}
-
-    resolution: FloatProperty(
-        name="Resolution", default=0.01, min=0.0, soft_max=0.05, subtype='DISTANCE', unit='LENGTH',
-        description="Marching-cubes grid step; a mesh with more than Max Faces is decimated to Max Faces. "
-                    "0 = no decimation, the grid step is chosen for Max Faces")
-    max_faces: IntProperty(name="Max Faces", default=20000, min=100, soft_max=200000,
-                           description="Upper bound on the skin's triangle count")
-    bind_pose: EnumProperty(name="Bind Pose", default="MOTION", items=BIND_ITEMS)
-    fit_motion: BoolProperty(name="Fit to Motion", default=True, description=FIT_DOC)
 
     @classmethod
     def poll(cls, context):

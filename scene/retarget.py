@@ -73,17 +73,11 @@ PRESETS = {
         "l_hip": "LeftUpLeg", "l_knee": "LeftLeg", "l_ankle": "LeftFoot",
         "r_hip": "RightUpLeg", "r_knee": "RightLeg", "r_ankle": "RightFoot",
     },
-    "CMU": {
-        # Spine1 (zero length: Neck and the shoulders start at its head) stays unmapped
-        "pelvis": "Hips", "spine1": "LowerBack", "spine2": "Spine", "neck": "Neck", "head": "Head",
-        "l_clavicle": "LeftShoulder", "l_shoulder": "LeftArm", "l_elbow": "LeftForeArm",
-        "l_wrist": "LeftHand", "r_clavicle": "RightShoulder", "r_shoulder": "RightArm",
-        "r_elbow": "RightForeArm",
-        "r_wrist": "RightHand",
-        "l_hip": "LeftUpLeg", "l_knee": "LeftLeg", "l_ankle": "LeftFoot",
-        "r_hip": "RightUpLeg", "r_knee": "RightLeg", "r_ankle": "RightFoot",
-    },
 }
+# CMU / BVH naming is Mixamo's without the prefix, but for the spine: Spine1 (zero length: Neck
+# and the shoulders start at its head) stays unmapped
+PRESETS["CMU"] = dict(PRESETS["MIXAMO"], spine1="LowerBack", spine2="Spine")
+
 MAPPINGS = ("AUTO", *PRESETS)
 
 _EXCLUDE = {
