@@ -37,6 +37,7 @@ class Camera:
     R: np.ndarray          # 3x3 rotation, world -> camera
     t: np.ndarray          # (3,) translation in metres, world -> camera
     fisheye: bool = False
+    offset_frames: int = 0  # sequence frame i is this camera's frame i + offset_frames
     _rvec: tuple = field(default=None, repr=False)   # (Rodrigues vector read, R it gave)
 
     @property
@@ -78,17 +79,59 @@ class Camera:
             uv, _ = cv2.projectPoints(X, rvec, tvec, self.K, self.dist)
         return uv.reshape(-1, 2)
 
-    def normalized(self, uv):
-        """Distorted pixels (N, 2) -> undistorted normalised image coordinates (N, 2)."""
+    def normalized(self, uv, tolerance=1e-3):
+        """Distorted pixels (N, 2) -> undistorted normalised image coordinates (N, 2).
+
+        Every OpenCV model: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tau_x tau_y]]]] (4, 5, 8,
+        12 or 14 values), or the fisheye k1..k4.  The result is checked by projecting it
+        again: pixels whose reprojection misses by more than `tolerance` px (the iteration
+        did not converge: outside the region where the lens model is invertible) are NaN.
+        """
         uv = np.asarray(uv, np.float64).reshape(-1, 1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
         if self.fisheye:
-            xy = cv2.fisheye.undistortPoints(uv, self.K, self.dist.reshape(4, 1))
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+            xy = cv2.fisheye.undistortPoints(uv, self.K, self.dist.reshape(4, 1), criteria=criteria)
         else:
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
             xy = cv2.undistortPointsIter(uv, self.K, self.dist, None, None, criteria)
-        return xy.reshape(-1, 2)
+        xy = xy.reshape(-1, 2)
+        again = self.project_normalized(xy)
+        xy[~(np.linalg.norm(again - uv.reshape(-1, 2), axis=1) <= tolerance)] = np.nan
+        return xy
+
+    def project_normalized(self, xy):
+        """Undistorted normalised coordinates (N, 2) -> distorted pixels (N, 2) (the lens model)."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        X = np.column_stack([xy, np.ones(len(xy))]).reshape(-1, 1, 3)
+        if len(X) == 0:
+            return np.zeros((0, 2))
+        zero = np.zeros((3, 1))
+        if self.fisheye:
+            uv, _ = cv2.fisheye.projectPoints(X, zero, zero, self.K, self.dist.reshape(4, 1))
+        else:
+            uv, _ = cv2.projectPoints(X, zero, zero, self.K, self.dist)
+        return uv.reshape(-1, 2)
+
+    def scaled(self, size):
+        """This camera for images resized to `size` (width, height): K scaled, distortion unchanged.
+
+        Convention: pixel centres at integer coordinates, and a resize maps pixel *areas*
+        (cv2.resize), so a pixel coordinate u becomes ``s (u + 0.5) - 0.5`` with s the size
+        ratio of that axis: fx' = s fx, cx' = s (cx + 0.5) - 0.5 (likewise y), skew scaled by
+        s_x.  A projection at the new size is exactly that map of the full-size projection.
+        """
+        w, h = int(size[0]), int(size[1])
+        sx, sy = w / self.size[0], h / self.size[1]
+        K = self.K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        K[0, 2] = sx * (self.K[0, 2] + 0.5) - 0.5
+        K[1, 2] = sy * (self.K[1, 2] + 0.5) - 0.5
+        return Camera(name=self.name, size=(w, h), K=K, dist=self.dist.copy(), R=self.R.copy(),
+                      t=self.t.copy(), fisheye=self.fisheye, offset_frames=self.offset_frames,
+                      _rvec=self._rvec)
 
     def ray(self, uv):
         """Pixels (N, 2) -> world camera rays: origins (N, 3) at the centre, unit directions (N, 3).
@@ -97,7 +140,7 @@ class Camera:
         """
         xy = self.normalized(uv)
         d = np.column_stack([xy, np.ones(len(xy))]) @ self.R   # R^T [x y 1] row by row
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)        # NaN where the lens model is not invertible
         return np.repeat(self.center[None], len(d), axis=0), d
 
 
@@ -176,7 +219,7 @@ def _rotation(value, what, path):
     return a, None
 
 
-def make_camera(name, size, K, dist, R, t, fisheye=False, path="calibration"):
+def make_camera(name, size, K, dist, R, t, fisheye=False, path="calibration", offset_frames=0):
     """Build a `Camera` from loose values, raising `CalibrationError` naming `path` when wrong."""
     where = f"{path} [{name}]"
     K = _array(K, (3, 3), "matrix", where)
@@ -195,8 +238,13 @@ def make_camera(name, size, K, dist, R, t, fisheye=False, path="calibration"):
     if t.size != 3:
         raise CalibrationError(f"{where}: translation has shape {t.shape}, expected (3,)", path=path)
     R, rvec = _rotation(R, "rotation", where)
+    offset = _array(offset_frames, None, "offset_frames", where)
+    if offset.size != 1 or offset.ravel()[0] != round(float(offset.ravel()[0])):
+        raise CalibrationError(f"{where}: offset_frames = {offset_frames!r} must be a whole number of frames",
+                               path=path)
     return Camera(name=str(name), size=(int(size[0]), int(size[1])), K=K, dist=dist, R=R, t=t.ravel(),
-                  fisheye=bool(fisheye), _rvec=None if rvec is None else (rvec, R.copy()))
+                  fisheye=bool(fisheye), offset_frames=int(round(float(offset.ravel()[0]))),
+                  _rvec=None if rvec is None else (rvec, R.copy()))
 
 
 # ----------------------------------------------------------------------------- TOML
@@ -242,7 +290,8 @@ def load_toml(path):
             raise CalibrationError(f"{path} [{key}]: missing {', '.join(missing)}", path=path)
         cameras.append(make_camera(table.get("name", key), table["size"], table["matrix"],
                                    table["distortions"], table["rotation"], table["translation"],
-                                   table.get("fisheye", False), path=path))
+                                   table.get("fisheye", False), path=path,
+                                   offset_frames=table.get("offset_frames", 0)))
     if not cameras:
         raise CalibrationError(f"{path}: no camera tables", path=path)
     names = [c.name for c in cameras]
@@ -289,7 +338,10 @@ def save(rig, path):
                   f"distortions = {_toml_value(camera.dist)}",
                   f"rotation = {_toml_value(camera.rvec)}",
                   f"translation = {_toml_value(camera.t)}",
-                  f"fisheye = {_toml_value(camera.fisheye)}", ""]
+                  f"fisheye = {_toml_value(camera.fisheye)}"]
+        if camera.offset_frames:
+            lines.append(f"offset_frames = {int(camera.offset_frames)}")
+        lines.append("")
     lines.append("[metadata]")
     for key, value in rig.metadata.items():
         lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
@@ -336,20 +388,26 @@ def load_opencv(intrinsics_path, extrinsics_path, size=None, names=("left", "rig
     M1, D1 = _read_node(fs, "M1", intrinsics_path), _read_node(fs, "D1", intrinsics_path)
     M2, D2 = _read_node(fs, "M2", intrinsics_path), _read_node(fs, "D2", intrinsics_path)
     stored_size = _read_node(fs, "image_size", intrinsics_path, required=False)
+    offsets = _read_node(fs, "offset_frames", intrinsics_path, required=False)
     fs.release()
+    offsets = (0, 0) if offsets is None else _array(offsets, None, "offset_frames", intrinsics_path).ravel()
+    if len(offsets) != 2:
+        raise CalibrationError(f"{intrinsics_path}: offset_frames must hold two values (camera 1, camera 2)",
+                               path=intrinsics_path)
     fs = _open_storage(extrinsics_path)
     R, T = _read_node(fs, "R", extrinsics_path), _read_node(fs, "T", extrinsics_path)
     fs.release()
     if size is None and stored_size is not None:
         size = stored_size.ravel()[:2]
     cameras = []
-    for name, K, D, Rc, tc in ((names[0], M1, D1, np.eye(3), np.zeros(3)), (names[1], M2, D2, R, T)):
+    for name, K, D, Rc, tc, offset in ((names[0], M1, D1, np.eye(3), np.zeros(3), offsets[0]),
+                                       (names[1], M2, D2, R, T, offsets[1])):
         cam_size = size
         if cam_size is None:
             K_checked = _array(K, (3, 3), "M", intrinsics_path)
             cam_size = (int(round(2 * K_checked[0, 2])), int(round(2 * K_checked[1, 2])))
         where = intrinsics_path if Rc is not R else extrinsics_path
-        cameras.append(make_camera(name, cam_size, K, D, Rc, tc, path=where))
+        cameras.append(make_camera(name, cam_size, K, D, Rc, tc, path=where, offset_frames=offset))
     return Rig(cameras, {})
 
 
@@ -371,6 +429,8 @@ def save_opencv(rig, intrinsics_path, extrinsics_path):
     fs.write("M2", c2.K)
     fs.write("D2", c2.dist.reshape(1, -1))
     fs.write("image_size", np.array(c1.size, np.float64).reshape(1, 2))
+    if c1.offset_frames or c2.offset_frames:
+        fs.write("offset_frames", np.array([c1.offset_frames, c2.offset_frames], np.float64).reshape(1, 2))
     fs.release()
     fs = cv2.FileStorage(os.fspath(extrinsics_path), cv2.FILE_STORAGE_WRITE)
     fs.write("R", R)

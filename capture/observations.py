@@ -50,6 +50,7 @@ class Params:
     floor: object = "auto"             # "auto" (RANSAC), "none", or [a, b, c, d]: a x + b y + c z + d = 0
     floor_margin: float = 0.03         # metres above the floor that still count as floor
     erode: int = 1                     # pixels trimmed off the mask edge before taking stereo points
+    working_scale: float = None        # resize every camera by this (sequence.open reads it); None: 1
     seed: int = 0
 
     @classmethod
@@ -174,8 +175,8 @@ class Extractor:
             plate = seq.background(cam)
             if plate is not None:
                 backgrounds[cam] = plate
-            elif len(seq) >= params.min_background_frames:
-                frames = background_frames(len(seq), params.background_frames)
+            elif len(seq.frames_of(cam)) >= params.min_background_frames:
+                frames = camera_background_frames(seq, cam, params.background_frames)
                 backgrounds[cam] = foreground.median_background([seq.image(cam, i) for i in frames])
         return backgrounds
 
@@ -219,17 +220,23 @@ class Extractor:
     def frame(self, i):
         seq, params = self.seq, self.params
         used = {c.name for p in self.pairs for c in (p.left, p.right)} | set(seq.depths)
+        present = set(seq.available(i))
+        missing = [cam for cam in seq.cameras if cam not in present]
         images, masks = {}, {}
         for cam in seq.cameras:
-            if cam in used or cam in seq.masks or cam in self.backgrounds:
+            if cam in present and (cam in used or cam in seq.masks or cam in self.backgrounds):
                 images[cam] = seq.image(cam, i)
                 masks[cam] = self.person_mask(cam, images[cam], i)
         parts = []             # (points, colours, normals-of-indices function) of each source
+        empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), lambda idx: np.zeros((0, 3)))
         for pair in self.pairs:
-            parts.append(self._pair_points(pair, images[pair.left.name], images[pair.right.name],
-                                           masks[pair.left.name]))
+            if pair.left.name in present and pair.right.name in present:
+                parts.append(self._pair_points(pair, images[pair.left.name], images[pair.right.name],
+                                               masks[pair.left.name]))
+            else:
+                parts.append(empty)
         for cam in seq.depths:
-            parts.append(self._depth_points(cam, i, images[cam], masks[cam]))
+            parts.append(self._depth_points(cam, i, images[cam], masks[cam]) if cam in present else empty)
         points = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
         colours = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
         sources = np.concatenate([np.full(len(p[0]), k, np.int16) for k, p in enumerate(parts)]
@@ -255,6 +262,8 @@ class Extractor:
             flags.append("no_stereo_pairs")
         if not self.backgrounds and not seq.masks:
             flags.append("no_background_model")
+        if missing:
+            flags.append(f"missing_cameras:{','.join(missing)}")
         return Observations(frame=i, points=points.astype(np.float64), colours=colours.astype(np.uint8),
                             source_pair=sources, sources=list(self.sources), rays=rays, flags=flags,
                             normals=normals.astype(np.float64))
@@ -329,7 +338,7 @@ class Extractor:
             h, w = depth.shape
             v, u = np.mgrid[0:h, 0:w]
             self._pixels[cam] = camera.normalized(np.column_stack([u.ravel(), v.ravel()])).reshape(h, w, 2)
-        valid = depth > 0
+        valid = (depth > 0) & np.isfinite(self._pixels[cam][..., 0])
         if mask is not None:
             valid &= mask
         z_map = np.where(valid, depth, np.nan)
@@ -377,6 +386,12 @@ def background_frames(n_frames, count):
     return sorted(set(np.linspace(0, n_frames - 1, min(count, n_frames)).round().astype(int).tolist()))
 
 
+def camera_background_frames(seq, cam, count):
+    """The sequence frames sampled for camera `cam`'s median background (among the frames it has)."""
+    frames = seq.frames_of(cam)
+    return [frames[k] for k in background_frames(len(frames), count)] if len(frames) else []
+
+
 # ----------------------------------------------------------------------------- cache
 
 
@@ -391,10 +406,13 @@ def cache_path(seq, i, params, cache_dir=None):
     """``CACHE/<parameters hash>/NNNNNN-<inputs hash>.npz``: the inputs hash covers every file
     frame `i` depends on (path, size, modification time), the background model's included."""
     files = list(seq.frame_files(i)) + sorted(seq.backgrounds.values())
-    if params.background != "none" and len(seq) >= params.min_background_frames:
-        for f in background_frames(len(seq), params.background_frames):
-            files += seq.frame_files(f)
-    h = hashlib.sha256(f"{i}\n".encode())
+    if params.background != "none":
+        for cam in seq.cameras:
+            if cam not in seq.backgrounds and len(seq.frames_of(cam)) >= params.min_background_frames:
+                for f in camera_background_frames(seq, cam, params.background_frames):
+                    files += seq.camera_files(cam, f)
+    scales = {cam: (seq.rig[cam].size, seq.offsets.get(cam, 0)) for cam in seq.cameras}
+    h = hashlib.sha256(f"{i}\n{sorted(scales.items())}\n".encode())
     for path in dict.fromkeys(files):
         st = os.stat(path)
         h.update(f"{os.path.abspath(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())

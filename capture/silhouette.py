@@ -60,5 +60,6 @@ def silhouette_rays(camera, mask, count=200):
     pixels = outline(mask, count)
     if len(pixels) == 0:
         return Rays.empty()
-    origins, directions = camera.ray(pixels)
-    return Rays(origins, directions, pixels)
+    origins, directions = camera.ray(pixels)       # undistorted (every OpenCV lens model, fisheye)
+    ok = np.all(np.isfinite(directions), axis=1)   # NaN: outside the region where the lens model inverts
+    return Rays(origins[ok], directions[ok], pixels[ok])

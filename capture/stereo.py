@@ -101,6 +101,20 @@ class Pair:
     to_world: np.ndarray          # 3x3: rectified-left coordinates -> world rotation
     matcher: object               # cv2.StereoSGBM
     parameters: dict
+    rectification: tuple = None   # (R1, R2, P1, P2) of cv2.stereoRectify
+
+    def rectify_points(self, uv, right=False):
+        """Original (distorted) pixels (N, 2) of the left (or right) camera -> rectified pixels (N, 2)."""
+        camera = self.right if right else self.left
+        R1, R2, P1, P2 = self.rectification
+        R, P = (R2, P2) if right else (R1, P1)
+        uv = np.asarray(uv, np.float64).reshape(-1, 1, 2)
+        if camera.fisheye:
+            out = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist.reshape(4, 1), R=R, P=P)
+        else:
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+            out = cv2.undistortPointsIter(uv, camera.K, camera.dist, R, P, criteria)
+        return out.reshape(-1, 2)
 
     def rectify(self, left_image, right_image, interpolation=cv2.INTER_LINEAR):
         """Original images -> rectified images (rows are epipolar lines)."""
@@ -154,7 +168,7 @@ def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, 
     matcher = cv2.StereoSGBM_create(**parameters)
     return Pair(name=f"{left.name}-{right.name}", left=left, right=right, size=size,
                 maps=(m1[0], m1[1], m2[0], m2[1]), Q=Q, to_world=left.R.T @ R1.T, matcher=matcher,
-                parameters=parameters)
+                parameters=parameters, rectification=(R1, R2, P1, P2))
 
 
 def depth_range_of(cameras, volume):
