@@ -97,9 +97,41 @@ class Camera:
             criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
             xy = cv2.undistortPointsIter(uv, self.K, self.dist, None, None, criteria)
         xy = xy.reshape(-1, 2)
-        again = self.project_normalized(xy)
-        xy[~(np.linalg.norm(again - uv.reshape(-1, 2), axis=1) <= tolerance)] = np.nan
+        uv = uv.reshape(-1, 2)
+        bad = ~(np.linalg.norm(self.project_normalized(xy) - uv, axis=1) <= tolerance)
+        if bad.any():         # OpenCV's fixed-point iteration can stall where distortion is strong
+            fixed, ok = self._newton(uv[bad], xy[bad], tolerance)
+            fixed[~ok] = np.nan
+            xy[bad] = fixed
         return xy
+
+    def _newton(self, uv, xy, tolerance, iterations=30):
+        """Gauss-Newton on the lens model (finite-difference Jacobian): normalised xy with
+        project_normalized(xy) = uv; starts from `xy` (or the undistorted guess where not finite)."""
+        start = (uv - self.K[:2, 2]) / np.diag(self.K)[:2]
+        xy = np.where(np.isfinite(xy), xy, start)
+        h = 1e-7
+        for _ in range(iterations):
+            r = self.project_normalized(xy) - uv
+            jx = (self.project_normalized(xy + [h, 0]) - self.project_normalized(xy - [h, 0])) / (2 * h)
+            jy = (self.project_normalized(xy + [0, h]) - self.project_normalized(xy - [0, h])) / (2 * h)
+            det = jx[:, 0] * jy[:, 1] - jy[:, 0] * jx[:, 1]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                step = np.column_stack([jy[:, 1] * r[:, 0] - jy[:, 0] * r[:, 1],
+                                        -jx[:, 1] * r[:, 0] + jx[:, 0] * r[:, 1]]) / det[:, None]
+            step = np.where(np.isfinite(step), step, 0.0)
+            xy = xy - step
+        ok = np.linalg.norm(self.project_normalized(xy) - uv, axis=1) <= tolerance
+        # a solution beyond the fold of the lens model (where the image starts shrinking again
+        # away from the centre) is not the point seen there: the image of the segment from the
+        # centre to xy must move steadily outwards
+        centre = self.project_normalized(np.zeros((1, 2)))[0]
+        previous = np.zeros(len(xy))
+        for t in np.linspace(0.0, 1.0, 17)[1:]:
+            reach = np.linalg.norm(self.project_normalized(t * xy) - centre, axis=1)
+            ok &= reach > previous
+            previous = reach
+        return xy, ok
 
     def project_normalized(self, xy):
         """Undistorted normalised coordinates (N, 2) -> distorted pixels (N, 2) (the lens model)."""
