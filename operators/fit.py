@@ -43,6 +43,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
                 raise MocapError("no tracked frames: run Track (mocap.track) first")
             level, indices, S, status = stored
             distances = build.stored_distances(arm)
+            ratios = build.stored_ratios(arm)
             seq = open_sequence(scene.mocap.sequence.directory)
             source = body.default_body(level)
             shape = body.default_body("shape")
@@ -66,7 +67,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
             build.build_body(arm, shape, fitted[0], scene=scene)
             build.write_states(arm, shape, [build.scene_frame(i) for i in indices], fitted)
             build.store_states(arm, shape, indices, fitted, level="shape", statuses=status,
-                               distances=distances)
+                               distances=distances, ratios=ratios)
             arm["mocap_init_state"] = fitted[0].tolist()
             build.set_markers(scene, indices, [build.STATUS_NAMES.get(c, "lost") for c in status])
             scene.frame_set(build.scene_frame(indices[0]))

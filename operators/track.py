@@ -1,11 +1,14 @@
 """`mocap.track`: frame-by-frame tracking with solver.track.Tracker (§3.1, §3.5).
 
-Headless (`bpy.app.background`, or `EXEC_DEFAULT`) it runs synchronously.  From the UI
-(`invoke`) it is modal: a window-manager timer tracks one frame per tick, with progress
-(`wm.progress_*` + status text) and the armature following; Esc stops (the frames tracked so
-far are kept and keyed), P or the panel's Pause button pauses: rotate bones to correct the
-pose of the last tracked frame, then resume (P / Resume) and tracking restarts from the
-corrected pose (read back with scene.build.pose_to_state; the paper's interactive correction).
+`TrackSession` is the whole run as plain Python over the scene (no events): `step()` tracks one
+frame, `pause()` shows the last tracked frame's pose for a hand correction, `resume()` reads the
+pose bones back (scene.build.pose_to_state) and restarts the tracker from the corrected pose (the
+paper's interactive correction), `finish()` / `cancel()` key the frames computed so far.  The
+operator is a thin driver over it: headless (`bpy.app.background`, `EXEC_DEFAULT`, no window) it
+steps the session to the end; from the UI (`invoke`) `ModalDriver` maps the window manager's
+events onto it — a TIMER event tracks one frame (progress in `wm.progress_*` and the status bar,
+the armature following), Esc or the panel's Stop button cancels (frames tracked so far kept and
+keyed), P or the panel's Pause / Resume button pauses and resumes.
 
 Frames: `frame_start` / `frame_end` are scene frames (inclusive; -1 = the scene's range),
 scene frame f = sequence frame f - 1.  At the end every bone's rotation and the root's
@@ -19,27 +22,48 @@ from bpy.props import IntProperty
 
 from .common import MocapError, fail, require_armature
 
-#: the running modal track operator's TrackRun (None when idle); not saved with the file
+#: the running modal track run's TrackSession (empty when idle); not saved with the file
 ACTIVE = []
+
+#: a hand correction counts when it changes a pose parameter by more than this (rad, m);
+#: below it the pose read back is the shown state (pose_to_state round trip: ~1e-8)
+CORRECTION_TOLERANCE = 1e-5
 
 
 def is_running():
     return bool(ACTIVE)
 
 
-class TrackRun:
-    """One tracking run over a frame range (shared by execute and modal)."""
+def _pose_change(model, x, y):
+    """Largest change of a pose parameter (root position m, angles rad) between states."""
+    import numpy as np
 
-    def __init__(self, context, frame_start, frame_end):
+    from ..solver.state import StateLayout
+
+    n = StateLayout(model).n_pose
+    return float(np.abs(np.asarray(x, float)[:n] - np.asarray(y, float)[:n]).max())
+
+
+class TrackSession:
+    """One tracking run over a frame range: the controller `mocap.track` drives.
+
+    `start_state` (a full state of the armature's model) overrides where the run starts;
+    otherwise it continues an earlier run from the frame before the range (its keyed pose, so
+    hand edits of those keys count, else its stored state), or starts at the initialised frame
+    (forwards to the end, then backwards to the start).  `follow`: pose the armature at each
+    tracked frame (viewport feedback of the modal run)."""
+
+    def __init__(self, context, frame_start=-1, frame_end=-1, start_state=None, follow=False):
         import numpy as np
 
         from ..scene import build
-        from ..solver import body, fit, track
+        from ..solver import body, track
         from ..solver.problem import Options
         from .common import open_sequence
 
         scene = context.scene
         self.scene = scene
+        self.follow = follow
         self.arm = require_armature(scene)
         self.model, _body_state = build.armature_model(self.arm)
         self.seq = open_sequence(scene.mocap.sequence.directory)
@@ -52,42 +76,57 @@ class TrackRun:
                              f"(scene frames {build.scene_frame(0)}..{last})")
         self.indices = list(range(a, b + 1))
         self.tracking = body.default_body("tracking")
-        # frames of an earlier run (tracking level) outside this range are kept; the run starts
-        # from the previous frame's tracked state when there is one, else the initialisation
-        self.kept = {}
+        # an earlier run (tracking level): its frames are kept unless this run replaces them
+        # (a cancelled run replaces only the frames it computed)
+        self.previous = {}
         stored = build.stored_states(self.arm)
         if stored is not None and stored[0] == "tracking":
             _level, indices, S, status = stored
             distances = build.stored_distances(self.arm)
-            self.kept = {i: (x, c, d) for i, x, c, d in zip(indices, S, status, distances, strict=True)
-                         if i not in self.indices}
-        # without an earlier run to continue, start at the initialised frame (create_body's)
-        # when it is in the range: forwards to the end, then backwards from it to the start
+            ratios = build.stored_ratios(self.arm)
+            self.previous = {i: (np.array(x, float), c, d, r)
+                             for i, x, c, d, r in zip(indices, S, status, distances, ratios, strict=True)}
+        settings = scene.mocap.track
+        options = track.TrackOptions(solver=Options(lambda_points=settings.stereo_weight,
+                                                    lambda_rays=settings.silhouette_weight))
+        # the earlier run's good frames before this range, in order: the prediction history
+        # (§3.5) and the typical distance / inlier ratio the lost-frame test compares with, so
+        # that a re-tracked sub-range continues exactly as the earlier run did
+        before = [i for i in sorted(self.previous) if i < a
+                  and build.STATUS_NAMES.get(self.previous[i][1]) != "lost"]
+        history = []
+        if a - 1 in self.previous and before:             # continue: the tracker's history then
+            history = [self.previous[i][0].copy() for i in before[-max(options.history, 2):]]
         self.switch = len(self.indices)
-        if a - 1 in self.kept:
-            init = self.kept[a - 1][0].copy()
+        self.from_init = False
+        if start_state is not None:
+            init = self._to_tracking(np.array(start_state, float))
+            history = []
+        elif history:
+            init = history[-1]
+            keyed = self._keyed_state(a - 1, init)
+            if keyed is not None:                            # the previous frame's keys were edited
+                init = history[-1] = keyed
         else:
             init = np.array(self.arm.get("mocap_init_state", self.arm["mocap_body_state"]), float)
-            if self.model is not self.tracking:
-                init = fit.transfer_state(self.model, self.tracking, init)
+            init = self._to_tracking(init)
+            self.from_init = True
             f = int(self.arm.get("mocap_init_frame", a))
             if a < f <= b:
                 self.indices = list(range(f, b + 1)) + list(range(f - 1, a - 1, -1))
                 self.switch = b + 1 - f
-        settings = scene.mocap.track
-        options = track.TrackOptions(solver=Options(lambda_points=settings.stereo_weight,
-                                                    lambda_rays=settings.silhouette_weight))
         self.tracker = track.Tracker(self.tracking, init, options)
-        # continue an earlier run: its last good frames before this range are the history
-        # the constant-velocity prediction (§3.5) needs
-        history = []
-        for i in range(a - 1, a - 1 - options.history, -1):
-            if i not in self.kept or build.STATUS_NAMES.get(self.kept[i][1]) == "lost":
-                break
-            history.insert(0, np.array(self.kept[i][0], float))
         if history:
             self.tracker.history = history
+            rows = [self.previous[i] for i in before]
+            self.tracker.distances = [float(r[2]) for r in rows if r[2] >= 0]
+            self.tracker.inlier_ratios = [float(r[3]) for r in rows if r[3] >= 0]
         self.results = []
+        self.starts = []          # the tracker's start state (tracking model) of each step
+        self.corrections = []     # (sequence index or None before the first frame, corrected state)
+        self.paused = False
+        self.ended = False
+        self.summary = None
         # the pose bones must not be driven by an old action while tracking / correcting (it
         # is put back if nothing gets tracked, e.g. Esc at once)
         self.old_action = None
@@ -97,69 +136,130 @@ class TrackRun:
             if self.old_action is not None:
                 self.old_action.use_fake_user = True     # kept (e.g. in a save) while detached
 
-    @property
-    def done(self):
-        return len(self.results) >= len(self.indices)
+    @classmethod
+    def start(cls, context, frame_start=-1, frame_end=-1, start_state=None, follow=False):
+        """A new session (the same as the constructor)."""
+        return cls(context, frame_start, frame_end, start_state, follow)
 
-    def step(self):
-        """Track the next frame; returns its FrameTrack."""
-        from .. import pipeline
-        from ..capture import observations
+    # ----------------------------------------------------------------- model conversions
 
-        k = len(self.results)
-        if k == self.switch:         # backwards from the initialised frame
-            self.tracker.reset(self.results[0].state)
-        i = self.indices[k]
-        obs = pipeline.solver_observations(observations.frame_observations(self.seq, i))
-        result = self.tracker.step(i, obs)
-        self.results.append(result)
-        self._status()
-        return result
+    def _to_tracking(self, x):
+        from ..solver import fit
+
+        return x if self.model is self.tracking else fit.transfer_state(self.model, self.tracking, x)
 
     def armature_state(self, x):
         from ..solver import fit
 
         return x if self.model is self.tracking else fit.transfer_state(self.tracking, self.model, x)
 
+    def _keyed_state(self, i, x):
+        """The tracking state keyed at sequence frame `i` when it differs from `x` (its stored
+        state, i.e. the keys were edited by hand), else None."""
+        from ..scene import build
+
+        anim = self.arm.animation_data
+        if anim is None or anim.action is None:
+            return None
+        self.scene.frame_set(build.scene_frame(i))
+        keyed = self._to_tracking(build.pose_to_state(self.arm, self.model, self.armature_state(x)))
+        return keyed if _pose_change(self.tracking, keyed, x) > CORRECTION_TOLERANCE else None
+
+    # ----------------------------------------------------------------- the run
+
+    @property
+    def done(self):
+        return len(self.results) >= len(self.indices)
+
+    def step(self):
+        """Track the next frame; returns its FrameTrack (None when paused, ended or done)."""
+        from .. import pipeline
+        from ..capture import observations
+
+        if self.paused or self.ended or self.done:
+            return None
+        k = len(self.results)
+        if k == self.switch:         # backwards from the initialised frame
+            self.tracker.reset(self.results[0].state)
+        i = self.indices[k]
+        obs = pipeline.solver_observations(observations.frame_observations(self.seq, i))
+        self.starts.append(self.tracker.state.copy())
+        result = self.tracker.step(i, obs)
+        if k == 0 and self.from_init and result.status != "lost":
+            # the initialisation is an estimate of this same frame, not the frame before: it
+            # must not make a velocity for the prediction
+            self.tracker.history = self.tracker.history[-1:]
+        self.results.append(result)
+        self._status()
+        if self.follow:
+            self.show_last()
+        return result
+
+    def _shown(self):
+        """(scene frame, tracking state) the armature shows while paused: the last tracked
+        frame, or the start state before the first one."""
+        from ..scene import build
+
+        if self.results:
+            r = self.results[-1]
+            return build.scene_frame(r.index), r.state
+        return build.scene_frame(self.indices[0]), self.tracker.state
+
     def show_last(self):
         """Scene at the last tracked frame, armature posed there (viewport feedback)."""
         from ..scene import build
 
-        if not self.results:
+        frame, x = self._shown()
+        self.scene.frame_set(frame)
+        build.set_pose(self.arm, self.model, self.armature_state(x))
+
+    def pause(self):
+        """Stop stepping and show the last tracked frame's pose for the artist to correct."""
+        if self.ended or self.paused:
             return
-        r = self.results[-1]
-        self.scene.frame_set(build.scene_frame(r.index))
-        build.set_pose(self.arm, self.model, self.armature_state(r.state))
+        self.paused = True
+        self.show_last()
+
+    def resume(self):
+        """Read the (possibly corrected) pose bones and continue; returns the corrected
+        tracking state, or None when the pose was left as shown (the run then continues as if
+        never paused)."""
+        if not self.paused:
+            return None
+        x = self.correct_last()
+        self.paused = False
+        return x
 
     def correct_last(self):
-        """Read the hand-corrected pose of the last tracked frame and restart from it."""
+        """The hand-corrected pose of the last tracked frame (or of the start): it replaces that
+        frame's state and the tracker restarts from it.  None when the pose is unchanged."""
         from ..scene import build
-        from ..solver import fit
 
-        if not self.results:
-            return
-        r = self.results[-1]
-        x = build.pose_to_state(self.arm, self.model, self.armature_state(r.state))
-        if self.model is not self.tracking:
-            x = fit.transfer_state(self.model, self.tracking, x)
-        r.state = x
+        _frame, shown = self._shown()
+        x = self._to_tracking(build.pose_to_state(self.arm, self.model, self.armature_state(shown)))
+        if _pose_change(self.tracking, x, shown) <= CORRECTION_TOLERANCE:
+            return None
+        if self.results:
+            self.results[-1].state = x
         self.tracker.reset(x)
+        self.corrections.append((self.results[-1].index if self.results else None, x.copy()))
+        return x
 
     def _merged(self):
-        """(indices, states, statuses, distances) of the kept frames and this run's, in order."""
+        """(indices, states, statuses, distances, ratios) of the earlier run's frames and this
+        run's (which replace them), in order."""
         from ..scene import build
 
-        rows = {i: (x, build.STATUS_NAMES.get(c, "lost"), d) for i, (x, c, d) in self.kept.items()}
-        rows.update({r.index: (r.state, r.status, r.distance) for r in self.results})
+        rows = {i: (x, build.STATUS_NAMES.get(c, "lost"), d, r) for i, (x, c, d, r) in self.previous.items()}
+        rows.update({r.index: (r.state, r.status, r.distance, r.inlier_ratio) for r in self.results})
         indices = sorted(rows)
-        return (indices, [rows[i][0] for i in indices], [rows[i][1] for i in indices],
-                [rows[i][2] for i in indices])
+        return (indices,) + tuple([rows[i][k] for i in indices] for k in range(4))
 
     def _status(self):
         import math
 
         s = self.scene.mocap.track
-        _indices, _states, statuses, _distances = self._merged()
+        statuses = self._merged()[2]
         s.frames_tracked = statuses.count("tracked")
         s.frames_recovered = statuses.count("recovered")
         s.frames_lost = statuses.count("lost")
@@ -167,11 +267,17 @@ class TrackRun:
         s.last_residual = d if math.isfinite(d) else -1.0
         s.progress_text = f"frame {self.results[-1].index} ({len(self.results)}/{len(self.indices)})"
 
-    def finish(self):
-        """Key the tracked frames (with those kept from earlier runs), store the states, set
-        the markers; returns a summary."""
+    def finish(self, cancelled=False):
+        """Key the tracked frames (with the earlier run's others), store the states, set the
+        markers; returns a summary.  Ends the session (later calls return the same summary)."""
         from ..scene import build
 
+        if self.ended:
+            return self.summary
+        if self.paused:
+            self.correct_last()          # a correction made before stopping is kept
+            self.paused = False
+        self.ended = True
         if self.old_action is not None:
             self.old_action.use_fake_user = False
         if not self.results:
@@ -179,17 +285,122 @@ class TrackRun:
                 from ..scene import animation
 
                 animation.assign_action(self.arm, self.old_action)
-            return "no frame tracked"
-        indices, states, statuses, distances = self._merged()
+            self.summary = "no frame tracked"
+            return self.summary
+        indices, states, statuses, distances, ratios = self._merged()
         frames = [build.scene_frame(i) for i in indices]
         build.write_states(self.arm, self.model, frames, [self.armature_state(x) for x in states])
         build.store_states(self.arm, self.tracking, indices, states, level="tracking", statuses=statuses,
-                           distances=distances)
+                           distances=distances, ratios=ratios)
         build.set_markers(self.scene, indices, statuses)
         self.scene.frame_set(build.scene_frame(indices[0]))
         s = self.scene.mocap.track
-        return (f"{len(self.results)} frames tracked ({len(indices)} in all: {s.frames_tracked} tracked, "
-                f"{s.frames_recovered} recovered, {s.frames_lost} lost)")
+        self.summary = (f"{len(self.results)} frames tracked ({len(indices)} in all: {s.frames_tracked} "
+                        f"tracked, {s.frames_recovered} recovered, {s.frames_lost} lost)"
+                        + (" (stopped)" if cancelled else ""))
+        return self.summary
+
+    def cancel(self):
+        """Stop: the frames computed so far are keyed, the earlier run's others kept."""
+        return self.finish(cancelled=True)
+
+
+#: the name the earlier releases used
+TrackRun = TrackSession
+
+
+class ModalDriver:
+    """The modal run's event handling over a TrackSession (what `MOCAP_OT_track.modal` does):
+
+    * Esc (press) or the Stop button (`scene.mocap.track.stop`): cancel, frames kept;
+    * P (press) or the Pause / Resume button (`scene.mocap.track.paused`): pause / resume;
+    * TIMER: track one frame (not while paused), then progress, status bar and redraw;
+    * anything else passes through (the viewport stays usable, e.g. to rotate bones)."""
+
+    RUNNING = "tracking... Esc: stop, P: pause"
+    PAUSED = "PAUSED: correct the pose, then P / Resume"
+
+    def __init__(self, session, report):
+        self.session = session
+        self.report = report          # the operator's report(type, message)
+        self.timer = None
+
+    @property
+    def settings(self):
+        return self.session.scene.mocap.track
+
+    def begin(self, context):
+        s = self.settings
+        s.running, s.paused, s.stop = True, False, False
+        ACTIVE.append(self.session)
+        wm = context.window_manager
+        if context.window is not None:
+            self.timer = wm.event_timer_add(0.01, window=context.window)
+        wm.progress_begin(0, len(self.session.indices))
+        self.status(context, self.RUNNING)
+        return {'RUNNING_MODAL'}
+
+    def status(self, context, text):
+        if context.workspace is not None:
+            progress = self.settings.progress_text
+            context.workspace.status_text_set(f"Mocap track: {progress}  {text}")
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+
+    def end(self, context, cancelled=False):
+        wm = context.window_manager
+        if self.timer is not None:
+            wm.event_timer_remove(self.timer)
+            self.timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        s = self.settings
+        s.running = s.paused = s.stop = False
+        if self.session in ACTIVE:
+            ACTIVE.remove(self.session)
+        try:
+            summary = self.session.finish(cancelled=cancelled)
+        except MocapError as err:
+            self.report({'ERROR'}, str(err))
+            return {'CANCELLED'}
+        s.progress_text = summary
+        self.report({'INFO'}, summary)
+        return {'FINISHED'}          # keys written: an undo step even when stopped
+
+    def modal(self, context, event):
+        s = self.settings
+        session = self.session
+        if (event.type == 'ESC' and event.value == 'PRESS') or s.stop:
+            return self.end(context, cancelled=True)
+        if event.type == 'P' and event.value == 'PRESS':
+            s.paused = not s.paused
+        if s.paused != session.paused:
+            try:
+                if s.paused:
+                    session.pause()
+                else:
+                    session.resume()
+            except MocapError as err:
+                self.report({'ERROR'}, str(err))
+                session.paused = False
+            self.status(context, self.PAUSED if session.paused else self.RUNNING)
+            return {'RUNNING_MODAL'} if event.type == 'P' else {'PASS_THROUGH'}
+        if event.type != 'TIMER' or session.paused:
+            return {'PASS_THROUGH'}
+        if session.done:
+            return self.end(context)
+        try:
+            session.step()
+        except MocapError as err:
+            self.report({'ERROR'}, str(err))
+            return self.end(context, cancelled=True)
+        except Exception:
+            self.end(context, cancelled=True)     # never leave a timer or a stale "running"
+            raise
+        context.window_manager.progress_update(len(session.results))
+        self.status(context, "Esc: stop, P: pause")
+        return {'RUNNING_MODAL'}
 
 
 def _poll(context):
@@ -210,8 +421,7 @@ class MOCAP_OT_track(bpy.types.Operator):
     frame_end: IntProperty(name="End", default=-1, min=-1,
                            description="Last scene frame to track (-1: the scene's end)")
 
-    _run = None
-    _timer = None
+    _driver = None
 
     @classmethod
     def poll(cls, context):
@@ -219,12 +429,20 @@ class MOCAP_OT_track(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            run = TrackRun(context, self.frame_start, self.frame_end)
-            while not run.done:
-                run.step()
-            summary = run.finish()
+            session = TrackSession(context, self.frame_start, self.frame_end)
         except MocapError as err:
             return fail(self, err)
+        try:
+            while not session.done:
+                session.step()
+        except MocapError as err:
+            session.cancel()          # the frames computed so far are kept, the scene is whole
+            self.report({'ERROR'}, str(err))
+            return {'FINISHED'} if session.results else {'CANCELLED'}
+        except BaseException:
+            session.cancel()
+            raise
+        summary = session.finish()
         context.scene.mocap.track.progress_text = summary
         self.report({'INFO'}, summary)
         return {'FINISHED'}
@@ -233,84 +451,20 @@ class MOCAP_OT_track(bpy.types.Operator):
         if bpy.app.background or context.window is None:
             return self.execute(context)
         try:
-            self._run = TrackRun(context, self.frame_start, self.frame_end)
+            session = TrackSession(context, self.frame_start, self.frame_end, follow=True)
         except MocapError as err:
             return fail(self, err)
-        s = context.scene.mocap.track
-        s.running, s.paused, s.stop = True, False, False
-        ACTIVE.append(self._run)
-        self._was_paused = False
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.01, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, len(self._run.indices))
-        self._status(context, "tracking... Esc: stop, P: pause")
+        self._driver = ModalDriver(session, self.report)
+        self._driver.begin(context)
+        context.window_manager.modal_handler_add(self)
         return {'RUNNING_MODAL'}
-
-    def _status(self, context, text):
-        if context.workspace is not None:
-            progress = context.scene.mocap.track.progress_text
-            context.workspace.status_text_set(f"Mocap track: {progress}  {text}")
-        for area in context.screen.areas if context.screen else ():
-            area.tag_redraw()
-
-    def _end(self, context, cancelled=False):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
-        s = self._run.scene.mocap.track
-        s.running = s.paused = s.stop = False
-        ACTIVE.clear()
-        try:
-            summary = self._run.finish()
-        except MocapError as err:
-            return fail(self, err)
-        s.progress_text = summary + (" (stopped)" if cancelled else "")
-        self.report({'INFO'}, s.progress_text)
-        self._run = None
-        return {'FINISHED'}
 
     def modal(self, context, event):
-        s = self._run.scene.mocap.track
-        if (event.type == 'ESC' and event.value == 'PRESS') or s.stop:
-            return self._end(context, cancelled=True)
-        if event.type == 'P' and event.value == 'PRESS':
-            s.paused = not s.paused
-        if s.paused != self._was_paused:
-            self._was_paused = s.paused
-            if s.paused:
-                self._status(context, "PAUSED: correct the pose, then P / Resume")
-            else:
-                try:
-                    self._run.correct_last()
-                except MocapError as err:
-                    self.report({'ERROR'}, str(err))
-                self._status(context, "tracking... Esc: stop, P: pause")
-            return {'RUNNING_MODAL'} if event.type == 'P' else {'PASS_THROUGH'}
-        if event.type != 'TIMER' or s.paused:
-            return {'PASS_THROUGH'}
-        if self._run.done:
-            return self._end(context)
-        try:
-            self._run.step()
-            self._run.show_last()
-        except MocapError as err:
-            self.report({'ERROR'}, str(err))
-            return self._end(context, cancelled=True)
-        except Exception:
-            self._end(context, cancelled=True)     # never leave a timer or a stale "running"
-            raise
-        context.window_manager.progress_update(len(self._run.results))
-        self._status(context, "Esc: stop, P: pause")
-        return {'RUNNING_MODAL'}
+        return self._driver.modal(context, event)
 
     def cancel(self, context):
-        if self._run is not None:
-            self._end(context, cancelled=True)
+        if self._driver is not None and not self._driver.session.ended:
+            self._driver.end(context, cancelled=True)
 
 
 class MOCAP_OT_track_pause(bpy.types.Operator):

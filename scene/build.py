@@ -439,11 +439,12 @@ def build_body(arm, model, x, *, scene=None, family=BODY_FAMILY):
 
 
 def store_states(arm, model, seq_frames, states, tracks=None, level=None, statuses=None,
-                 distances=None):
+                 distances=None, ratios=None):
     """Keep the per-frame full states on the armature (ID properties) for `mocap.fit`:
     ``mocap_frames`` (sequence indices), ``mocap_states`` (flat, ``mocap_state_size`` per
     frame, of the ``mocap_states_level`` model), ``mocap_status`` (STATUS_CODES) and
-    ``mocap_distance`` (m, -1 unknown).  `tracks` (FrameTracks) or `statuses` / `distances`."""
+    ``mocap_distance`` (m, -1 unknown), ``mocap_inlier_ratio`` (-1 unknown).  `tracks`
+    (FrameTracks) or `statuses` / `distances` / `ratios`."""
     S = np.asarray(states, float)
     arm["mocap_states_level"] = level or model.level
     arm["mocap_state_size"] = int(S.shape[1])
@@ -452,10 +453,15 @@ def store_states(arm, model, seq_frames, states, tracks=None, level=None, status
     if tracks is not None:
         statuses = [t.status for t in tracks]
         distances = [t.distance for t in tracks]
+        ratios = [t.inlier_ratio for t in tracks]
     if statuses is not None:
         arm["mocap_status"] = [STATUS_CODES.get(s, s) if isinstance(s, str) else int(s) for s in statuses]
     if distances is not None:
         arm["mocap_distance"] = [float(d) if np.isfinite(d) else -1.0 for d in distances]
+    if ratios is not None:
+        arm["mocap_inlier_ratio"] = [float(r) if np.isfinite(r) else -1.0 for r in ratios]
+    elif "mocap_inlier_ratio" in arm:
+        del arm["mocap_inlier_ratio"]
 
 
 def stored_states(arm):
@@ -468,11 +474,21 @@ def stored_states(arm):
     return arm["mocap_states_level"], [int(i) for i in arm["mocap_frames"]], S, status
 
 
-def stored_distances(arm):
+def _stored_list(arm, key):
     n = len(arm["mocap_frames"]) if arm is not None and "mocap_frames" in arm else 0
-    if arm is None or "mocap_distance" not in arm:
+    if arm is None or key not in arm or len(arm[key]) != n:
         return [-1.0] * n
-    return [float(d) for d in arm["mocap_distance"]]
+    return [float(d) for d in arm[key]]
+
+
+def stored_distances(arm):
+    """Per stored frame: the median inlier distance (m), -1 unknown."""
+    return _stored_list(arm, "mocap_distance")
+
+
+def stored_ratios(arm):
+    """Per stored frame: the inlier ratio, -1 unknown."""
+    return _stored_list(arm, "mocap_inlier_ratio")
 
 
 STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}

@@ -109,19 +109,19 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
         err = max(np.linalg.norm(np.array(arm.pose.bones[n].head) - J[n][:3, 3]) for n in J)
         assert err < 1e-4
 
-    # a sub-range re-tracked (from frame 0's tracked state) replaces just those frames
+    # a sub-range re-tracked replaces just those frames, and continues from the earlier run's
+    # frame 0 with its prediction history and typical residuals: the same frames come out again
+    # (before that history was rebuilt, the initialisation's spurious velocity made the first run
+    # differ from the re-track by 0.86 m on this sequence)
     assert bpy.ops.mocap.track(frame_start=2, frame_end=FRAMES) == {'FINISHED'}
     counts = animation.keyframe_counts(arm.animation_data.action, arm)
     assert set(counts.values()) == {FRAMES}
     _level, indices2, S2, _status = _stored(arm)
     assert indices2 == indices and np.array_equal(S2[0], S[0])
-    # same data, another start: on this tiny 160x120 sequence the tracker may land elsewhere
-    # (what it finds is the tracker's business, tested in tests/solver); the add-on's part is
-    # that the re-tracked frames are replaced with finite states and the others kept
     moved = max(np.linalg.norm(named_joint_positions(tracking, x2) - named_joint_positions(tracking, x1),
                                axis=1).max() for x1, x2 in zip(S, S2, strict=True))
     print("re-tracked sub-range: max |d joint| (m)", moved)
-    assert np.all(np.isfinite(S2)) and S2.shape == S.shape
+    assert moved < 1e-3
     assert t.frames_tracked + t.frames_recovered + t.frames_lost == FRAMES
 
     # --- fit: bone lengths, DETAILED metaballs, keys rewritten
