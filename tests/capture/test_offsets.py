@@ -66,7 +66,8 @@ def test_a_camera_shifted_by_two_frames(tmp_path):
     assert len(seq) == 10 and seq.warnings == messages
     assert any("camera 'left'" in m and "frames 8..9" in m for m in messages)
     assert any("camera 'right'" in m and "offset_frames -2" in m and "frames 0..1" in m for m in messages)
-    assert seq.available(0) == ["left"] and seq.available(9) == ["right"] and seq.available(5) == ["left", "right"]
+    assert seq.available(0) == ["left"] and seq.available(9) == ["right"]
+    assert seq.available(5) == ["left", "right"]
     assert seq.images["right"][seq.source_frame("right", 4)].endswith("000002.png")
     good = observations.frame_observations(seq, 4, PARAMS)
     error_good = np.abs(good.points[:, 2] - depth)
