@@ -68,10 +68,15 @@ def _add_arguments(name, sub):
                          help="walk | arms | fast | cmu[:PATH.bvh] (default walk)")
         sub.add_argument("--frames", default="0:40", help="A:B frame range of the motion (default 0:40)")
         sub.add_argument("--fps", type=float, default=25.0, help="frame rate of the sequence (default 25)")
-        sub.add_argument("--resolution", default="640x480", help="WxH (default 640x480)")
+        sub.add_argument("--rig", default="stereo", choices=("stereo", "ring4"),
+                         help="stereo: the pair (+ side camera); ring4: 4 portrait cameras 60 deg apart with"
+                         " lens distortion, a second person behind, no clean plate (default stereo)")
+        sub.add_argument("--resolution", default="",
+                         help="WxH (default 640x480; ring4: 1080x1920)")
         sub.add_argument("--cameras", type=int, default=2, help="2 (stereo pair) or 3 (+ third camera)")
         sub.add_argument("--baseline", type=float, default=0.4, help="stereo baseline in m (default 0.4)")
-        sub.add_argument("--distance", type=float, default=3.5, help="camera distance in m (default 3.5)")
+        sub.add_argument("--distance", type=float, default=None,
+                         help="camera distance in m (default 3.5; ring4: ring radius 3.2)")
         sub.add_argument("--noise", type=float, default=0.0, help="image noise sigma in grey levels")
         sub.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel (default 16)")
         sub.add_argument("--seed", type=int, default=0,

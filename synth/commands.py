@@ -7,7 +7,8 @@ from .generate import generate, parse_range, parse_resolution
 def synth_main(args):
     frames = parse_range(getattr(args, "frames", "0:40"))
     info = generate(args.out, motion=args.motion, frames=frames, fps=args.fps,
-                    resolution=parse_resolution(args.resolution), n_cameras=args.cameras,
+                    resolution=parse_resolution(args.resolution) if args.resolution else None,
+                    n_cameras=args.cameras, rig=args.rig,
                     baseline=args.baseline, distance=args.distance, noise=args.noise, samples=args.samples,
                     seed=args.seed, depth=not args.no_depth, image_ext="." + args.format, level=args.level,
                     progress=TerminalProgress("synth", quiet=args.quiet))

@@ -338,6 +338,31 @@ def cmu_joint_positions_rest(b):
     return out
 
 
+def walk_behind(model, state0, frames, fps=25.0, through=(0.0, 0.95), yaw_deg=255.0, period=1.0,
+                phase_s=0.3, progress=None):
+    """A second person (body `state0`) walking the other way along a line behind the subject's
+    walk: heading `yaw_deg` from -Y (255 = opposite to `walk`'s 75), a quicker gait (`period`
+    s per stride pair, phase shifted by `phase_s`), at the middle frame's time passing the
+    point `through` (x, y) on the floor.  Returns a `Motion`."""
+    frames = list(frames)
+    if not frames:
+        raise InputError("no frames to generate")
+    times = np.array(frames, float) / fps + phase_s
+    rest, lengths = rest_geometry(model, state0)
+    heading = _rot_z(np.radians(yaw_deg))
+    forward = heading @ np.array([0.0, -1.0, 0.0])
+    ankle_leg = lengths[("l_hip", "l_knee")] + lengths[("l_knee", "l_ankle")]
+    speed = 2 * 2 * ankle_leg * np.sin(np.radians(19.0)) * 0.95 / period
+    t_mid = 0.5 * (times[0] + times[-1])
+    start = np.array([through[0], through[1], 0.0]) - forward * speed * (t_mid - times[0])
+    targets = walk_targets(rest, lengths, times, yaw_deg=yaw_deg, speed=speed, period=period, start=start)
+    states, joints, rms = retarget(model, state0, targets, progress=progress, label="second person")
+    info = {"motion": "walk_behind", "yaw_deg": float(yaw_deg), "speed": float(speed),
+            "through": list(through), "period": float(period), "max_fit_rms_m": float(rms.max())}
+    return Motion(name="walk_behind", fps=float(fps), frames=frames, states=states, joints=joints,
+                  joint_names=list(model.named_joint_names), fit_rms=rms, info=info)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 

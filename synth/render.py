@@ -32,6 +32,7 @@ from .isosurface import skin_mesh
 
 CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0])
 SUBJECT_INDEX = 1
+OTHER_INDEX = 2             # the second person (ring4 rig): in the images, not in the masks
 BOUNCES = 0
 SENSOR_MM = 36.0
 LENS_MM = 40.0
@@ -44,12 +45,19 @@ CLOTHES = {"pelvis": (0.10, 0.14, 0.35), "torso": (0.55, 0.12, 0.10), "head": (0
            "thigh": (0.10, 0.14, 0.35), "shin": (0.10, 0.14, 0.35), "foot": (0.08, 0.06, 0.05)}
 
 
-def part_colours(model):
+# the second person's clothes: green top, light grey trousers, white shoes, darker skin
+CLOTHES_OTHER = {"pelvis": (0.45, 0.45, 0.42), "torso": (0.12, 0.40, 0.15), "head": (0.38, 0.24, 0.16),
+                 "upper_arm": (0.12, 0.40, 0.15), "lower_arm": (0.12, 0.40, 0.15), "hand": (0.38, 0.24, 0.16),
+                 "thigh": (0.45, 0.45, 0.42), "shin": (0.45, 0.45, 0.42), "foot": (0.8, 0.8, 0.8)}
+
+
+def part_colours(model, clothes=None):
     """Colour [n_parts, 3] of each body part."""
+    clothes = CLOTHES if clothes is None else clothes
     out = []
     for name in model.part_names:
         key = name[2:] if name[:2] in ("l_", "r_") else name
-        out.append(CLOTHES.get(key, (0.5, 0.5, 0.5)))
+        out.append(clothes.get(key, (0.5, 0.5, 0.5)))
     return np.array(out)
 
 
@@ -278,8 +286,11 @@ def _cylinder(scene, name, radius, height, location, material, n=48):
 
 
 def build_scene(width=640, height=480, samples=16, n_cameras=2, baseline=0.4, distance=3.5, seed=0,
-                threads=0):
-    """Reset Blender and build the room, lights and cameras; returns {name: camera object}."""
+                threads=0, cameras=None):
+    """Reset Blender and build the room, lights and cameras; returns {name: camera object}.
+
+    `cameras`: [(name, centre, R, lens_mm)] instead of the stereo layout (36 mm sensor,
+    horizontal fit, no shift), e.g. synth/rig.py's ring."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
@@ -359,8 +370,10 @@ def build_scene(width=640, height=480, samples=16, n_cameras=2, baseline=0.4, di
     scene.collection.objects.link(area_obj)
 
     cams = {}
-    for name, c, R in rig_layout(n_cameras, baseline, distance):
-        cams[name] = add_camera(scene, name, c, R)
+    if cameras is None:
+        cameras = [(name, c, R, LENS_MM) for name, c, R in rig_layout(n_cameras, baseline, distance)]
+    for name, c, R, lens in cameras:
+        cams[name] = add_camera(scene, name, c, R, lens=lens)
     scene.camera = next(iter(cams.values()))
     return cams
 
@@ -368,14 +381,17 @@ def build_scene(width=640, height=480, samples=16, n_cameras=2, baseline=0.4, di
 class SubjectRenderer:
     """Renders the body at successive states from the scene's cameras."""
 
-    def __init__(self, model, body_state, voxel=0.01, samples=16, tmpdir=None):
+    def __init__(self, model, body_state, voxel=0.01, samples=16, tmpdir=None, clothes=None,
+                 pass_index=SUBJECT_INDEX, name="synth_subject"):
         self.model = model
+        self.pass_index = pass_index
+        self.name = name
         self.layout = StateLayout(model)
         self.rest_state = np.array(body_state, float)
         self.rest_state[:self.layout.n_pose] = 0.0
         self.voxel = voxel
         self.samples = samples
-        self.colours = part_colours(model)
+        self.colours = part_colours(model, clothes)
         self.material = body_material()
         self.aux = aux_material()
         self.obj = None
@@ -389,7 +405,7 @@ class SubjectRenderer:
         """Re-mesh the subject at state `x`."""
         t0 = time.perf_counter()
         V, F, part, rest = skin_mesh(self.model, x, self.voxel, self.layout, self.rest_state)
-        mesh = bpy.data.meshes.new("synth_subject")
+        mesh = bpy.data.meshes.new(self.name)
         mesh.vertices.add(len(V))
         mesh.vertices.foreach_set("co", V.astype(np.float32).ravel())
         mesh.loops.add(3 * len(F))
@@ -407,8 +423,8 @@ class SubjectRenderer:
         mesh.materials.append(self.material)
         scene = bpy.context.scene
         if self.obj is None:
-            self.obj = bpy.data.objects.new("synth_subject", mesh)
-            self.obj.pass_index = SUBJECT_INDEX
+            self.obj = bpy.data.objects.new(self.name, mesh)
+            self.obj.pass_index = self.pass_index
             scene.collection.objects.link(self.obj)
         else:
             old = self.obj.data
@@ -443,6 +459,11 @@ class SubjectRenderer:
 
     def render_aux(self, camera):
         """(mask bool [h, w], depth float [h, w] in m along the optical axis, 0 = nothing)."""
+        index, depth = self.render_aux_index(camera)
+        return np.abs(index - self.pass_index) < 0.5, depth
+
+    def render_aux_index(self, camera):
+        """(object index float [h, w] (0 = room), depth float [h, w] in m along the optical axis)."""
         scene = bpy.context.scene
         t0 = time.perf_counter()
         scene.camera = camera
@@ -468,6 +489,4 @@ class SubjectRenderer:
         bpy.data.images.remove(img)
         px = px.reshape(h, w, 4)[::-1]
         self.aux_seconds += time.perf_counter() - t0
-        mask = np.abs(px[..., 1] - SUBJECT_INDEX) < 0.5
-        depth = px[..., 0].astype(np.float64)
-        return mask, depth
+        return px[..., 1].astype(np.float64), px[..., 0].astype(np.float64)
