@@ -84,14 +84,40 @@ def frame_range(text, n_frames):
     return list(parse_frames(text, n_frames))
 
 
-def solver_observations(obs):
-    """capture.Observations -> solver Observations (points + every camera's rays)."""
+def solver_observations(obs, rig=None):
+    """capture.Observations -> solver Observations (points + every camera's rays; with the
+    rig, also each point's viewpoint, the centre of the camera it was seen from, for the
+    solver's free-space term)."""
     from .solver.problem import make_observations
 
     rays = [r for r in obs.rays.values() if len(r)]
     origins = np.concatenate([r.origins for r in rays]) if rays else None
     directions = np.concatenate([r.directions for r in rays]) if rays else None
-    return make_observations(points=obs.points, ray_origins=origins, ray_directions=directions)
+    viewpoints = point_viewpoints(obs, rig) if rig is not None else None
+    return make_observations(points=obs.points, ray_origins=origins, ray_directions=directions,
+                             point_viewpoints=viewpoints)
+
+
+def source_camera(source, rig):
+    """The camera a point source looks from: the left camera of pair "<left>-<right>", the
+    camera of "depth:<cam>"; None if unknown."""
+    names = list(rig.names)
+    if source.startswith("depth:"):
+        return rig[source[len("depth:"):]] if source[len("depth:"):] in names else None
+    for name in names:
+        if source.startswith(name + "-") and source[len(name) + 1:] in names:
+            return rig[name]
+    return None
+
+
+def point_viewpoints(obs, rig):
+    """[n, 3] camera centre of each point of capture Observations `obs` (NaN if unknown)."""
+    V = np.full((len(obs.points), 3), np.nan)
+    for k, source in enumerate(obs.sources):
+        camera = source_camera(str(source), rig)
+        if camera is not None:
+            V[np.asarray(obs.source_pair) == k] = np.asarray(camera.center, float)
+    return V
 
 
 def _subsample(observations, n, rng):
@@ -100,12 +126,14 @@ def _subsample(observations, n, rng):
     if observations.points.shape[0] <= n:
         return observations
     keep = np.sort(rng.choice(observations.points.shape[0], n, replace=False))
+    viewpoints = observations.point_viewpoints
     return Observations(
         observations.points[keep],
         observations.ray_origins,
         observations.ray_directions,
         observations.dropped_points,
         observations.dropped_rays,
+        None if viewpoints is None else viewpoints[keep],
     )
 
 
@@ -231,7 +259,7 @@ def run(sequence_dir, options=None, progress=None):
         capture_observations.sequence_observations(seq, frames, params, progress=stage("capture"))
     )
     timings["capture_ms_per_frame"] = 1000 * (time.perf_counter() - t0) / len(frames)
-    observations = [solver_observations(c) for c in captured]
+    observations = [solver_observations(c, seq.rig) for c in captured]
     for c in captured:
         if c.flags:
             warnings.append(f"frame {c.frame}: {', '.join(c.flags)}")

@@ -15,7 +15,7 @@ from ..errors import InputError
 from . import weights
 from .field import SQRT_D_SKIN, part_distances, part_spheres
 from .kinematics import frames
-from .residuals import Terms, pack_geometry, pack_terms, points_pass, rays_pass
+from .residuals import Terms, free_space_pass, pack_geometry, pack_terms, points_pass, rays_pass
 from .state import StateLayout
 
 TWISTS = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")
@@ -29,6 +29,13 @@ class Options:
 
     lambda_points: float = 1.0  # lambda_type of Eq. 13, in [0, 1]
     lambda_rays: float = 1.0
+    # free space (residuals.free_space_pass; needs Observations.point_viewpoints): the segment
+    # from a point's camera to the point, shortened by free_space_margin, crosses no skin.
+    # Weighted as stereo points times lambda_free_space (0: off); at most free_space_rays
+    # segments per frame (every k-th point)
+    lambda_free_space: float = 1.0
+    free_space_margin: float = 0.03  # m
+    free_space_rays: int = 1000
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13
     reject_distance: float = 0.06  # m: observations farther than this from every part are rejected
@@ -80,14 +87,17 @@ class Observations:
     ray_directions: np.ndarray  # [m, 3] unit directions
     dropped_points: int = 0  # NaN/inf rows removed
     dropped_rays: int = 0
+    # [n, 3] the camera centre each stereo point was seen from (free-space term), or None
+    point_viewpoints: np.ndarray = None
 
     @property
     def n(self):
         return self.points.shape[0] + self.ray_origins.shape[0]
 
 
-def make_observations(points=None, ray_origins=None, ray_directions=None):
-    """Validate shapes, drop (and count) rows with NaN/inf or zero-length ray directions."""
+def make_observations(points=None, ray_origins=None, ray_directions=None, point_viewpoints=None):
+    """Validate shapes, drop (and count) rows with NaN/inf or zero-length ray directions.
+    point_viewpoints: optional [n, 3] camera centre of each point (enables the free-space term)."""
     def arr(v, what):
         if v is None:
             return np.zeros((0, 3))
@@ -106,8 +116,14 @@ def make_observations(points=None, ray_origins=None, ray_directions=None):
     norm = np.linalg.norm(U, axis=1) if U.size else np.zeros(0)
     okr = np.all(np.isfinite(O), axis=1) & np.all(np.isfinite(U), axis=1) & (norm > 1e-12)
     U = U[okr] / norm[okr, None]
+    V = None
+    if point_viewpoints is not None:
+        V = arr(point_viewpoints, "point viewpoints")
+        if V.shape != P.shape:
+            raise InputError(f"point viewpoints {V.shape} and points {P.shape} differ in shape")
+        V = np.ascontiguousarray(V[ok])  # NaN rows: viewpoint unknown, no free-space segment
     return Observations(np.ascontiguousarray(P[ok]), np.ascontiguousarray(O[okr]), np.ascontiguousarray(U),
-                        int((~ok).sum()), int((~okr).sum()))
+                        int((~ok).sum()), int((~okr).sum()), V)
 
 
 @dataclass
@@ -125,6 +141,7 @@ class Evaluation:
     point_counts: np.ndarray  # [n_parts]
     ray_counts: np.ndarray
     stats: dict = field(default_factory=dict)
+    free_space_counts: np.ndarray = None  # [n_parts] free-space violations per part
 
     @property
     def n_used(self):
@@ -162,11 +179,32 @@ class Problem:
         self._gp = np.zeros((n_parts, k))
         self._Hr = np.zeros((n_parts, k, k))
         self._gr = np.zeros((n_parts, k))
+        self._free_space_segments()
+        nf = self._fs_index.size
+        self._fs = dict(assign=np.full(nf, -1, np.int64), t=np.zeros(nf), resid=np.zeros(nf),
+                        weight=np.zeros(nf), geo=np.zeros(nf))
+        self._Hf = np.zeros((n_parts, k, k))
+        self._gf = np.zeros((n_parts, k))
         self._no_rows = np.zeros((0, k))
 
     @property
     def n_free(self):
         return self.free.size
+
+    def _free_space_segments(self):
+        """Segments camera -> point (every k-th point), shortened by the margin."""
+        o, P, V = self.options, self.obs.points, self.obs.point_viewpoints
+        if V is None or o.lambda_free_space <= 0 or P.shape[0] == 0 or o.free_space_rays <= 0:
+            sel = np.zeros(0, np.int64)
+        else:
+            sel = np.arange(0, P.shape[0], max(1, -(-P.shape[0] // o.free_space_rays)), dtype=np.int64)
+            sel = sel[np.all(np.isfinite(V[sel]), axis=1)]
+        D = P[sel] - V[sel] if sel.size else np.zeros((0, 3))
+        L = np.linalg.norm(D, axis=1)
+        self._fs_index = sel
+        self._fs_O = np.ascontiguousarray(V[sel]) if sel.size else np.zeros((0, 3))
+        self._fs_U = np.ascontiguousarray(D / np.maximum(L, 1e-12)[:, None])
+        self._fs_length = L - o.free_space_margin
 
     def _geometry(self, x):
         fr = frames(self.model, x, self.layout)
@@ -181,8 +219,8 @@ class Problem:
         a = self.model.arrays
         fr, reach, radii, shape = self._geometry(x)
         n_parts = self.model.n_parts
-        sp, sr = np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
-        for buf in (self._Hp, self._gp, self._Hr, self._gr):
+        sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
+        for buf in (self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf):
             buf[...] = 0.0
         geo, dofg = pack_geometry(fr)
         sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims) if segment \
@@ -206,6 +244,13 @@ class Problem:
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
                       R["dist"],
                       R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
+        if self._fs_index.size and self.mode == 0 and rows_p is None:
+            F = self._fs
+            free_space_pass(self._fs_O, self._fs_U, self._fs_length, P["assign"][self._fs_index], geo, dofg,
+                            self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
+                            sphere, segment, self.part_scale, want, F["assign"], F["t"], F["resid"],
+                            F["weight"], F["geo"], self._Hf, self._gf, sf)
+        self._sf = sf
         return sp, sr
 
     def _model_to_data(self, fr):
@@ -257,19 +302,23 @@ class Problem:
         recomputed here unless segment=False, which reuses the previous assignment)."""
         sp, sr = self._run(x, segment, want)
         scp, scr, _, _ = self._scales(sp, sr)
+        sf = self._sf
+        scf = np.full(self.model.n_parts, self.coef_points * self.options.lambda_free_space)
         nf = self.n_free
         H, g = np.zeros((nf, nf)), np.zeros(nf)
         t = self.terms
         if want:
             weights.assemble(self._Hp, self._gp, t.part_cols, t.part_nact, scp, H, g)
             weights.assemble(self._Hr, self._gr, t.part_cols, t.part_nact, scr, H, g)
-        cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]))
+            if sf[:, 0].any():
+                weights.assemble(self._Hf, self._gf, t.part_cols, t.part_nact, scf, H, g)
+        cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]) + float(scf @ sf[:, 1]))
         U, O = self.obs.ray_directions, self.obs.ray_origins
         return Evaluation(
             cost=cost, H=H, g=g, point_part=self._pt["assign"].copy(), ray_part=self._ry["assign"].copy(),
             point_residual=self._pt["resid"].copy(), ray_residual=self._ry["resid"].copy(),
             ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(),
-            ray_counts=sr[:, 0].copy(),
+            ray_counts=sr[:, 0].copy(), free_space_counts=sf[:, 0].copy(),
             stats={"point_weight": self._pt["weight"].copy(), "ray_weight": self._ry["weight"].copy(),
                    "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy(),
                    "point_skin_distance": self._pt["geo"].copy(),

@@ -442,3 +442,96 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
                                 maxp, need_row, mode)
         _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
                 H, g, stats, rows)
+
+
+@njit(cache=True, nogil=True)
+def _segment_hits_sphere(O, U, length, sphere, bp):
+    """Does the segment O + t U, t in [0, length], pass within sphere[bp]'s radius of its centre?
+    Returns (hit, t of the closest approach clipped to the segment)."""
+    ox, oy, oz = sphere[bp, 0] - O[0], sphere[bp, 1] - O[1], sphere[bp, 2] - O[2]
+    t = min(max(ox * U[0] + oy * U[1] + oz * U[2], 0.0), length)
+    px, py, pz = ox - t * U[0], oy - t * U[1], oz - t * U[2]
+    return px * px + py * py + pz * pz < sphere[bp, 3] * sphere[bp, 3], t
+
+
+@njit(cache=True, nogil=True)
+def _part_field(Rw, cw, lw, part_prims, lo, hi, X0, X1, X2, y):
+    f = 0.0
+    for q in range(lo, hi):
+        i = part_prims[q]
+        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+        d = 0.0
+        for k in range(3):
+            v = (Rw[i, 0, k] * dx + Rw[i, 1, k] * dy + Rw[i, 2, k] * dz) / lw[i, k]
+            d += v * v
+        if d < D_CUTOFF:
+            f += math.exp(-2.0 * d)
+    return f
+
+
+@njit(cache=True, nogil=True)
+def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, sphere,
+                    segment, part_scale, want, assign, tray, resid, weight, geo_dist, H, g, stats):
+    """Free space in front of the observed surface (beyond the paper, cf. §4 and the
+    free-space terms of depth trackers): a stereo point X seen from camera centre O means the
+    segment O -> X (shortened by a margin: `length`) crosses no skin.  For each such segment
+    the body part (other than `own`, the point's own part) whose field peaks highest on it is
+    found; where the peak exceeds the skin (f > 1/2) the row is r = f(X*) - 1/2 at that
+    peak X* (as Eq. 16, the peak moves with the model: envelope theorem), else r = 0 (a
+    one-sided term).  With segment=False the previous part (`assign`) is kept."""
+    n_prims = geo.shape[0]
+    maxp = 1
+    for bp in range(n_parts):
+        maxp = max(maxp, idx[bp + 1] - idx[bp])
+    oJ = 7 * maxp + 3 * MAX_SLOTS
+    work = np.zeros(oJ + H.shape[1] + 3)
+    coef = np.empty((maxp, 3))
+    y = np.empty(3)
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * n_prims
+    part_prims = idx[o_prims:o_prims + n_prims]
+    no_rows = np.zeros((0, 1))
+    for o in range(O.shape[0]):
+        L = length[o]
+        if own[o] < 0:  # a rejected point (background, blunder) says nothing about free space
+            assign[o] = -1
+            resid[o] = 0.0
+            weight[o] = 0.0
+            geo_dist[o] = 0.0
+            continue
+        best_bp = -1
+        best_f = 0.5
+        best_t = 0.0
+        if segment:
+            candidates = n_parts
+        else:
+            candidates = 1
+        for k in range(candidates):
+            bp = k if segment else assign[o]
+            if bp < 0 or bp == own[o] or L <= 0.0:
+                continue
+            if segment:
+                hit, t0 = _segment_hits_sphere(O[o], U[o], L, sphere, bp)
+                if not hit:
+                    continue
+            else:
+                t0 = tray[o]
+            t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
+            t = min(max(t, 0.0), L)
+            f = _part_field(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o, 0] + t * U[o, 0],
+                            O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2], y)
+            if f > best_f or not segment:
+                best_f, best_bp, best_t = f, bp, t
+        if segment:
+            assign[o] = best_bp
+        if best_bp < 0 or best_f <= 0.5:
+            resid[o] = 0.0
+            weight[o] = 0.0
+            geo_dist[o] = 0.0
+            continue
+        tray[o] = best_t
+        X0, X1, X2 = O[o, 0] + best_t * U[o, 0], O[o, 1] + best_t * U[o, 1], O[o, 2] + best_t * U[o, 2]
+        r, gn = observation_row(X0, X1, X2, best_bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
+                                work, maxp, want, 0)
+        _finish(o, best_bp, r, gn, part_scale, want, False, work, oJ, idx[o_nact + best_bp], resid, weight,
+                geo_dist, H, g, stats, no_rows)

@@ -158,6 +158,8 @@ class Tracker:
         if ev is None or self.options.min_support <= 0:
             return np.zeros(0, np.int64)
         counts = ev.point_counts + ev.ray_counts
+        if ev.free_space_counts is not None:  # a limb in front of the observed surface must move
+            counts = counts + ev.free_space_counts
         seen = self.support @ counts
         return np.flatnonzero((seen < self.options.min_support) & (np.arange(len(seen)) >= 6))
 
