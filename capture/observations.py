@@ -35,7 +35,7 @@ class Params:
     """Capture parameters; any of them can be set in ``SEQ/capture.toml``."""
 
     pairs: list = None                 # [[left, right], ...]; None: choose (stereo.choose_pairs)
-    max_pair_angle: float = 40.0       # degrees between viewing directions of a pair
+    max_pair_angle: float = 45.0       # degrees between viewing directions of a pair (measured: README)
     volume: list = None                # working volume [[x0, y0, z0], [x1, y1, z1]] (world, metres)
     depth_range: list = None           # [near, far] metres; None: from the volume (else 1-8 m)
     block_size: int = None             # SGBM block; None: from the resolution
@@ -158,7 +158,8 @@ class Extractor:
                 # no person mask: the scene behind the volume is matched too (disparities down to
                 # 0), else SGBM aliases it into the volume's disparity range
                 far = np.inf
-            self.pairs.append(stereo.rectify_pair(rig[a], rig[b], (near, far), params.block_size))
+            self.pairs.append(stereo.rectify_pair(rig[a], rig[b], (near, far), params.block_size,
+                                                  volume=None if params.depth_range else params.volume))
         self.sources = [p.name for p in self.pairs] + [f"depth:{cam}" for cam in seq.depths]
         self.background_disparity, background_points = self._background_stereo()
         self.floor = self._floor(background_points)
@@ -232,7 +233,7 @@ class Extractor:
         for pair in self.pairs:
             if pair.left.name in present and pair.right.name in present:
                 parts.append(self._pair_points(pair, images[pair.left.name], images[pair.right.name],
-                                               masks[pair.left.name]))
+                                               masks[pair.left.name], masks[pair.right.name]))
             else:
                 parts.append(empty)
         for cam in seq.depths:
@@ -277,8 +278,12 @@ class Extractor:
             floor = foreground.detect_floor(points[keep], self._up(), seed=params.seed)
         return keep & foreground.above_floor(points, floor, params.floor_margin)
 
-    def _pair_points(self, pair, left, right, mask):
-        """Foreground world points, RGB colours and normals of one stereo pair in one frame."""
+    def _pair_points(self, pair, left, right, mask, right_mask=None):
+        """Foreground world points, RGB colours and normals of one stereo pair in one frame.
+
+        For a verged pair (stereo.Pair.shift != 0) a match must also land in the right camera's
+        person mask (dilated by 2 px): wide-baseline SGBM's wrong matches mostly do not.
+        """
         left_rect, right_rect = pair.rectify(left, right)
         if mask is None:
             mask_rect = np.ones(left_rect.shape[:2], bool)
@@ -296,6 +301,15 @@ class Extractor:
         background = self.background_disparity.get(pair.name)
         if background is not None:      # the person stands in front of the static scene
             valid &= ~(background + self.params.background_disparity >= d)
+        if pair.shift and right_mask is not None:
+            other = cv2.remap(right_mask.astype(np.uint8), pair.maps[2], pair.maps[3], cv2.INTER_NEAREST)
+            other = cv2.dilate(other, np.ones((5, 5), np.uint8)) > 0
+            v, u = np.nonzero(valid)
+            ur = np.round(u - d[v, u]).astype(int)
+            inside = (ur >= 0) & (ur < other.shape[1])
+            hit = np.zeros(len(u), bool)
+            hit[inside] = other[v[inside], ur[inside]]
+            valid[v[~hit], u[~hit]] = False
         d = np.where(valid, d, np.nan)
         v, u = np.nonzero(valid)
 
@@ -323,7 +337,7 @@ class Extractor:
         margin = p["blockSize"] + 2
         y0, y1 = max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)
         x0 = cols[0] - pair.search_end - margin
-        x1 = min(w, cols[-1] + 1 + margin)
+        x1 = min(w, cols[-1] + 1 + margin + max(0, -p["minDisparity"]))     # negative: matches to the right
         pad = max(0, -x0)
         x0 = max(0, x0)
         d = np.full((h, w), np.nan, np.float32)

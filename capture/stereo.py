@@ -18,13 +18,16 @@ from ..errors import CalibrationError
 DEFAULT_DEPTH_RANGE = (1.0, 8.0)       # metres, when neither a depth range nor a volume is given
 
 
-def choose_pairs(rig, max_angle=40.0, names=None):
+def choose_pairs(rig, max_angle=45.0, names=None):
     """Stereo pairs of the rig: [(left name, right name), ...].
 
     `names` overrides the choice.  Otherwise every two cameras whose viewing directions are
     within `max_angle` degrees and whose baseline is non-zero and mostly horizontal in the
     first camera's image (SGBM matches along rows) form a pair, ordered left to right; a
-    fisheye and a pinhole camera do not.
+    fisheye and a pinhole camera do not.  45 degrees: on a textured ball seen from a ring of
+    cameras, pairwise SGBM gives median errors of 3.6 / 4.1 / 5.5 mm and 92 / 87 / 74 % of its
+    points within 2 cm at 20 / 30 / 45 degrees, but 10 mm and 58 % at 60 degrees and ~0.1 m,
+    < 11 % beyond (tests/capture/test_wide_baseline.py); wider pairs give silhouettes only.
     """
     if names is not None:
         return [(str(a), str(b)) for a, b in names]
@@ -59,7 +62,9 @@ def sgbm_parameters(width, d_min, d_max, channels=3, block_size=None):
     channels x block^2); uniqueness, the left-right check (disp12MaxDiff) and the speckle
     filter (window growing with the image area) remove unreliable matches.
     """
-    low = max(0, int(math.floor(d_min)) - 2)
+    low = int(math.floor(d_min)) - 2        # negative for a shifted (verged) pair: see rectify_pair
+    if d_min >= 0:
+        low = max(0, low)
     num = int(math.ceil(max(math.ceil(d_max) + 2 - low, 16) / 16.0)) * 16
     num = min(num, max(16, (width // 2) // 16 * 16))
     if block_size is None:
@@ -84,7 +89,11 @@ def compute_disparity(matcher, left, right, pad=0):
                        for a in (left, right))
     raw = matcher.compute(left, right)[:, pad:]
     disparity = raw.astype(np.float32) * (1.0 / 16.0)
-    disparity[(raw < (matcher.getMinDisparity() * 16)) | (raw <= 0)] = np.nan     # 0: at infinity
+    low = matcher.getMinDisparity()
+    invalid = raw < low * 16
+    if low >= 0:
+        invalid |= raw <= 0                     # 0: at infinity (unshifted pairs)
+    disparity[invalid] = np.nan
     return disparity
 
 
@@ -127,6 +136,13 @@ class Pair:
         return cv2.remap(image, self.maps[0], self.maps[1], interpolation)
 
     @property
+    def shift(self):
+        """cx2 - cx1 of the rectified pair: 0, or the disparity offset of a verged pair (rectify_pair)."""
+        if self.rectification is None:
+            return 0.0
+        return float(self.rectification[3][0, 2] - self.rectification[2][0, 2])
+
+    @property
     def search_end(self):
         """minDisparity + numDisparities: SGBM leaves that many first columns without disparity."""
         return self.parameters["minDisparity"] + self.parameters["numDisparities"]
@@ -142,8 +158,17 @@ class Pair:
         return X @ self.to_world.T + self.left.center
 
 
-def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, alpha=0.0):
-    """Rectification maps, Q and an SGBM matcher for cameras `left`, `right` (calibration.Camera)."""
+def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, alpha=0.0, volume=None,
+                 max_shift_fraction=0.125):
+    """Rectification maps, Q and an SGBM matcher for cameras `left`, `right` (calibration.Camera).
+
+    The disparity search range comes from `depth_range` (camera depths, metres), or, when the
+    working `volume` is given, from its corners' depths in the rectified frame (for verged
+    cameras that frame's depth differs from each camera's).  A verged pair (the nearest
+    disparity above `max_shift_fraction` of the width) has its right principal point shifted
+    by the mid-range disparity, so the subject sits at about zero disparity and inside both
+    rectified images; Q accounts for the shift (cx1 - cx2 in its last row).
+    """
     R = right.R @ left.R.T                 # left camera -> right camera
     T = right.t - R @ left.t
     size = tuple(left.size)
@@ -151,24 +176,76 @@ def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, 
         R1, R2, P1, P2, Q = cv2.fisheye.stereoRectify(
             left.K, left.dist.reshape(4, 1), right.K, right.dist.reshape(4, 1), size, R, T.reshape(3, 1),
             cv2.CALIB_ZERO_DISPARITY, size, 0.0, 1.0)
-        init = cv2.fisheye.initUndistortRectifyMap
-        m1 = init(left.K, left.dist.reshape(4, 1), R1, P1, size, cv2.CV_16SC2)
-        m2 = init(right.K, right.dist.reshape(4, 1), R2, P2, size, cv2.CV_16SC2)
     elif not left.fisheye and not right.fisheye:
         R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, size,
                                                     R, T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY,
                                                     alpha=alpha)
-        m1 = cv2.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_16SC2)
-        m2 = cv2.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_16SC2)
     else:
         raise CalibrationError(f"stereo pair {left.name}-{right.name}: cannot pair a fisheye with a "
                                "pinhole camera")
     focal, baseline = float(P1[0, 0]), float(np.linalg.norm(T))
-    parameters = matcher_parameters(size[0], focal, baseline, depth_range, block_size=block_size)
+    z_near, z_far = depth_range
+    if volume is not None:
+        lo, hi = np.asarray(volume, float)
+        corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+        z = left.to_camera(corners) @ R1[2]
+        z_near = max(0.3, float(z.min()))
+        z_far = np.inf if np.isinf(depth_range[1]) else max(float(z.max()), z_near + 0.1)
+    d_min = focal * baseline / z_far
+    if d_min > max_shift_fraction * size[0]:
+        # verged: the subject is far off-centre in both rectified images, at a large disparity
+        target = _subject_point(left, right, volume)
+        if target is not None:
+            P1, P2, Q = _centred_projections(left, right, R1, P1, P2, target, size)
+            focal = float(P1[0, 0])
+    shift = float(P2[0, 2] - P1[0, 2])     # rectified disparity d' = f B / Z - shift
+    d_min, d_max = focal * baseline / z_far, focal * baseline / max(z_near, 1e-3)
+    if left.fisheye:
+        init = cv2.fisheye.initUndistortRectifyMap
+        m1 = init(left.K, left.dist.reshape(4, 1), R1, P1, size, cv2.CV_16SC2)
+        m2 = init(right.K, right.dist.reshape(4, 1), R2, P2, size, cv2.CV_16SC2)
+    else:
+        m1 = cv2.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_16SC2)
+        m2 = cv2.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_16SC2)
+    parameters = sgbm_parameters(size[0], d_min - shift, d_max - shift, block_size=block_size)
     matcher = cv2.StereoSGBM_create(**parameters)
     return Pair(name=f"{left.name}-{right.name}", left=left, right=right, size=size,
                 maps=(m1[0], m1[1], m2[0], m2[1]), Q=Q, to_world=left.R.T @ R1.T, matcher=matcher,
                 parameters=parameters, rectification=(R1, R2, P1, P2))
+
+
+def _subject_point(left, right, volume):
+    """Where a verged pair looks: the working volume's centre, else the point nearest both
+    optical axes (None when the axes do not converge in front of the cameras)."""
+    if volume is not None:
+        return np.mean(np.asarray(volume, float), axis=0)
+    a, b = left.axis, right.axis
+    w = left.center - right.center
+    denom = 1.0 - (a @ b) ** 2
+    if denom < 1e-9:
+        return None
+    s = ((a @ b) * (b @ w) - (a @ w)) / denom
+    t = ((b @ w) - (a @ b) * (a @ w)) / denom
+    if s <= 0 or t <= 0:
+        return None
+    return 0.5 * (left.center + s * a + right.center + t * b)
+
+
+def _centred_projections(left, right, R1, P1, P2, target, size):
+    """Rectified projections of a verged pair with the cameras' own focal length (not the
+    crop-to-valid zoom) and principal points that put `target` at the centre of both images;
+    Q for them (its last row carries cx1 - cx2)."""
+    focal = float(np.mean([left.K[0, 0], left.K[1, 1], right.K[0, 0], right.K[1, 1]]))
+    Tx = P2[0, 3] / P2[0, 0]                   # right rectified camera at (Tx, 0, 0), metres (negative)
+    c = R1 @ left.to_camera(target[None])[0]   # the target in rectified-left coordinates
+    w, h = size
+    cx1 = (w - 1) / 2 - focal * c[0] / c[2]
+    cx2 = (w - 1) / 2 - focal * (c[0] + Tx) / c[2]
+    cy = (h - 1) / 2 - focal * c[1] / c[2]
+    P1 = np.array([[focal, 0, cx1, 0], [0, focal, cy, 0], [0, 0, 1, 0]])
+    P2 = np.array([[focal, 0, cx2, focal * Tx], [0, focal, cy, 0], [0, 0, 1, 0]])
+    Q = np.array([[1, 0, 0, -cx1], [0, 1, 0, -cy], [0, 0, 0, focal], [0, 0, -1 / Tx, (cx1 - cx2) / Tx]])
+    return P1, P2, Q
 
 
 def depth_range_of(cameras, volume):
