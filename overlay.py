@@ -150,6 +150,8 @@ def write_overlays(result, out_dir, progress=None, sheet_frames=24):
         for k, (i, t, x) in enumerate(zip(result.frames, result.tracks, result.states, strict=True)):
             call(progress, done / total, f"{cam} frame {i}")
             done += 1
+            if not seq.has_frame(cam, i):  # a short video or an offset camera: missing in this frame
+                continue
             label = f"{cam}  frame {i}  {t.status}" + ("  (bridged)" if t.bridged else "")
             img = draw(seq.image(cam, i), result.model, x, camera, t.status, label)
             cv2.imwrite(os.path.join(folder, cam, f"{i:06d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
