@@ -144,6 +144,10 @@ class Extractor:
     def __init__(self, seq, params):
         self.seq, self.params = seq, params
         rig = seq.rig
+        if params.working_scale is not None and params.working_scale != seq.working_scale:
+            raise InputError(f"capture parameter working_scale = {params.working_scale} but {seq.path} was "
+                             f"opened at working_scale {seq.working_scale}: sequence.open reads it (from "
+                             "SEQ/capture.toml, or its working_scale argument)", path=seq.path)
         names = stereo.choose_pairs(rig, params.max_pair_angle, params.pairs)
         for a, b in names:
             for cam in (a, b):

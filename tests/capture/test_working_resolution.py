@@ -10,6 +10,7 @@ import pytest
 
 from metaball_mocap.bench import capture_bench
 from metaball_mocap.capture import calibration, observations, sequence
+from metaball_mocap.errors import InputError
 
 PARAMS = observations.Params(volume=capture_bench.VOLUME)
 
@@ -74,7 +75,9 @@ def test_cached_half_resolution_video_matches_half_resolution_images(tmp_path):
     assert "000002.png" in cached
     params = observations.Params(volume=capture_bench.VOLUME, working_scale=0.5)
     a = observations.frame_observations(seq, 2, params)
-    b = observations.frame_observations(images, 2, params)
+    b = observations.frame_observations(images, 2, PARAMS)          # already at half size
+    with pytest.raises(InputError, match="opened at working_scale None"):
+        observations.frame_observations(images, 2, params)
     for obs in (a, b):
         error = np.abs(obs.points[:, 2] - depth)
         assert len(obs.points) > 1000 and np.median(error) < 0.02 and np.mean(error < 0.05) > 0.95
@@ -110,8 +113,6 @@ def test_cached_half_resolution_video_matches_half_resolution_images(tmp_path):
 
 
 def test_bad_working_scale(synthetic_seq):
-    from metaball_mocap.errors import InputError
-
     path, _ = synthetic_seq
     with pytest.raises(InputError, match="working_scale = 2"):
         sequence.open(path, working_scale=2)
