@@ -63,6 +63,7 @@ class TrackSession:
 
         scene = context.scene
         self.scene = scene
+        self.view_layer = context.view_layer
         self.follow = follow
         self.arm = require_armature(scene)
         self.model, _body_state = build.armature_model(self.arm)
@@ -212,6 +213,8 @@ class TrackSession:
         frame, x = self._shown()
         self.scene.frame_set(frame)
         build.set_pose(self.arm, self.model, self.armature_state(x))
+        if self.view_layer is not None:
+            self.view_layer.update()          # the evaluated pose (bone heads, metaballs) follows
 
     def pause(self):
         """Stop stepping and show the last tracked frame's pose for the artist to correct."""
@@ -508,4 +511,9 @@ classes = (
 
 
 # registered in order, unregistered in reverse
-register, unregister = bpy.utils.register_classes_factory(classes)
+register, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
+
+def unregister():
+    ACTIVE.clear()                    # a run cut short by disabling the add-on is not running
+    _unregister_classes()
