@@ -413,13 +413,16 @@ def _open_storage(path):
 def load_opencv(intrinsics_path, extrinsics_path, size=None, names=("left", "right")):
     """Read OpenCV stereo_calib output: M1 D1 M2 D2 and R T (camera 2 from camera 1; world = camera 1).
 
-    The files do not store the image size: it comes from `size`, else from an ``image_size``
-    entry (`save_opencv` writes one), else it is estimated as twice the principal point.
+    The files do not store the image size: it comes from `size` ((width, height), or
+    {camera name: (width, height)}), else from the ``image_size`` (and ``image_size_2``, for
+    a second camera of another size) entries `save_opencv` writes, else it is estimated as
+    twice the principal point.
     """
     fs = _open_storage(intrinsics_path)
     M1, D1 = _read_node(fs, "M1", intrinsics_path), _read_node(fs, "D1", intrinsics_path)
     M2, D2 = _read_node(fs, "M2", intrinsics_path), _read_node(fs, "D2", intrinsics_path)
     stored_size = _read_node(fs, "image_size", intrinsics_path, required=False)
+    stored_size_2 = _read_node(fs, "image_size_2", intrinsics_path, required=False)
     offsets = _read_node(fs, "offset_frames", intrinsics_path, required=False)
     fs.release()
     offsets = (0, 0) if offsets is None else _array(offsets, None, "offset_frames", intrinsics_path).ravel()
@@ -429,12 +432,15 @@ def load_opencv(intrinsics_path, extrinsics_path, size=None, names=("left", "rig
     fs = _open_storage(extrinsics_path)
     R, T = _read_node(fs, "R", extrinsics_path), _read_node(fs, "T", extrinsics_path)
     fs.release()
-    if size is None and stored_size is not None:
-        size = stored_size.ravel()[:2]
+    sizes = dict(size) if isinstance(size, dict) else {n: size for n in names}
+    for name, stored in ((names[0], stored_size), (names[1], stored_size_2 if stored_size_2 is not None
+                                                              else stored_size)):
+        if sizes.get(name) is None and stored is not None:
+            sizes[name] = stored.ravel()[:2]
     cameras = []
     for name, K, D, Rc, tc, offset in ((names[0], M1, D1, np.eye(3), np.zeros(3), offsets[0]),
                                        (names[1], M2, D2, R, T, offsets[1])):
-        cam_size = size
+        cam_size = sizes.get(name)
         if cam_size is None:
             K_checked = _array(K, (3, 3), "M", intrinsics_path)
             cam_size = (int(round(2 * K_checked[0, 2])), int(round(2 * K_checked[1, 2])))
@@ -461,6 +467,8 @@ def save_opencv(rig, intrinsics_path, extrinsics_path):
     fs.write("M2", c2.K)
     fs.write("D2", c2.dist.reshape(1, -1))
     fs.write("image_size", np.array(c1.size, np.float64).reshape(1, 2))
+    if tuple(c2.size) != tuple(c1.size):
+        fs.write("image_size_2", np.array(c2.size, np.float64).reshape(1, 2))
     if c1.offset_frames or c2.offset_frames:
         fs.write("offset_frames", np.array([c1.offset_frames, c2.offset_frames], np.float64).reshape(1, 2))
     fs.release()

@@ -508,14 +508,15 @@ def _load_calibration(path):
         return calibration.load_toml(toml_path), [toml_path]
     intrinsics, extrinsics = os.path.join(path, "intrinsics.yml"), os.path.join(path, "extrinsics.yml")
     if os.path.exists(intrinsics) and os.path.exists(extrinsics):
-        rig = calibration.load_opencv(intrinsics, extrinsics, size=_first_image_size(path))
+        sizes = {cam: _first_image_size(path, cam) for cam in ("left", "right")}
+        rig = calibration.load_opencv(intrinsics, extrinsics, size=sizes)
         return rig, [intrinsics, extrinsics]
     raise InputError(f"{path}: no calibration.toml (or intrinsics.yml + extrinsics.yml)", path=toml_path)
 
 
-def _first_image_size(path):
-    """Size of the 'left' camera's first frame (OpenCV YAML files do not store it), or None."""
-    files = _files(os.path.join(path, "images", "left"), IMAGE_EXTENSIONS)
+def _first_image_size(path, cam):
+    """Size of camera `cam`'s first image (OpenCV YAML files do not store it), or None."""
+    files = _files(os.path.join(path, "images", cam), IMAGE_EXTENSIONS)
     if not files:
         return None
     image = read_image(files[0])

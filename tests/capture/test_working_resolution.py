@@ -177,3 +177,15 @@ def test_stereo_pair_of_two_resolutions(tmp_path):
     error = np.abs(obs.points[:, 2] - depth)
     assert len(obs.points) > 1000 and np.median(error) < 0.02 and np.mean(error < 0.05) > 0.9
     assert obs.rays["right"].pixels[:, 0].max() > 320        # outline in the right camera's own pixels
+
+
+def test_opencv_yaml_keeps_each_camera_size(tmp_path):
+    left = calibration.make_camera("left", (1920, 1080), [[1500, 0, 959.5], [0, 1500, 539.5], [0, 0, 1]],
+                                   np.zeros(5), np.eye(3), np.zeros(3))
+    right = calibration.make_camera("right", (1080, 1920), [[1400, 0, 539.5], [0, 1400, 959.5], [0, 0, 1]],
+                                    [-0.1, 0.01, 0, 0, 0, 0.05, 0, 0], np.eye(3), [-0.5, 0, 0])
+    files = tmp_path / "intrinsics.yml", tmp_path / "extrinsics.yml"
+    calibration.save_opencv(calibration.Rig([left, right]), *files)
+    back = calibration.load_opencv(*files)
+    assert [c.size for c in back] == [(1920, 1080), (1080, 1920)]
+    np.testing.assert_array_equal(back["right"].dist, right.dist)
