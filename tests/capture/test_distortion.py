@@ -93,14 +93,26 @@ def test_pixels_outside_the_invertible_region_are_dropped():
     assert len(rays) > 50 and np.all(np.isfinite(rays.directions))
 
 
-@pytest.mark.parametrize("model", ["k1k2p1p2k3", "tilted", "fisheye"])
-def test_rectified_pair_reprojects_projected_points(model, rng):
-    left = _camera(model, "left", R=_rotation(8), t=np.array([0.0, 0.0, 0.0]))
-    right_R = _rotation(-8)
-    right = _camera(model, "right", R=right_R, t=-right_R @ np.array([0.6, 0.02, 0.05]))
-    pair = stereo.rectify_pair(left, right, depth_range=(2.0, 6.0))
+@pytest.mark.parametrize("model,verge", [("k1k2p1p2k3", 8), ("tilted", 8), ("fisheye", 8), ("rational", 20),
+                                         ("fisheye", 20)])
+def test_rectified_pair_reprojects_projected_points(model, verge, rng):
+    # verge 8: each camera turned 8 degrees inwards, a narrow pair; 20: a verged pair 40 degrees apart
+    # (its rectification is shifted: stereo.rectify_pair)
+    left = _camera(model, "left", R=_rotation(-verge), t=np.array([0.0, 0.0, 0.0]))
+    right_R = _rotation(verge)
+    base = 0.6 if verge < 10 else 2.0
+    right = _camera(model, "right", R=right_R, t=-right_R @ np.array([base, 0.02, 0.05]))
+    volume = [[-0.2, -1.0, 2.0], [0.8, 1.0, 4.0]] if verge < 10 else [[0.6, -0.8, 2.3], [1.4, 0.8, 3.3]]
+    pair = stereo.rectify_pair(left, right, depth_range=(2.0, 6.0), volume=volume)
+    assert pair.shift != 0 or verge < 10
     # points in front of both cameras
-    X = rng.uniform([-0.3, -1.0, 2.5], [0.9, 1.0, 5.0], (400, 3))
+    X = rng.uniform(*volume, (1000, 3))
+    inside = np.ones(len(X), bool)
+    for camera in (left, right):         # seen by both cameras
+        uv = _opencv_project(camera, X)
+        inside &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    X = X[inside][:400]
+    assert len(X) == 400
     ul = pair.rectify_points(_opencv_project(left, X))
     ur = pair.rectify_points(_opencv_project(right, X), right=True)
     assert np.max(np.abs(ul[:, 1] - ur[:, 1])) < 1e-6, "rows are epipolar lines"
