@@ -266,6 +266,30 @@ def fit_score(result, cap):
     return float(np.sqrt(np.mean(d * d)))
 
 
+def unexplained_fraction(result, points, reject, near, cell=0.08, min_count=3):
+    """Fraction of the points that are farther than `reject` from every body part but within
+    `near` of one, and clustered (at least `min_count` of them in a `cell`-sized voxel): a
+    piece of body the model leaves unexplained (scattered outliers are rarely clustered)."""
+    ev = result.evaluation
+    if ev is None or ev.point_part.size == 0:
+        return 0.0
+    d = ev.stats["point_distance"]
+    X = points[(ev.point_part < 0) & (d > reject) & (d < near)]
+    if X.shape[0] < min_count:
+        return 0.0
+    _, inverse, counts = np.unique(np.floor(X / cell).astype(np.int64), axis=0, return_inverse=True,
+                                   return_counts=True)
+    return float((counts[inverse.ravel()] >= min_count).sum()) / points.shape[0]
+
+
+def needs_restart(result, score, points, options):
+    """Does `result` look like a local minimum (see Options.restarts)?"""
+    if options.restart_tolerance > 0.0:
+        return score > options.restart_tolerance
+    fraction = unexplained_fraction(result, points, options.reject_distance, options.restart_near)
+    return fraction > options.restart_unexplained
+
+
 def solve(model, observations, state, free="pose", options=None, progress=None):
     """Fit `model` to one frame's observations from full state `state` (with
     `options.restarts`, also from perturbed copies of the start, or of the best solution so
@@ -276,6 +300,8 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     Returns a Result; never raises for bad data (status NO_OBSERVATIONS / MAX_ITERATIONS).
     """
     options = options or Options()
+    if not isinstance(observations, Observations):
+        observations = make_observations(points=observations)
     best = _solve_once(model, observations, state, free, options, progress)
     if options.restarts <= 0 or best.status == Status.NO_OBSERVATIONS:
         return best
@@ -283,7 +309,7 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     rng = np.random.default_rng(0)
     n_dof = model.n_dof
     for k in range(options.restarts):
-        if score <= options.restart_tolerance:
+        if not needs_restart(best, score, observations.points, options):
             break
         from_best = options.restart_from == "best" or (options.restart_from == "alternate" and k % 2 == 1)
         start = best.x.copy() if from_best else np.array(state, float, copy=True)

@@ -45,14 +45,22 @@ class Options:
     xtol: float = 1e-6  # relative step
     gtol: float = 1e-8  # max |gradient| (scaled, see lm.py)
     mu0: float = 1e-3  # initial damping relative to the scaled diagonal
-    # restarts (lm.solve): re-solve from the start ("start"), the best solution so far
-    # ("best") or alternately ("alternate") with every joint perturbed by up to
-    # +-restart_degrees, keep the best fit score; stop once the score (RMS distance of the
-    # points to the skin, truncated at score_cap) is below restart_tolerance
-    restarts: int = 0
+    # restarts (lm.solve): while a solution looks like a local minimum, re-solve from the
+    # start ("start"), the best solution so far ("best") or alternately ("alternate") with
+    # every joint perturbed by up to +-restart_degrees, keep the best fit score.  A local
+    # minimum (a limb swung onto another limb's points) leaves that limb's points unexplained
+    # yet near the body: more than restart_unexplained of the points between
+    # reject_distance and restart_near from the model, in clusters (lm.unexplained_fraction;
+    # measured on the basin test: converged <= 1.1 %, 1.3 % with 20 % outliers; local minima
+    # >= 2.8 %).  With restart_tolerance > 0 the test is instead a fit score (RMS distance
+    # of the points to the skin, truncated at score_cap) above restart_tolerance.  Good
+    # solves never restart, so this costs nothing where the first solve converges.
+    restarts: int = 5
     restart_from: str = "start"
     restart_degrees: float = 15.0
     restart_tolerance: float = 0.0
+    restart_unexplained: float = 0.02
+    restart_near: float = 0.3  # m
     score_cap: float = 0.05
     # coarse stages (metric residuals, lm.solve) before Eq. 15/16: (Cauchy scale, rejection
     # distance) in m per stage, each run for up to coarse_iterations; () = none
@@ -73,7 +81,8 @@ class Options:
 def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
     one narrow coarse stage, looser cost tolerance."""
-    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2)
+    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2,
+              restarts=0)  # the tracker has its own recovery (track.py)
     kw.update(overrides)
     return Options(**kw)
 

@@ -3,13 +3,15 @@
 Issue target: >= 95 % of 100 starts perturbed by up to +-20 degrees on every joint and
 +-10 cm on the root converge to a named-joint error < 1 cm.
 
-- default options (one solve: 3 coarse stages, then Eq. 15): measured 91 % at +-20 degrees
-  (the failures are limb-level local minima: a humeral or hip twist that swings the
+- one solve (Options(restarts=0): 3 coarse stages, then Eq. 15): measured 91 % at +-20
+  degrees (the failures are limb-level local minima: a humeral or hip twist that swings the
   forearm / shin onto another limb's points) and 100 % at +-10 degrees;
-- with restarts (Options.restarts=5: while the fit score, the RMS distance of the points to
-  the skin, exceeds 9 mm, re-solve from the start perturbed by up to +-15 degrees and keep
-  the best score; noise-free successes score ~7.7 mm, failures 11-18 mm): measured 100 %
-  (97 % with 3 restarts).
+- default options (restarts=5, only while a solution leaves clustered points near the body
+  unexplained, lm.needs_restart: converged solves <= 1.1 % of the points, local minima
+  >= 2.8 %, threshold 2 %): measured 100 % at +-20 degrees, and converged solves cost the
+  same as without restarts;
+- with the fit-score criterion (restart_tolerance=9 mm; noise-free successes score ~7.7 mm,
+  failures 11-18 mm): measured 100 % (97 % with 3 restarts).
 """
 
 import numpy as np
@@ -44,10 +46,26 @@ def test_basin_10_degrees(tracking_model, known, basin_points, perturbed):
 
 
 @pytest.mark.slow
+def test_basin_20_degrees_one_solve(tracking_model, known, basin_points, perturbed):
+    rate = _rate(tracking_model, known, basin_points, perturbed, 20.0, 0.10, 100, Options(restarts=0))
+    print(f"basin +-20 deg, one solve: {rate:.0%}")
+    assert rate >= 0.88  # measured 91 %
+
+
+@pytest.mark.slow
 def test_basin_20_degrees(tracking_model, known, basin_points, perturbed):
     rate = _rate(tracking_model, known, basin_points, perturbed, 20.0, 0.10, 100)
-    print(f"basin +-20 deg: {rate:.0%}")
-    assert rate >= 0.88  # measured 91 %: below the issue's 95 % without restarts
+    print(f"basin +-20 deg, default options: {rate:.0%}")
+    assert rate >= 0.95  # measured 100 %
+
+
+def test_no_restart_when_converged(tracking_model, known, recovery_data, perturbed):
+    """With noise and 20 % scattered outliers, a converged solve does not restart."""
+    start = perturbed(tracking_model, known, np.random.default_rng(3), 5.0, 0.03)
+    once = solve(tracking_model, make_observations(recovery_data), start, options=Options(restarts=0))
+    default = solve(tracking_model, make_observations(recovery_data), start)
+    assert default.iterations == once.iterations
+    np.testing.assert_array_equal(default.x, once.x)
 
 
 @pytest.mark.slow
