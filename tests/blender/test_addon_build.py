@@ -163,10 +163,14 @@ def test_markers_replace_only_their_own(blender):
     assert sorted(m.name for m in scene.timeline_markers) == ["lost 0", "user marker"]
 
 
-def test_undo_push_is_not_available_headless_but_operators_declare_undo(blender):
-    """bpy.ops.ed.undo needs a window with a screen (not in background mode): check the
-    operators ask for an undo step instead."""
+def test_operators_declare_undo(blender):
+    """Every operator that changes data asks for an undo step (the undo itself is exercised in
+    test_addon_undo.py); the modal run's Pause / Stop buttons only flip the running operator's
+    flags and must not make undo steps of their own."""
     bpy = blender
-    for idname in ("import_sequence", "create_body", "track", "fit", "export"):
+    for idname in ("import_sequence", "create_body", "track", "fit", "build_skin", "retarget",
+                   "retarget_fill", "export"):
         op = getattr(bpy.types, f"MOCAP_OT_{idname}")
         assert {"REGISTER", "UNDO"} <= set(op.bl_options), idname
+    for idname in ("track_pause", "track_stop", "check_dependencies"):
+        assert "UNDO" not in getattr(bpy.types, f"MOCAP_OT_{idname}").bl_options, idname
