@@ -351,3 +351,28 @@ def test_an_error_during_the_run_keeps_the_frames_and_the_scene(blender, sequenc
     assert not np.array_equal(S[0], full[0]) and np.array_equal(S[1:], full[1:])
     assert _keys(arm)[1] == [1, 2, 3]
     assert _keyed_state_error(bpy, arm, build.armature_model(arm)[0], indices, S) < 1e-4
+
+
+def test_a_lost_frame_becomes_a_timeline_marker(blender, sequence, monkeypatch):
+    from metaball_mocap import pipeline
+    from metaball_mocap.capture import observations
+    from metaball_mocap.scene import build
+
+    bpy = blender
+    arm = _setup(bpy, sequence)
+    scene = bpy.context.scene
+    scene.timeline_markers.new("user marker", frame=3)
+    real_frame, real_solver = observations.frame_observations, pipeline.solver_observations
+    blank = object()                                     # frame 1: no observations at all
+
+    monkeypatch.setattr(observations, "frame_observations",
+                        lambda seq, i, *a, **k: blank if i == 1 else real_frame(seq, i, *a, **k))
+    monkeypatch.setattr(pipeline, "solver_observations", lambda o, *a, **k: None if o is blank else
+                        real_solver(o, *a, **k))
+    assert bpy.ops.mocap.track(frame_start=1, frame_end=FRAMES) == {'FINISHED'}
+    _level, indices, _S, status = build.stored_states(arm)
+    assert [build.STATUS_NAMES[c] for c in status][1] == "lost"
+    markers = sorted((m.name, m.frame) for m in scene.timeline_markers)
+    assert ("lost 1", build.scene_frame(1)) in markers and ("user marker", 3) in markers
+    assert scene.mocap.track.frames_lost == 1
+    assert _keys(arm)[1] == [1, 2, 3]                    # the lost frame is keyed (bridged), not a hole

@@ -142,6 +142,17 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
         J = pose_transforms(shape, x)["joints"]
         assert max(np.linalg.norm(np.array(arm.pose.bones[n].head) - J[n][:3, 3]) for n in J) < 1e-4
     assert len(bpy.data.actions) == 1
+    # the metaballs have the fitted sizes and sit on the fitted primitives at every frame
+    prims = {p["name"]: p for p in pose_transforms(shape, build.rest_state(shape, S[0]))["primitives"]}
+    balls = [o for o in collection.objects_of("body") if o.type == 'META']
+    for o in balls:
+        el = o.data.elements[0]
+        radii = build.lone_surface_radii(el.radius, (el.size_x, el.size_y, el.size_z))
+        assert np.allclose(radii, prims[o["mocap_primitive"]]["surface_radii"], rtol=1e-6), o.name
+    for i, x in zip(indices, S, strict=True):
+        scene.frame_set(build.scene_frame(i))
+        posed = {p["name"]: p["matrix"] for p in pose_transforms(shape, x)["primitives"]}
+        assert max(np.abs(np.array(o.matrix_world) - posed[o["mocap_primitive"]]).max() for o in balls) < 1e-4
 
     # --- export, re-import, joints within 1 mm at every frame
     frames = [build.scene_frame(i) for i in indices]
