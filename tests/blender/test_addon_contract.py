@@ -42,6 +42,7 @@ def test_imported_cameras_are_the_calibration(blender, sequence):
         assert np.allclose(R, cam.R, atol=1e-6) and np.allclose(t, cam.t, atol=1e-6), name   # placement
         x = (cam.K @ (cam.R @ X.T + cam.t[:, None])).T
         err = np.abs(cameras.project_pixels(obj, X, size=cam.size) - x[:, :2] / x[:, 2:]).max()
+        print("camera", name, "Blender vs OpenCV projection max error (px)", err)
         assert err < 0.01, (name, err)                                       # pixels
         background = obj.data.background_images[0]
         assert obj.data.show_background_images and f"images/{name}" in bpy.path.abspath(

@@ -320,6 +320,16 @@ def test_modal_events_drive_the_session(blender, sequence):
         pass
     assert len(driver.session.results) == FRAMES and "stopped" not in s.progress_text
     assert _keys(arm)[1] == [1, 2, 3] and not is_running()
+    # Blender aborting the modal operator (e.g. a file being loaded) calls its cancel(): the
+    # frames so far are kept and nothing is left running
+    driver = ModalDriver(TrackSession(ctx, 1, FRAMES, follow=True), lambda kind, msg: reports.append(msg))
+    driver.begin(ctx)
+    driver.modal(ctx, TIMER)
+    op = type("Op", (), {"_driver": driver})()
+    MOCAP_OT_track.cancel(op, ctx)
+    assert driver.session.ended and not is_running() and driver.timer is None and not s.running
+    assert _keys(arm)[1] == [1, 2, 3] and "stopped" in s.progress_text
+    MOCAP_OT_track.cancel(op, ctx)                       # a second call does nothing
 
 
 def test_an_error_during_the_run_keeps_the_frames_and_the_scene(blender, sequence, monkeypatch):
