@@ -20,6 +20,7 @@ that differs from the background, probable background = the rest of a band aroun
 prior, definite background = everything farther from the prior.  The result keeps only the
 connected components that overlap the prior (`reject_unexplained`): other people, shadows
 and background changes that no body hypothesis explains are dropped.
+`model_refined_masks(images, priors)` does it all for one camera over a sequence.
 
 numpy + OpenCV only.
 """
@@ -201,6 +202,26 @@ def refine_with_prior(image, prior, candidate=None, erode=0.02, dilate=0.04, ban
     fg = np.zeros((h, w), bool)
     fg[y0:y1, x0:x1] = (crop_gc == cv2.GC_FGD) | (crop_gc == cv2.GC_PR_FGD)
     return reject_unexplained(fg, prior, min_overlap)
+
+
+def model_refined_masks(images, priors, exclude_dilate=0.06, max_frames=25, **refine):
+    """One camera's silhouettes over a sequence without a clean plate: the temporal median of
+    `images` with each frame's prior (dilated by `exclude_dilate` x its height) excluded, the
+    difference to it as the candidate, then `refine_with_prior` per frame.  `priors`: the
+    body model projected into this camera, one bool mask per image.  Returns
+    (masks, background image)."""
+    images = _check_images(images)
+    priors = [np.asarray(p, bool) for p in priors]
+    if len(priors) != len(images):
+        raise InputError(f"{len(priors)} prior masks for {len(images)} images")
+    exclude = []
+    for p in priors:
+        r = int(round(exclude_dilate * prior_scale(p)))
+        exclude.append(cv2.dilate(p.astype(np.uint8), _disk(r)) > 0 if r > 0 else p)
+    background, _ = temporal_median(images, exclude=exclude, max_frames=max_frames)
+    masks = [refine_with_prior(im, p, median_mask(im, background), **refine)
+             for im, p in zip(images, priors, strict=True)]
+    return masks, background
 
 
 def iou(a, b):

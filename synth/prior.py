@@ -122,13 +122,7 @@ def evaluate(seq, frames=None, perturb_seed=0, priors=None, dilate_exclude=0.06,
             seconds["prior"] += time.perf_counter() - t0
             put(f"prior:{key}", cam.name, pm, truth)
             t0 = time.perf_counter()
-            size = np.median([segmentation.prior_scale(p) for p in pm])
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(dilate_exclude * size) + 1,) * 2)
-            exclude = [cv2.dilate(p.astype(np.uint8), k) > 0 for p in pm]
-            bg_m, _ = segmentation.temporal_median(images, exclude=exclude)
-            cand = [segmentation.median_mask(im, bg_m) for im in images]
-            refined = [segmentation.refine_with_prior(im, p, c)
-                       for im, p, c in zip(images, pm, cand, strict=True)]
+            refined, _bg = segmentation.model_refined_masks(images, pm, exclude_dilate=dilate_exclude)
             put(f"refined:{key}", cam.name, refined, truth)
             seconds["refine"] += time.perf_counter() - t0
             put(f"refined_no_bg:{key}", cam.name,

@@ -125,3 +125,18 @@ def test_empty_prior_and_bad_input():
     with pytest.raises(InputError, match="exclusion masks"):
         segmentation.temporal_median(images, exclude=[np.zeros((H, W), bool)])
     assert segmentation.iou(np.zeros((3, 3), bool), np.zeros((3, 3), bool)) == 1.0
+
+
+def test_model_refined_masks_over_a_sequence():
+    images, masks, others = scene()
+    priors = [np.roll(m, (-3, 4), axis=(0, 1)) for m in masks]
+    out, bg = segmentation.model_refined_masks(images, priors)
+    assert bg.shape == images[0].shape and len(out) == len(images)
+    scores = [segmentation.iou(o, m) for o, m in zip(out, masks, strict=True)]
+    # measured 0.84-0.99: the moving cast shadow leaves a ghost in the median (first frames) and
+    # the second person, where it touches the subject's outline (last frames), is partly kept
+    assert np.median(scores) > 0.95 and min(scores) > 0.8
+    kept = [np.count_nonzero(o & x) / max(x.sum(), 1) for o, x in zip(out, others, strict=True)]
+    assert np.median(kept) == 0 and max(kept) < 0.5
+    with pytest.raises(InputError, match="prior masks"):
+        segmentation.model_refined_masks(images, priors[:-1])
