@@ -30,10 +30,11 @@ means "as stiff as the data on average"):
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..errors import SolverError
 from ..progress import call
-from .joint_fit import named_joint_jacobian
+from .joint_fit import named_joint_jacobian, single_blas_thread
 from .lm import Status, step_limits, update_damping
 from .problem import Options, Problem
 from .state import StateLayout
@@ -54,6 +55,10 @@ class FitOptions:
     floor_weight: float = 0.0               # relative weight of the floor-contact terms
     contact_height: float = 0.03            # m above standing height that counts as contact
     informative_frames: int = 0             # > 0: estimate s from that many frames only
+    balance_smoothness: bool = True         # Eq. 13 for the temporal terms (see _Regularisers)
+    resegment_trial: bool = False          # judge a trial step with its own segmentation (1 evaluation)
+    frame_fallback: float = 0.5             # a frame whose data cost rose by more than this fraction
+                                            # gets its start pose back (if that is better); < 0: off
 
 
 @dataclass
@@ -67,6 +72,8 @@ class FitResult:
     iterations: int
     history: list = field(default_factory=list)
     informative_frames: list = field(default_factory=list)   # list positions used for s
+    fallback_frames: list = field(default_factory=list)      # frames given their start pose back
+    smoothness_factor: float = 1.0                           # Eq. 13-like factor applied to K
 
 
 def transfer_state(source_model, target_model, x):
@@ -82,68 +89,169 @@ def transfer_state(source_model, target_model, x):
 
 
 # ----------------------------------------------------------------------------- linear algebra
-
-def solve_block_tridiagonal(diag, lower, rhs):
-    """Solve the symmetric block-tridiagonal system M Z = R by block elimination (Thomas).
-
-    diag[k]: M[k, k]; lower[k]: M[k + 1, k] (len(diag) - 1 of them, None for zero);
-    rhs[k]: the rows of R for block k (2-D).  Returns the list of Z blocks."""
-    n = len(diag)
-    pivots, reduced = [diag[0]], [rhs[0]]
-    for k in range(1, n):
-        L = lower[k - 1]
-        if L is None:
-            pivots.append(diag[k])
-            reduced.append(rhs[k])
-            continue
-        W = np.linalg.solve(pivots[k - 1], L.T).T          # L Dp^-1 (Dp symmetric)
-        pivots.append(diag[k] - W @ L.T)
-        reduced.append(rhs[k] - W @ reduced[k - 1])
-    Z = [None] * n
-    Z[-1] = np.linalg.solve(pivots[-1], reduced[-1])
-    for k in range(n - 2, -1, -1):
-        r = reduced[k] if lower[k] is None else reduced[k] - lower[k].T @ Z[k + 1]
-        Z[k] = np.linalg.solve(pivots[k], r)
-    return Z
+#
+# The pose part of the system is block-banded: frame f couples with f + 1 (velocity terms,
+# foot sliding) and f + 2 (acceleration terms).  It is factored by a block Cholesky
+# M = L L' with n x n blocks (L[f, f], L[f + 1, f], L[f + 2, f]), which the Schur complement
+# on the shared block needs once per solve: time and memory linear in F, one thread.
 
 
-def solve_block_arrow(diag, lower, B, C, g, g_s):
-    """Solve [[M, B], [B', C]] [dx; ds] = -[g; g_s] with M block-tridiagonal (diag, lower),
-    B the list of arrow blocks (or None for blocks with no shared coupling), by the Schur
-    complement on ds.  Returns (dx blocks, ds)."""
+@njit(cache=True, nogil=True)
+def _lower_solve(L, X):
+    """X <- L^-1 X for lower-triangular L (in place, every column)."""
+    n, m = X.shape
+    for i in range(n):
+        d = L[i, i]
+        for c in range(m):
+            s = X[i, c]
+            for k in range(i):
+                s -= L[i, k] * X[k, c]
+            X[i, c] = s / d
+
+
+@njit(cache=True, nogil=True)
+def _upper_solve(L, X):
+    """X <- L'^-1 X for lower-triangular L (in place, every column)."""
+    n, m = X.shape
+    for i in range(n - 1, -1, -1):
+        d = L[i, i]
+        for c in range(m):
+            s = X[i, c]
+            for k in range(i + 1, n):
+                s -= L[k, i] * X[k, c]
+            X[i, c] = s / d
+
+
+@njit(cache=True, nogil=True)
+def _hold_blocks(A, C1, C2, B, g, held):
+    """Held pose entries: rows and columns zero, unit diagonal, zero gradient (their step is
+    exactly zero).  In place."""
+    F, n = g.shape
+    for f in range(F):
+        for j in range(n):
+            if held[f, j]:
+                g[f, j] = 0.0
+                for k in range(n):
+                    A[f, j, k] = 0.0
+                    A[f, k, j] = 0.0
+                A[f, j, j] = 1.0
+                for k in range(B.shape[2]):
+                    B[f, j, k] = 0.0
+                if f + 1 < F:
+                    for k in range(n):
+                        C1[f, k, j] = 0.0
+                if f >= 1:
+                    for k in range(n):
+                        C1[f - 1, j, k] = 0.0
+                if f + 2 < F:
+                    for k in range(n):
+                        C2[f, k, j] = 0.0
+                if f >= 2:
+                    for k in range(n):
+                        C2[f - 2, j, k] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def solve_banded_arrow(A, C1, C2, B, g, C, g_s):
+    """Solve [[M, B], [B', C]] [dx; ds] = -[g; g_s] where M is block-banded with diagonal
+    blocks A[f], sub-diagonal blocks C1[f] = M[f + 1, f] and C2[f] = M[f + 2, f], and B[f]
+    the arrow blocks, by the Schur complement on ds: (C - sum B_f' M^-1 B_f) ds = -(g_s -
+    sum B_f' M^-1 g_f), dx = -M^-1 (g + B ds).  Returns (dx [F, n], ds [n_s])."""
+    F, n = g.shape
     n_s = C.shape[0]
-    rhs = [np.column_stack([g[k], np.zeros((len(g[k]), n_s)) if B[k] is None else B[k]])
-           for k in range(len(diag))]
-    Z = solve_block_tridiagonal(diag, lower, rhs)
-    S, r = C.copy(), g_s.copy()
-    for k, Zk in enumerate(Z):
-        if B[k] is not None:
-            S -= B[k].T @ Zk[:, 1:]
-            r -= B[k].T @ Zk[:, 0]
+    m = 1 + n_s
+    Ld = np.zeros((F, n, n))                 # L[f, f]
+    L1 = np.zeros((max(F - 1, 1), n, n))     # L[f + 1, f]
+    L2 = np.zeros((max(F - 2, 1), n, n))     # L[f + 2, f]
+    Y = np.zeros((F, n, m))
+    for f in range(F):
+        Mff = A[f].copy()
+        R = np.empty((n, m))
+        R[:, 0] = g[f]
+        R[:, 1:] = B[f]
+        if f >= 1:
+            Mff -= L1[f - 1] @ L1[f - 1].T
+            R -= L1[f - 1] @ Y[f - 1]
+        if f >= 2:
+            Mff -= L2[f - 2] @ L2[f - 2].T
+            R -= L2[f - 2] @ Y[f - 2]
+        Ld[f] = np.linalg.cholesky(Mff)
+        _lower_solve(Ld[f], R)
+        Y[f] = R
+        if f + 1 < F:                        # L[f+1, f] = (M[f+1, f] - L[f+1, f-1] L[f, f-1]') L[f, f]^-T
+            W = C1[f].copy()
+            if f >= 1:
+                W -= L2[f - 1] @ L1[f - 1].T
+            Wt = np.ascontiguousarray(W.T)
+            _lower_solve(Ld[f], Wt)
+            L1[f] = Wt.T
+        if f + 2 < F:                        # L[f + 2, f] = M[f + 2, f] L[f, f]^-T
+            Wt = np.ascontiguousarray(C2[f].T)
+            _lower_solve(Ld[f], Wt)
+            L2[f] = Wt.T
+    Z = Y                                    # back substitution: Z = M^-1 [g | B]
+    for f in range(F - 1, -1, -1):
+        R = Y[f].copy()
+        if f + 1 < F:
+            R -= L1[f].T @ Z[f + 1]
+        if f + 2 < F:
+            R -= L2[f].T @ Z[f + 2]
+        _upper_solve(Ld[f], R)
+        Z[f] = R
+    Zg = np.ascontiguousarray(Z[:, :, 0])
+    Zb = np.ascontiguousarray(Z[:, :, 1:])
+    S = C.copy()
+    r = g_s.copy()
+    for f in range(F):
+        Bt = np.ascontiguousarray(B[f].T)
+        S -= Bt @ Zb[f]
+        r -= Bt @ Zg[f]
     ds = np.linalg.solve(S, -r) if n_s else np.zeros(0)
-    dx = [-(Zk[:, 0] + Zk[:, 1:] @ ds) for Zk in Z]
+    dx = np.empty((F, n))
+    for f in range(F):
+        dx[f] = -(Zg[f] + Zb[f] @ ds)
     return dx, ds
+
+
+@njit(cache=True, nogil=True)
+def _quadratic(A, C1, C2, B, g, C, g_s, dX, ds):
+    """g.dx + 0.5 dx' H dx of the assembled (undamped) system: minus the predicted decrease."""
+    F = dX.shape[0]
+    q = g_s @ ds + 0.5 * ds @ (C @ ds)
+    for f in range(F):
+        q += g[f] @ dX[f] + 0.5 * dX[f] @ (A[f] @ dX[f]) + dX[f] @ (B[f] @ ds)
+        if f + 1 < F:
+            q += dX[f + 1] @ (C1[f] @ dX[f])
+        if f + 2 < F:
+            q += dX[f + 2] @ (C2[f] @ dX[f])
+    return q
 
 
 # ----------------------------------------------------------------------------- regularisers
 
+def smoothness_matrix(options, n_frames):
+    """K with 0.5 x' K x = velocity/2 sum |x_{f+1} - x_f|^2 + acceleration/2 sum |x_{f-1} - 2 x_f + x_{f+1}|^2
+    (per pose entry), as its three bands: K[f, f], K[f + 1, f], K[f + 2, f]."""
+    K = np.zeros((n_frames, n_frames))
+    if options.velocity > 0 and n_frames > 1:
+        D1 = np.diff(np.eye(n_frames), axis=0)
+        K += options.velocity * D1.T @ D1
+    if options.acceleration > 0 and n_frames > 2:
+        D2 = np.diff(np.eye(n_frames), n=2, axis=0)
+        K += options.acceleration * D2.T @ D2
+    return K
+
+
 class _Regularisers:
     """Quadratic (Gauss-Newton) pose terms of the whole sequence: cost, per-frame gradient,
-    per-frame Hessian diagonal blocks and the couplings between frames (f, f + 1), (f, f + 2)."""
+    per-frame Hessian diagonal blocks and the couplings C1[f] = H[f + 1, f], C2[f] = H[f + 2, f]."""
 
     def __init__(self, model, layout, options, n_frames, scale):
         self.model, self.layout, self.o = model, layout, options
         self.n = layout.n_pose
         self.F = n_frames
         self.scale = scale                      # data curvature per pose entry: weights are relative
-        K = np.zeros((n_frames, n_frames))      # temporal smoothness, exactly quadratic
-        if options.velocity > 0 and n_frames > 1:
-            D1 = np.diff(np.eye(n_frames), axis=0)
-            K += options.velocity * D1.T @ D1
-        if options.acceleration > 0 and n_frames > 2:
-            D2 = np.diff(np.eye(n_frames), n=2, axis=0)
-            K += options.acceleration * D2.T @ D2
-        self.K = K
+        self.K = smoothness_matrix(options, n_frames)
         lo, hi = layout.lower[:self.n], layout.upper[:self.n]
         self.limited = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
         self.lo, self.hi = lo, hi
@@ -156,6 +264,56 @@ class _Regularisers:
                 raise SolverError("floor normal must be non-zero")
             self.floor = (normal / norm, float(options.floor[1]) / norm)
             self.standing = self._standing_height()
+
+    def balance_smoothness(self, X, data_cost):
+        """Eq. 13 for the smoothness terms: like each observation type's coefficient, the
+        temporal terms are normalised at the start so that, with unit weights, they weigh
+        at most as much as the data there.  A fast motion (large true accelerations at the
+        frame rate) thus gets proportionally weaker smoothing instead of being flattened.
+        Returns the factor applied to K."""
+        unit = smoothness_matrix(type(self.o)(velocity=float(self.o.velocity > 0),
+                                              acceleration=float(self.o.acceleration > 0)), self.F)
+        start = 0.5 * float(np.sum(X * (unit @ X) * self.scale))
+        factor = min(1.0, data_cost / start) if start > 0 else 1.0
+        self.K = self.K * factor
+        return factor
+
+    def _blocks(self):
+        F, n = self.F, self.n
+        return (np.zeros((F, n)), np.zeros((F, n, n)), np.zeros((max(F - 1, 1), n, n)),
+                np.zeros((max(F - 2, 1), n, n)))
+
+    def evaluate(self, X, contact=None):
+        """(cost, grads [F, n], diag blocks [F, n, n], C1, C2, contact) at poses X [F, n]."""
+        o, n, F = self.o, self.n, self.F
+        grads, diag, C1, C2 = self._blocks()
+        cost = 0.0
+        w = self.scale
+        if np.any(self.K):
+            KX = self.K @ X                                   # [F, n]
+            cost += 0.5 * float(np.sum(X * KX * w))
+            grads += KX * w
+            idx = np.arange(n)
+            diag[:, idx, idx] += np.diagonal(self.K)[:, None] * w
+            if F > 1:
+                C1[:F - 1, idx, idx] += np.diagonal(self.K, -1)[:, None] * w
+            if F > 2:
+                C2[:F - 2, idx, idx] += np.diagonal(self.K, -2)[:, None] * w
+        if o.limit_prior > 0:
+            rng = np.where(self.limited, self.hi - self.lo, 1.0)
+            u = (X - self.lo) / rng
+            m = o.limit_margin
+            r = np.where(u < m, (m - u) / m, np.where(u > 1 - m, (u - (1 - m)) / m, 0.0)) * self.limited
+            dr = np.where(u < m, -1.0 / (m * rng), np.where(u > 1 - m, 1.0 / (m * rng), 0.0)) * self.limited
+            wl = o.limit_prior * w
+            cost += 0.5 * float(np.sum(wl * r * r))
+            grads += wl * r * dr
+            idx = np.arange(n)
+            diag[:, idx, idx] += wl * dr * dr
+        if self.floor is not None:
+            c, contact = self._floor_terms(X, grads, diag, C1, contact)
+            cost += c
+        return cost, grads, diag, C1, C2, contact
 
     def _standing_height(self):
         """Height of the ankles over the soles at the rest pose: the lowest skin point of the
@@ -174,42 +332,7 @@ class _Regularisers:
         ankle = named_joint_positions(self.model, x, self.layout)[self.ankles] @ normal
         return float(np.mean(ankle) - lowest)
 
-    def groups_needed(self):
-        return 2 if self.o.acceleration > 0 and self.F > 2 else 1
-
-    def evaluate(self, X, contact=None):
-        """(cost, grads [F, n], diag blocks [F, n, n], couplings {(f, f2): block}) at poses X [F, n]."""
-        o, n, F = self.o, self.n, self.F
-        grads = np.zeros((F, n))
-        diag = np.zeros((F, n, n))
-        coupling = {}
-        cost = 0.0
-        w = self.scale
-        if np.any(self.K):
-            KX = self.K @ X                                   # [F, n]
-            cost += 0.5 * float(np.sum(X * KX * w))
-            grads += KX * w
-            for f in range(F):
-                diag[f] += self.K[f, f] * np.diag(w)
-                for f2 in (f + 1, f + 2):
-                    if f2 < F and self.K[f, f2] != 0:
-                        coupling[(f, f2)] = coupling.get((f, f2), 0) + self.K[f, f2] * np.diag(w)
-        if o.limit_prior > 0:
-            rng = np.where(self.limited, self.hi - self.lo, 1.0)
-            u = (X - self.lo) / rng
-            m = o.limit_margin
-            r = np.where(u < m, (m - u) / m, np.where(u > 1 - m, (u - (1 - m)) / m, 0.0)) * self.limited
-            dr = np.where(u < m, -1.0 / (m * rng), np.where(u > 1 - m, 1.0 / (m * rng), 0.0)) * self.limited
-            wl = o.limit_prior * w
-            cost += 0.5 * float(np.sum(wl * r * r))
-            grads += wl * r * dr
-            diag += np.einsum("fj,jk->fjk", wl * dr * dr, np.eye(n))
-        if self.floor is not None:
-            c, contact = self._floor_terms(X, grads, diag, coupling, contact)
-            cost += c
-        return cost, grads, diag, coupling, contact
-
-    def _floor_terms(self, X, grads, diag, coupling, contact):
+    def _floor_terms(self, X, grads, diag, C1, contact):
         """Penetration and foot-skate residuals of the ankles (Gauss-Newton blocks)."""
         normal, offset = self.floor
         wf = self.o.floor_weight * float(np.mean(self.scale))
@@ -245,14 +368,15 @@ class _Regularisers:
                     grads[f + 1] += wf * J1.T @ r
                     diag[f] += wf * J0.T @ J0
                     diag[f + 1] += wf * J1.T @ J1
-                    coupling[(f, f + 1)] = coupling.get((f, f + 1), 0) + wf * J1.T @ J0
+                    C1[f] += wf * J1.T @ J0
         return cost, contact
 
 
 # ----------------------------------------------------------------------------- the fit
 
 class _Sequence:
-    """Per-frame problems and the assembled block-arrow normal equations."""
+    """Per-frame problems (built once, reused by every iteration) and the block-arrow
+    normal equations of the data term."""
 
     def __init__(self, model, observations, states, options):
         self.model, self.o = model, options
@@ -287,26 +411,39 @@ class _Sequence:
             self.problems[f] = p
 
     def evaluate(self, X, s, want=True, segment=True):
-        """Data cost and the per-frame blocks (A_f, B_f or None, g_f), C and g_s."""
-        n_s = self.shared.size
-        C, g_s = np.zeros((n_s, n_s)), np.zeros(n_s)
-        cost, blocks = 0.0, []
+        """The data term at poses X and shared s: a _Blocks (with `want`, also each frame's
+        A_f, B_f, g_f and the summed C, g_s)."""
+        n, n_s, F = self.n_pose, self.shared.size, self.F
+        out = _Blocks(costs=np.zeros(F))
+        if want:
+            out.A, out.B, out.g = np.zeros((F, n, n)), np.zeros((F, n, n_s)), np.zeros((F, n))
+            out.C, out.g_s = np.zeros((n_s, n_s)), np.zeros(n_s)
         for f, p in enumerate(self.problems):
             if p.obs.n == 0:
-                blocks.append((np.zeros((self.n_pose, self.n_pose)), None, np.zeros(self.n_pose)))
                 continue
             ev = p.evaluate(self.state(f, X, s), want=want, segment=segment)
-            cost += ev.cost
-            if not want:
-                continue
-            n = self.n_pose
-            if p.n_free > n:
-                blocks.append((ev.H[:n, :n], ev.H[:n, n:], ev.g[:n]))
-                C += ev.H[n:, n:]
-                g_s += ev.g[n:]
-            else:
-                blocks.append((ev.H, None, ev.g))
-        return cost, blocks, C, g_s
+            out.costs[f] = ev.cost
+            if want:
+                out.A[f], out.g[f] = ev.H[:n, :n], ev.g[:n]
+                if p.n_free > n:
+                    out.B[f] = ev.H[:n, n:]
+                    out.C += ev.H[n:, n:]
+                    out.g_s += ev.g[n:]
+        out.cost = float(out.costs.sum())
+        return out
+
+
+@dataclass
+class _Blocks:
+    """The data term of every frame at one state of the sequence."""
+
+    costs: np.ndarray                       # [F] data cost per frame
+    cost: float = 0.0
+    A: np.ndarray = None                    # [F, n, n] pose-pose blocks
+    B: np.ndarray = None                    # [F, n, n_s] pose-shared blocks
+    g: np.ndarray = None                    # [F, n]
+    C: np.ndarray = None                    # [n_s, n_s] summed shared-shared block
+    g_s: np.ndarray = None
 
 
 def select_informative_frames(seq, k):
@@ -336,8 +473,13 @@ def select_informative_frames(seq, k):
 def fit_sequence(model, observations, states, options=None, progress=None):
     """Fit all frames at once: `observations[f]` (solver Observations) and start `states[f]`
     (full state vectors of `model`, e.g. the tracking result moved to the shape model with
-    `transfer_state`).  Returns a FitResult; bad data is a status, never an exception."""
-    o = options or FitOptions()
+    `transfer_state`).  Returns a FitResult; bad data is a status, never an exception.
+    Dense linear algebra runs on one BLAS thread (small blocks; threads only spin)."""
+    with single_blas_thread():
+        return _fit_sequence(model, observations, states, options or FitOptions(), progress)
+
+
+def _fit_sequence(model, observations, states, o, progress):
     if len(observations) != len(states) or not states:
         raise SolverError(f"fit_sequence: {len(observations)} observation sets for {len(states)} states")
     seq = _Sequence(model, observations, states, o)
@@ -353,23 +495,24 @@ def fit_sequence(model, observations, states, options=None, progress=None):
     limit = step_limits(layout, o.solver)
     lim_p, lim_s = limit[:n], limit[seq.shared]
 
-    data_cost, blocks, C, g_s = seq.evaluate(seq.X, seq.s)
-    scale = np.mean([np.diag(A) for A, _B, _g in blocks], axis=0) + 1e-12
+    data = seq.evaluate(seq.X, seq.s)
+    start_costs, start_X = data.costs.copy(), seq.X.copy()
+    scale = np.mean(np.diagonal(data.A, axis1=1, axis2=2), axis=0) + 1e-12
     reg = _Regularisers(model, layout, o, F, scale)
+    smooth_factor = reg.balance_smoothness(seq.X, data.cost) if o.balance_smoothness else 1.0
     # prior on s: Hessian prior_h / unit of s, relative to the data's mean curvature in
     # units of each parameter's own size
     s_scale = np.where(np.abs(seq.s0) > 1e-9, np.abs(seq.s0), 1.0)
-    prior_h = (o.shared_prior * float(np.mean(np.diag(C) * s_scale ** 2)) / s_scale ** 2
+    prior_h = (o.shared_prior * float(np.mean(np.diag(data.C) * s_scale ** 2)) / s_scale ** 2
                if n_s else np.zeros(0))
 
-    def total(X, s, data, contact=None):
-        rc, rg, rd, rcp, contact = reg.evaluate(X, contact)
+    def total(X, s, data_cost, contact=None):
+        rc, rg, rd, c1, c2, contact = reg.evaluate(X, contact)
         ds = s - seq.s0
-        return data + rc + 0.5 * float(prior_h @ ds ** 2), (rg, rd, rcp, contact, prior_h * ds)
+        return data_cost + rc + 0.5 * float(prior_h @ ds ** 2), (rg, rd, c1, c2, contact, prior_h * ds)
 
-    cost, (rg, rd, rcp, contact, pg) = total(seq.X, seq.s, data_cost)
-    initial_cost, initial_data = cost, data_cost
-    G = reg.groups_needed()
+    cost, (rg, rd, c1, c2, contact, pg) = total(seq.X, seq.s, data.cost)
+    initial_cost, initial_data = cost, data.cost
     D_p = np.zeros((F, n))
     D_s = np.zeros(n_s)
     mu, nu = o.solver.mu0, 2.0
@@ -378,45 +521,47 @@ def fit_sequence(model, observations, states, options=None, progress=None):
         it += 1
         call(progress, it / o.max_iterations, f"fit iteration {it}, cost {cost:.5g}")
         # assemble: data blocks + regularisers, Moré scaling, damping
-        A_f = [blocks[f][0] + rd[f] for f in range(F)]
-        g_f = [blocks[f][2] + rg[f] for f in range(F)]
-        Cd = C + np.diag(prior_h)
-        gs = g_s + pg
-        for f in range(F):
-            D_p[f] = np.maximum(D_p[f], np.sqrt(np.maximum(np.diag(A_f[f]), 0)))
+        A_f, g_f = data.A + rd, data.g + rg
+        Cd, gs = data.C + np.diag(prior_h), data.g_s + pg
+        D_p = np.maximum(D_p, np.sqrt(np.maximum(np.diagonal(A_f, axis1=1, axis2=2), 0)))
         D_s = np.maximum(D_s, np.sqrt(np.maximum(np.diag(Cd), 0)))
         floor = o.solver.damping_floor * max(D_p.max(), D_s.max() if n_s else 0, 1e-300)
         Dp2, Ds2 = np.maximum(D_p, floor) ** 2, np.maximum(D_s, floor) ** 2
         # parameters at a bound that the gradient pushes outwards are held fixed this iteration
-        held_p = [((seq.X[f] <= lo_p) & (g_f[f] > 0)) | ((seq.X[f] >= hi_p) & (g_f[f] < 0)) for f in range(F)]
+        held_p = ((seq.X <= lo_p) & (g_f > 0)) | ((seq.X >= hi_p) & (g_f < 0))
         held_s = ((seq.s <= lo_s) & (gs > 0)) | ((seq.s >= hi_s) & (gs < 0))
-        A_h, B_h, g_h, C_h, gs_h, rcp_h = _hold(A_f, [b[1] for b in blocks], g_f, Cd, gs, rcp, held_p, held_s)
-        # the damped step; damping raised until no entry moves more than its per-iteration
-        # limit (a trust region), then a uniform shortening as the last resort
-        for _ in range(12):
-            diag_k, lower_k, B_k, g_k = _super_blocks(A_h, B_h, g_h, rcp_h, Dp2, mu, G, n)
-            dx_k, ds = solve_block_arrow(diag_k, lower_k, B_k, C_h + np.diag(mu * Ds2), g_k, gs_h)
-            dX = np.concatenate(dx_k).reshape(F, n)
-            excess = max(np.max(np.abs(dX) / lim_p), np.max(np.abs(ds) / lim_s, initial=0.0))
-            if excess <= 1.0:
-                break
-            mu *= 4.0
-        if excess > 1.0:
-            dX, ds = dX / excess, ds / excess
+        dX, ds, mu = _damped_step(A_f, c1, c2, data.B, g_f, Cd, gs, held_p, held_s, Dp2, Ds2, mu,
+                                  lim_p, lim_s)
         Xt = np.clip(seq.X + dX, lo_p, hi_p)
         st = np.clip(seq.s + ds, lo_s, hi_s)
         dX, ds = Xt - seq.X, st - seq.s
-        pred = -_quadratic(A_f, [b[1] for b in blocks], g_f, rcp, Cd, gs, dX, ds)
-        trial_data, _, _, _ = seq.evaluate(Xt, st, want=False, segment=False)
-        trial_cost, _ = total(Xt, st, trial_data, contact)
+        pred = -_quadratic(A_f, c1, c2, data.B, g_f, Cd, gs, dX, ds)
+        if o.resegment_trial:
+            # one evaluation per iteration: the trial is segmented (§3.6) and weighted (§3.7)
+            # at its own state, so an accepted step lowers the objective as it will be used
+            trial = seq.evaluate(Xt, st)
+        else:
+            # as lm.py: judged with this iteration's segmentation, re-segmented once accepted
+            trial = seq.evaluate(Xt, st, want=False, segment=False)
+        trial_cost, trial_reg = total(Xt, st, trial.cost, None if o.resegment_trial else contact)
         actual = cost - trial_cost
         rho = actual / pred if pred > 0 else (-1.0 if actual <= 0 else 1.0)
         mu, nu = update_damping(mu, nu, rho)
         if rho > 0:
-            seq.X, seq.s = Xt, st
             previous = cost
-            data_cost, blocks, C, g_s = seq.evaluate(seq.X, seq.s)
-            cost, (rg, rd, rcp, contact, pg) = total(seq.X, seq.s, data_cost)
+            if o.resegment_trial:
+                seq.X, seq.s, data, cost = Xt, st, trial, trial_cost
+                rg, rd, c1, c2, contact, pg = trial_reg
+            else:
+                accepted = seq.evaluate(Xt, st)
+                accepted_cost, accepted_reg = total(Xt, st, accepted.cost)
+                if accepted_cost > previous:
+                    # re-segmenting at the new state raised the cost: never return worse than the start
+                    seq.evaluate(seq.X, seq.s, want=False)      # the problems' segmentation back
+                    mu, nu = update_damping(mu, nu, -1.0)
+                    continue
+                seq.X, seq.s, data, cost = Xt, st, accepted, accepted_cost
+                rg, rd, c1, c2, contact, pg = accepted_reg
             history.append(cost)
             if abs(previous - cost) <= o.ftol * max(previous, 1e-300):
                 status = Status.COST
@@ -424,81 +569,58 @@ def fit_sequence(model, observations, states, options=None, progress=None):
         elif mu > 1e16:
             status = Status.STEP
             break
+    fallback = []
+    if o.frame_fallback >= 0:
+        fallback = _frame_fallback(seq, data, start_X, start_costs, o.frame_fallback)
+    if fallback:
+        cost = total(seq.X, seq.s, data.cost)[0]
     call(progress, 1.0, f"fit done, cost {cost:.5g}")
     return FitResult(states=[seq.state(f) for f in range(F)], status=status, cost=cost,
-                     initial_cost=initial_cost, data_cost=data_cost, initial_data_cost=initial_data,
-                     iterations=it, history=history, informative_frames=list(seq.informative))
+                     initial_cost=initial_cost, data_cost=data.cost, initial_data_cost=initial_data,
+                     iterations=it, history=history, informative_frames=list(seq.informative),
+                     fallback_frames=fallback, smoothness_factor=smooth_factor)
 
 
-def _super_blocks(A_f, B_f, g_f, coupling, Dp2, mu, G, n):
-    """Group frames in blocks of G (G = 2 when pose terms couple f and f + 2) and add the
-    damping: the block-tridiagonal pose system of the Schur elimination."""
-    F = len(A_f)
-    K = (F + G - 1) // G
-    diag, B, g = [], [], []
-    for k in range(K):
-        fs = list(range(k * G, min((k + 1) * G, F)))
-        m = len(fs) * n
-        M = np.zeros((m, m))
-        Bk = None
-        gk = np.zeros(m)
-        for a, f in enumerate(fs):
-            M[a * n:(a + 1) * n, a * n:(a + 1) * n] = A_f[f] + np.diag(mu * Dp2[f])
-            gk[a * n:(a + 1) * n] = g_f[f]
-            if B_f[f] is not None:
-                if Bk is None:
-                    Bk = np.zeros((m, B_f[f].shape[1]))
-                Bk[a * n:(a + 1) * n] = B_f[f]
-        diag.append(M)
-        B.append(Bk)
-        g.append(gk)
-    lower = [None] * (K - 1)
-    for (f, f2), block in coupling.items():
-        kf, kf2 = f // G, f2 // G
-        af, af2 = f % G, f2 % G
-        if kf == kf2:   # inside one super-block: symmetric pair
-            diag[kf][af2 * n:(af2 + 1) * n, af * n:(af + 1) * n] += block
-            diag[kf][af * n:(af + 1) * n, af2 * n:(af2 + 1) * n] += block.T
-        elif kf2 == kf + 1:
-            if lower[kf] is None:
-                lower[kf] = np.zeros((diag[kf2].shape[0], diag[kf].shape[0]))
-            lower[kf][af2 * n:(af2 + 1) * n, af * n:(af + 1) * n] += block
-        else:
-            raise SolverError("pose coupling wider than the block size")
-    return diag, lower, B, g
+def _damped_step(A, C1, C2, B, g, C, g_s, held_p, held_s, Dp2, Ds2, mu, lim_p, lim_s):
+    """The LM step of the whole system (Moré-scaled damping mu D^2, held entries fixed);
+    the damping is raised until no entry moves more than its per-iteration limit (a trust
+    region), then a uniform shortening is the last resort.  Returns (dX, ds, mu)."""
+    A_h, C1_h, C2_h, B_h, g_h = A.copy(), C1.copy(), C2.copy(), B.copy(), g.copy()
+    _hold_blocks(A_h, C1_h, C2_h, B_h, g_h, held_p)
+    B_h[:, :, held_s] = 0.0
+    C_h = C.copy()
+    C_h[held_s, :] = 0.0
+    C_h[:, held_s] = 0.0
+    C_h[held_s, held_s] = 1.0
+    gs_h = np.where(held_s, 0.0, g_s)
+    idx = np.arange(A.shape[1])
+    for _ in range(12):
+        A_d = A_h.copy()
+        A_d[:, idx, idx] += mu * np.where(held_p, 0.0, Dp2)
+        dX, ds = solve_banded_arrow(A_d, C1_h, C2_h, B_h, g_h, C_h + np.diag(mu * np.where(held_s, 0.0, Ds2)),
+                                    gs_h)
+        excess = max(np.max(np.abs(dX) / lim_p), np.max(np.abs(ds) / lim_s, initial=0.0))
+        if excess <= 1.0:
+            return dX, ds, mu
+        mu *= 4.0
+    return dX / excess, ds / excess, mu
 
 
-def _hold(A_f, B_f, g_f, C, g_s, coupling, held_p, held_s):
-    """The system with held parameters removed (their rows and columns zero, unit diagonal,
-    zero gradient), so that their step is exactly zero."""
-    A_h, B_h, g_h = [], [], []
-    for f, A in enumerate(A_f):
-        h = held_p[f]
-        A = A.copy()
-        A[h, :] = 0.0
-        A[:, h] = 0.0
-        A[h, h] = 1.0
-        g = np.where(h, 0.0, g_f[f])
-        B = None if B_f[f] is None else np.where(h[:, None] | held_s[None, :], 0.0, B_f[f])
-        A_h.append(A)
-        B_h.append(B)
-        g_h.append(g)
-    C = C.copy()
-    C[held_s, :] = 0.0
-    C[:, held_s] = 0.0
-    C[held_s, held_s] = 1.0
-    coupling_h = {(f, f2): np.where(held_p[f2][:, None] | held_p[f][None, :], 0.0, block)
-                  for (f, f2), block in coupling.items()}
-    return A_h, B_h, g_h, C, np.where(held_s, 0.0, g_s), coupling_h
-
-
-def _quadratic(A_f, B_f, g_f, coupling, C, g_s, dX, ds):
-    """g.dx + 0.5 dx' H dx of the assembled (undamped) system."""
-    q = float(g_s @ ds + 0.5 * ds @ C @ ds)
-    for f in range(len(A_f)):
-        q += float(g_f[f] @ dX[f] + 0.5 * dX[f] @ A_f[f] @ dX[f])
-        if B_f[f] is not None:
-            q += float(dX[f] @ B_f[f] @ ds)
-    for (f, f2), block in coupling.items():
-        q += float(dX[f2] @ block @ dX[f])
-    return q
+def _frame_fallback(seq, data, start_X, start_costs, tolerance):
+    """Per frame: the fit must not explain a frame's own data much worse than the start did
+    (a step that lowers the total can trade one frame for its neighbours through the
+    smoothness terms, or for the shared body: a limb pulled off its points stops feeling
+    them).  A frame whose data cost rose by more than `tolerance` gets its start pose back
+    (with the fitted body) if that explains its data better.  Returns those frames."""
+    back = []
+    for f in np.flatnonzero(data.costs > start_costs * (1 + tolerance)):
+        p = seq.problems[f]
+        x = seq.state(f)
+        x[:seq.n_pose] = start_X[f]
+        cost = p.evaluate(x, want=False).cost
+        if cost < data.costs[f]:
+            seq.X[f] = start_X[f]
+            data.cost += cost - data.costs[f]
+            data.costs[f] = cost
+            back.append(int(f))
+    return back

@@ -11,25 +11,28 @@ from metaball_mocap.solver.state import StateLayout
 LIMBS = ("upper_arm_length", "lower_arm_length", "thigh_length", "shin_length")
 
 
+def _block(H, n, f, f2):
+    return H[f * n:(f + 1) * n, f2 * n:(f2 + 1) * n]
+
+
 def test_block_arrow_schur_solve_matches_a_dense_solve_with_frame_couplings():
     rng = np.random.default_rng(0)
-    F, n, ns = 7, 4, 3
-    N = F * n + ns
-    M = rng.normal(size=(N, N))
-    H = M @ M.T + N * np.eye(N)
-    for f in range(F):
-        for f2 in range(F):
-            if abs(f - f2) > 2:
-                H[f * n:(f + 1) * n, f2 * n:(f2 + 1) * n] = 0.0
-    g = rng.normal(size=N)
-    A = [H[f * n:(f + 1) * n, f * n:(f + 1) * n] for f in range(F)]
-    B = [H[f * n:(f + 1) * n, F * n:] for f in range(F)]
-    coupling = {(f, f2): H[f2 * n:(f2 + 1) * n, f * n:(f + 1) * n]
-                for f in range(F) for f2 in (f + 1, f + 2) if f2 < F}
-    diag, lower, Bk, gk = fit._super_blocks(A, B, [g[f * n:(f + 1) * n] for f in range(F)], coupling,
-                                            np.zeros((F, n)), 0.0, 2, n)
-    dx, ds = fit.solve_block_arrow(diag, lower, Bk, H[F * n:, F * n:], gk, g[F * n:])
-    np.testing.assert_allclose(np.concatenate(dx + [ds]), np.linalg.solve(H, -g), atol=1e-10)
+    for F, n, ns in ((7, 4, 3), (1, 4, 3), (2, 5, 2), (30, 6, 0)):
+        N = F * n + ns
+        M = rng.normal(size=(N, N))
+        H = M @ M.T + N * np.eye(N)
+        for f in range(F):
+            for f2 in range(F):
+                if abs(f - f2) > 2:
+                    H[f * n:(f + 1) * n, f2 * n:(f2 + 1) * n] = 0.0
+        g = rng.normal(size=N)
+        A = np.array([_block(H, n, f, f) for f in range(F)])
+        B = np.ascontiguousarray([H[f * n:(f + 1) * n, F * n:] for f in range(F)])
+        C1 = np.array([_block(H, n, f + 1, f) for f in range(F - 1)] or [np.zeros((n, n))])
+        C2 = np.array([_block(H, n, f + 2, f) for f in range(F - 2)] or [np.zeros((n, n))])
+        dx, ds = fit.solve_banded_arrow(A, C1, C2, B, g[:F * n].reshape(F, n),
+                                        np.ascontiguousarray(H[F * n:, F * n:]), g[F * n:].copy())
+        np.testing.assert_allclose(np.concatenate([dx.ravel(), ds]), np.linalg.solve(H, -g), atol=1e-10)
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +98,8 @@ def test_fit_recovers_the_skeleton_and_improves_every_pose(sequence):
 
 def test_velocity_smoothness_reduces_jitter(sequence):
     model, layout, truth, observations, start = sequence
-    opts = dict(max_iterations=15, shared=())
+    # the terms themselves, at the weights given (no Eq. 13-like balancing, no fallback)
+    opts = dict(max_iterations=15, shared=(), balance_smoothness=False, frame_fallback=-1.0)
     rough = fit.fit_sequence(model, observations, start, fit.FitOptions(**opts))
     smooth = fit.fit_sequence(model, observations, start,
                               fit.FitOptions(velocity=5.0, acceleration=5.0, **opts))
