@@ -3,11 +3,14 @@
 - tracking frames/s, solver only: the simple (54-primitive) model, ~4,000 stereo points per
   frame from the model's own skin (5 mm noise, 10 % outliers), a walk at 25 frames/s,
   prediction on (both starts solved), one core (target >= 100 frames/s);
-- fitting 100 frames with the detailed model (target <= 30 s);
+- fitting 100 frames with the detailed model (target <= 30 s), timed without tracemalloc
+  (which traces every numpy allocation and slowed this fit ~2.5x), with its CPU time
+  (time.process_time) and the load average next to the wall time: the machine is shared;
 - fitting 1,000 frames, with the peak memory of 100 and 1,000 frames (tracemalloc) to show
   that the block-arrow Schur elimination grows linearly.
 """
 
+import os
 import time
 import tracemalloc
 
@@ -67,7 +70,7 @@ def tracking(n_frames, n_points):
     }
 
 
-def fitting(n_frames, n_points, iterations):
+def fitting(n_frames, n_points, iterations, trace=True):
     model = body.default_body("shape")
     layout = StateLayout(model)
     rng = np.random.default_rng(1)
@@ -81,29 +84,44 @@ def fitting(n_frames, n_points, iterations):
         )
         for x in truth
     ]
-    tracemalloc.start()
-    t = time.perf_counter()
+    if trace:
+        tracemalloc.start()
+    t, cpu = time.perf_counter(), time.process_time()
     result = fit.fit_sequence(
         model, obs, start, fit.FitOptions(max_iterations=iterations, velocity=0.5, acceleration=0.5)
     )
-    seconds = time.perf_counter() - t
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    return {
+    seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
+    out = {
         "frames": n_frames,
         "points_per_frame": n_points,
         "iterations": result.iterations,
         "seconds": seconds,
+        "cpu_seconds": cpu,
+        "load_average": os.getloadavg()[0],
         "seconds_per_iteration": seconds / max(result.iterations, 1),
-        "peak_memory_mb": peak / 1e6,
         "cost_reduction": 1 - result.cost / result.initial_cost,
+        "mpjpe_start_mm": 1000 * _mpjpe(model, start, truth),
+        "mpjpe_fitted_mm": 1000 * _mpjpe(model, result.states, truth),
     }
+    if trace:
+        out["peak_memory_mb"] = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+    return out
+
+
+def _mpjpe(model, states, truth):
+    from ..solver.kinematics import named_joint_positions
+
+    errors = [np.linalg.norm(named_joint_positions(model, s) - named_joint_positions(model, x), axis=1).mean()
+              for s, x in zip(states, truth, strict=True)]
+    return float(np.mean(errors))
 
 
 def run(quick=False):
     out = {"tracking": tracking(20 if quick else 100, 4000)}
     out["tracking_frames_per_s"] = out["tracking"]["frames_per_s"]
-    out["fit_100"] = fitting(10 if quick else 100, 1500, 3 if quick else 20)
+    fitting(3, 300, 1, trace=False)  # JIT and caches warm
+    out["fit_100"] = fitting(10 if quick else 100, 1500, 3 if quick else 20, trace=False)
     out["fit_100_frames_s"] = out["fit_100"]["seconds"]
     big = fitting(40 if quick else 1000, 500, 2)
     small = fitting(4 if quick else 100, 500, 2)
