@@ -323,6 +323,19 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     return best
 
 
+def coarse_observations(observations, n):
+    """Every k-th stereo point so that at most n remain (all rays); `observations` if n <= 0
+    or it has no more than n points."""
+    P = observations.points
+    if n <= 0 or P.shape[0] <= n:
+        return observations
+    sel = np.arange(0, P.shape[0], -(-P.shape[0] // n))
+    V = observations.point_viewpoints
+    return Observations(np.ascontiguousarray(P[sel]), observations.ray_origins, observations.ray_directions,
+                        observations.dropped_points, observations.dropped_rays,
+                        None if V is None else np.ascontiguousarray(V[sel]))
+
+
 def _solve_once(model, observations, state, free, options, progress):
     """Coarse stages then the Eq. 15/16 stage from `state`."""
     if not isinstance(observations, Observations):
@@ -330,13 +343,14 @@ def _solve_once(model, observations, state, free, options, progress):
     problem = Problem(model, observations, free, options)
     iterations = evaluations = 0
     schedule = options.coarse_schedule if options.coarse_iterations > 0 else ()
+    coarse_obs = coarse_observations(observations, options.coarse_points)
     stage_problems = []
     for stage in range(len(schedule)):
         names = options.coarse_hold[stage] if stage < len(options.coarse_hold) else ()
         held = _held_dofs(model, names)
         keep = np.setdiff1d(problem.free, held)
-        stage_problems.append(Problem(model, observations, keep, options) if keep.size < problem.free.size
-                              else problem)
+        stage_problems.append(problem if keep.size == problem.free.size and coarse_obs is observations
+                              else Problem(model, coarse_obs, keep, options))
     for stage, (sigma, reject) in enumerate(schedule):
         # coarse stages: metric residuals (distance to the closest primitive) with a wide,
         # then narrower robust scale reach limbs that start too far from their points for

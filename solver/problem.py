@@ -66,6 +66,9 @@ class Options:
     # distance) in m per stage, each run for up to coarse_iterations; () = none
     coarse_schedule: tuple = ((0.2, 1.0), (0.1, 0.5), (0.03, 0.2))
     coarse_iterations: int = 30
+    # the coarse stages use at most this many stereo points (every k-th; 0: all): they only
+    # bring the limbs into the reach of Eq. 15, which then uses every point
+    coarse_points: int = 1000
     # per coarse stage, DoFs (or whole joints) held fixed: twists and distal joints first
     coarse_hold: tuple = (TWISTS + DISTAL, TWISTS, ())
     # coarse stages also pull every part towards its k nearest points (model-to-data
@@ -188,6 +191,7 @@ class Problem:
         self._gp = np.zeros((n_parts, k))
         self._Hr = np.zeros((n_parts, k, k))
         self._gr = np.zeros((n_parts, k))
+        self._skin_gradient = np.ones(n_parts)
         self._free_space_segments()
         nf = self._fs_index.size
         self._fs = dict(assign=np.full(nf, -1, np.int64), t=np.zeros(nf), resid=np.zeros(nf),
@@ -253,11 +257,12 @@ class Problem:
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
                       R["dist"],
                       R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
-        if self._fs_index.size and self.mode == 0 and rows_p is None:
+        if self._fs_index.size and rows_p is None:
             F = self._fs
             free_space_pass(self._fs_O, self._fs_U, self._fs_length, P["assign"][self._fs_index], geo, dofg,
                             self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
-                            sphere, segment, self.part_scale, want, F["assign"], F["t"], F["resid"],
+                            sphere, segment, self.part_scale, self._fs_unit(), want, F["assign"], F["t"],
+                            F["resid"],
                             F["weight"], F["geo"], self._Hf, self._gf, sf)
         self._sf = sf
         return sp, sr
@@ -278,19 +283,30 @@ class Problem:
         Pr = weights.part_weights(sr[:, 0]) if o.part_weighting else (sr[:, 0] > 0).astype(float)
         return Pp * self.coef_points, Pr * self.coef_rays, Pp, Pr
 
-    def robust_scales(self, x):
-        """Per part: sigma * the field's gradient at a lone primitive's skin, 2 sqrt(d_T) / l,
-        with l the part's mean radius (so r / scale ~ distance to the skin / sigma)."""
+    def skin_gradients(self, x):
+        """Per part: the field's gradient at a lone primitive's skin, 2 sqrt(d_T) / l, with l
+        the part's mean radius (field units per metre)."""
         fr = frames(self.model, x, self.layout)
         part = self.model.arrays.prim_part
         mean_l = np.bincount(part, fr.prim_l.mean(axis=1), self.model.n_parts) / np.maximum(
             np.bincount(part, minlength=self.model.n_parts), 1)
-        return self.options.robust_sigma * 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
+        return 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
+
+    def robust_scales(self, x):
+        """Per part: sigma * skin_gradients (so r / scale ~ distance to the skin / sigma)."""
+        return self.options.robust_sigma * self.skin_gradients(x)
+
+    def _fs_unit(self):
+        """Free-space rows in metres (coarse stages) or Eq. 15's field units."""
+        if self.mode == 1:
+            return np.ones(self.model.n_parts)
+        return self._skin_gradient
 
     def start(self, x):
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""
         o = self.options
         self.coef_points = self.coef_rays = 1.0
+        self._skin_gradient = self.skin_gradients(x)
         if self.mode == 1:
             self.part_scale = np.full(self.model.n_parts, self.coarse_sigma)
         elif o.robust_sigma > 0:

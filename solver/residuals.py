@@ -470,15 +470,70 @@ def _part_field(Rw, cw, lw, part_prims, lo, hi, X0, X1, X2, y):
 
 
 @njit(cache=True, nogil=True)
+def _segment_entry(Rw, cw, lw, part_prims, lo, hi, O, U, t_max, coef):
+    """The first t in [0, t_max] where the part's field reaches the skin (f = 1/2) along
+    O + t U, given f(O) < 1/2 <= f(O + t_max U): bisection, then Newton to machine precision
+    (the free-space row differentiates through it).  coef: scratch [n_prims_in_part, 3]."""
+    m = hi - lo
+    for q in range(m):
+        i = part_prims[lo + q]
+        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+        a = 0.0
+        b = 0.0
+        c = 0.0
+        for k in range(3):
+            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
+            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
+            a += v * v
+            b += y0 * v
+            c += y0 * y0
+        coef[q, 0] = a
+        coef[q, 1] = b
+        coef[q, 2] = c
+    lo_t = 0.0
+    hi_t = t_max
+    t = t_max
+    for it in range(64):
+        if it < 30:
+            t = 0.5 * (lo_t + hi_t)
+        f = 0.0
+        df = 0.0
+        for q in range(m):
+            a, b, c = coef[q, 0], coef[q, 1], coef[q, 2]
+            e = math.exp(-2.0 * ((a * t + 2.0 * b) * t + c))
+            f += e
+            df += -4.0 * e * (a * t + b)
+        if f >= 0.5:
+            hi_t = t
+        else:
+            lo_t = t
+        if it >= 30:  # Newton, kept inside the bracket
+            if df <= 0.0:
+                break
+            step = (f - 0.5) / df
+            t_new = min(max(t - step, lo_t), hi_t)
+            if abs(t_new - t) <= 1e-15 * (1.0 + abs(t)):
+                t = t_new
+                break
+            t = t_new
+    return t
+
+
+@njit(cache=True, nogil=True)
 def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, sphere,
-                    segment, part_scale, want, assign, tray, resid, weight, geo_dist, H, g, stats):
+                    segment, part_scale, unit, want, assign, tray, resid, weight, geo_dist, H, g, stats):
     """Free space in front of the observed surface (beyond the paper, cf. §4 and the
     free-space terms of depth trackers): a stereo point X seen from camera centre O means the
     segment O -> X (shortened by a margin: `length`) crosses no skin.  For each such segment
     the body part (other than `own`, the point's own part) whose field peaks highest on it is
-    found; where the peak exceeds the skin (f > 1/2) the row is r = f(X*) - 1/2 at that
-    peak X* (as Eq. 16, the peak moves with the model: envelope theorem), else r = 0 (a
-    one-sided term).  With segment=False the previous part (`assign`) is kept."""
+    found; where the peak exceeds the skin (f > 1/2) the part's skin lies in front of the
+    observed surface, by d = length - t_e along the ray, t_e where the ray enters that skin
+    (f = 1/2): the row is r = unit[bp] d (unit = 1 in the metric coarse stages, the part's
+    skin gradient in the field units of Eq. 15), with dt_e/dS = -(df/dS) / (grad f . U) at
+    the entry point (implicit function theorem).  It pushes the part back along the ray, behind the observed
+    surface, even where a segment passes through a limb's core (where grad f vanishes).
+    No violation: r = 0 (a one-sided term).  With segment=False the previous part
+    (`assign`) is kept."""
     n_prims = geo.shape[0]
     maxp = 1
     for bp in range(n_parts):
@@ -530,8 +585,32 @@ def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, sh
             geo_dist[o] = 0.0
             continue
         tray[o] = best_t
-        X0, X1, X2 = O[o, 0] + best_t * U[o, 0], O[o, 1] + best_t * U[o, 1], O[o, 2] + best_t * U[o, 2]
-        r, gn = observation_row(X0, X1, X2, best_bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
+        if _part_field(Rw, cw, lw, part_prims, idx[best_bp], idx[best_bp + 1], O[o, 0], O[o, 1], O[o, 2],
+                       y) >= 0.5:
+            te = 0.0  # the camera itself is inside the part: nothing sensible to push along
+        else:
+            te = _segment_entry(Rw, cw, lw, part_prims, idx[best_bp], idx[best_bp + 1], O[o], U[o], best_t,
+                                coef)
+        X0, X1, X2 = O[o, 0] + te * U[o, 0], O[o, 1] + te * U[o, 1], O[o, 2] + te * U[o, 2]
+        _, gn = observation_row(X0, X1, X2, best_bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
                                 work, maxp, want, 0)
+        # grad_X f = -2 W (observation_row); its component along the ray at the entry
+        W0 = 0.0
+        W1 = 0.0
+        W2 = 0.0
+        for sl in range(idx[o_nact + n_parts + best_bp]):
+            W0 += work[7 * maxp + 3 * sl]
+            W1 += work[7 * maxp + 3 * sl + 1]
+            W2 += work[7 * maxp + 3 * sl + 2]
+        along = -2.0 * (W0 * U[o, 0] + W1 * U[o, 1] + W2 * U[o, 2])
+        if along <= 0.05 * gn or te <= 0.0:  # grazing entry: the depth is ill-defined
+            resid[o] = 0.0
+            weight[o] = 0.0
+            geo_dist[o] = 0.0
+            continue
+        r = unit[best_bp] * (L - te)
+        if want:
+            for c in range(idx[o_nact + best_bp]):  # dr/dS = unit * (df/dS) / (grad f . U)
+                work[oJ + c] *= unit[best_bp] / along
         _finish(o, best_bp, r, gn, part_scale, want, False, work, oJ, idx[o_nact + best_bp], resid, weight,
                 geo_dist, H, g, stats, no_rows)
