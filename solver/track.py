@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import Cancelled
 from ..progress import call
 from . import lm
+from .kinematics import frames
 from .prediction import HISTORY, constant_velocity
 from .problem import tracking_options
 from .state import StateLayout
@@ -47,6 +48,10 @@ class TrackOptions:
     max_distance: float = 0.04            # m
     distance_factor: float = 1.5
     min_inlier_ratio: float = 0.6
+    # a frame whose best inlier ratio falls below recentre_ratio times the typical one is
+    # also solved from the prediction moved by the shift of the data's centroid since the
+    # last good frame (a jump or a fast step outruns the constant-velocity prediction)
+    recentre_ratio: float = 0.9
     restarts: int = 6                     # recovery attempts of a lost frame
     restart_angle: float = 0.35           # rad: perturbation of the joint angles in a restart
     restart_translation: float = 0.05     # m: perturbation of the root position in a restart
@@ -127,6 +132,25 @@ class Tracker:
         self.history = [self.layout.check(np.array(state, float, copy=True))]
         self.inlier_ratios = []
         self.distances = []
+        self.data_offset = None  # data centroid - model centroid at the last good frame
+
+    def _centroid_offset(self, observations, x):
+        """Centroid of the stereo points minus the model's (primitive centres) at state x."""
+        if observations.points.shape[0] == 0:
+            return None
+        model_centre = frames(self.model, x, self.layout).prim_c.mean(axis=0)
+        return np.median(observations.points, axis=0) - model_centre
+
+    def _recentred(self, observations, predicted):
+        """The prediction moved so that the data-to-model centroid offset is the last good one."""
+        if self.data_offset is None:
+            return None
+        now = self._centroid_offset(observations, predicted)
+        if now is None:
+            return None
+        x = predicted.copy()
+        x[:3] += now - self.data_offset
+        return np.clip(x, self.layout.lower, self.layout.upper)
 
     @property
     def state(self):
@@ -193,6 +217,12 @@ class Tracker:
         if self.options.use_prediction and len(self.history) >= 2:
             candidates.append(self._solve(observations, predicted, "predicted", predicted))
         best = min(candidates, key=lambda c: c["score"])
+        if self.inlier_ratios and best["ratio"] < self.options.recentre_ratio * np.median(self.inlier_ratios):
+            start = self._recentred(observations, predicted)
+            if start is not None:
+                c = self._solve(observations, start, "recentred", predicted)
+                if c["score"] < best["score"]:
+                    best = c
         status = TRACKED
         if best["result"].status == lm.Status.NO_OBSERVATIONS:
             # every observation is far from the model: nothing to fit, bridge with the prediction
@@ -217,6 +247,7 @@ class Tracker:
             self.history = (self.history + [best["x"]])[-max(self.options.history, 2):]
             self.inlier_ratios.append(best["ratio"])
             self.distances.append(best["distance"])
+            self.data_offset = self._centroid_offset(observations, best["x"])
         return track
 
 

@@ -118,3 +118,21 @@ def test_joints_without_data_keep_their_last_value(model):
     assert all(r.state[elbow] == truth[0][elbow] for r in results)      # never moved without data
     assert all(r.status == track.TRACKED for r in results)
     assert "r_elbow.rz" not in results[-1].held
+
+
+def test_a_jump_beyond_the_prediction_is_followed_by_recentring(model):
+    """The body leaps 0.35 m sideways and up between two frames (a jump at 3x speed): the
+    constant-velocity prediction is far off, the data's centroid shift brings it back."""
+    rng = np.random.default_rng(3)
+    layout = StateLayout(model)
+    truth = walk(model, 10, speed=0.5)
+    for x in truth[6:]:
+        x[layout.index("pelvis.tx")] += 0.3
+        x[layout.index("pelvis.tz")] += 0.18
+    frames = [(i, observations(model, x, rng)) for i, x in enumerate(truth)]
+    results = track.track(model, frames, truth[0])
+    errors = [limb_error(model, r.state, t) for r, t in zip(results, truth, strict=True)]
+    print("limb errors (mm):", [round(1e3 * e, 1) for e in errors], [r.start for r in results])
+    assert results[6].start == "recentred"
+    assert max(errors) < 0.02
+    assert all(r.status == track.TRACKED for r in results)
