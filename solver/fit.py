@@ -21,7 +21,8 @@ means "as stiff as the data on average"):
   eliminated with a block Thomas recursion; still linear in F.
 - joint-limit priors: a quadratic penalty inside a margin next to each joint limit;
 - floor contact: ankles may not sink below their standing height over the floor plane,
-  and an ankle that is on the floor in two consecutive frames may not slide;
+  an ankle within contact_height of it stands on it, and an ankle that is on the floor in
+  two consecutive frames may not slide;
 - "most informative frames" (§4): the shared parameters are estimated from the k frames
   whose data constrain them best (greedy D-optimal choice on each frame's Schur-reduced
   information about s); the other frames only refine their pose.
@@ -56,6 +57,7 @@ class FitOptions:
     contact_height: float = 0.03            # m above standing height that counts as contact
     informative_frames: int = 0             # > 0: estimate s from that many frames only
     balance_smoothness: bool = True         # Eq. 13 for the temporal terms (see _Regularisers)
+    entry_damping: bool = False             # step limits by per-entry damping (see _damped_step)
     resegment_trial: bool = False          # judge a trial step with its own segmentation (1 evaluation)
     frame_fallback: float = 0.5             # a frame whose data cost rose by more than this fraction
                                             # gets its start pose back (if that is better); < 0: off
@@ -333,7 +335,11 @@ class _Regularisers:
         return float(np.mean(ankle) - lowest)
 
     def _floor_terms(self, X, grads, diag, C1, contact):
-        """Penetration and foot-skate residuals of the ankles (Gauss-Newton blocks)."""
+        """Floor contact of the ankles (Gauss-Newton blocks), heights h over the floor
+        relative to standing height: an ankle in contact (h < contact_height) stands on the
+        floor, r = h (both signs: a planted foot neither floats nor sinks); any other ankle
+        only may not sink, r = min(h, 0); an ankle in contact in two consecutive frames may
+        not slide, r = T (P_{f+1} - P_f) with T the projection onto the floor."""
         normal, offset = self.floor
         wf = self.o.floor_weight * float(np.mean(self.scale))
         n, F = self.n, self.F
@@ -352,7 +358,7 @@ class _Regularisers:
         cost = 0.0
         for f in range(F):
             for a in range(2):
-                if height[f, a] < 0:                          # penetration: r = height
+                if contact[f, a] or height[f, a] < 0:         # standing on / sinking into the floor
                     Jr = normal @ J[f, a]
                     cost += 0.5 * wf * height[f, a] ** 2
                     grads[f] += wf * height[f, a] * Jr
@@ -531,7 +537,7 @@ def _fit_sequence(model, observations, states, o, progress):
         held_p = ((seq.X <= lo_p) & (g_f > 0)) | ((seq.X >= hi_p) & (g_f < 0))
         held_s = ((seq.s <= lo_s) & (gs > 0)) | ((seq.s >= hi_s) & (gs < 0))
         dX, ds, mu = _damped_step(A_f, c1, c2, data.B, g_f, Cd, gs, held_p, held_s, Dp2, Ds2, mu,
-                                  lim_p, lim_s)
+                                  lim_p, lim_s, o.entry_damping)
         Xt = np.clip(seq.X + dX, lo_p, hi_p)
         st = np.clip(seq.s + ds, lo_s, hi_s)
         dX, ds = Xt - seq.X, st - seq.s
@@ -553,15 +559,11 @@ def _fit_sequence(model, observations, states, o, progress):
                 seq.X, seq.s, data, cost = Xt, st, trial, trial_cost
                 rg, rd, c1, c2, contact, pg = trial_reg
             else:
-                accepted = seq.evaluate(Xt, st)
-                accepted_cost, accepted_reg = total(Xt, st, accepted.cost)
-                if accepted_cost > previous:
-                    # re-segmenting at the new state raised the cost: never return worse than the start
-                    seq.evaluate(seq.X, seq.s, want=False)      # the problems' segmentation back
-                    mu, nu = update_damping(mu, nu, -1.0)
-                    continue
-                seq.X, seq.s, data, cost = Xt, st, accepted, accepted_cost
-                rg, rd, c1, c2, contact, pg = accepted_reg
+                # the segmentation is recomputed at the new state (§3.6), which changes the
+                # objective: its cost there may be a little above the trial's (not undone:
+                # a step that only the new segmentation judges worse is still progress)
+                seq.X, seq.s, data = Xt, st, seq.evaluate(Xt, st)
+                cost, (rg, rd, c1, c2, contact, pg) = total(seq.X, seq.s, data.cost)
             history.append(cost)
             if abs(previous - cost) <= o.ftol * max(previous, 1e-300):
                 status = Status.COST
@@ -581,10 +583,13 @@ def _fit_sequence(model, observations, states, o, progress):
                      fallback_frames=fallback, smoothness_factor=smooth_factor)
 
 
-def _damped_step(A, C1, C2, B, g, C, g_s, held_p, held_s, Dp2, Ds2, mu, lim_p, lim_s):
-    """The LM step of the whole system (Moré-scaled damping mu D^2, held entries fixed);
-    the damping is raised until no entry moves more than its per-iteration limit (a trust
-    region), then a uniform shortening is the last resort.  Returns (dX, ds, mu)."""
+def _damped_step(A, C1, C2, B, g, C, g_s, held_p, held_s, Dp2, Ds2, mu, lim_p, lim_s, per_entry):
+    """The LM step of the whole system (Moré-scaled damping mu D^2, held entries fixed),
+    kept inside the per-iteration limits (a trust region): mu is raised until no entry moves
+    more than its limit (lm.py's rule: one barely observed DoF slows every frame, which on
+    rendered sequences keeps poorly determined DoFs from drifting onto wrong data); with
+    `per_entry` only the offending entries get extra damping (faster convergence when the
+    data determine every DoF).  A uniform shortening is the last resort.  Returns (dX, ds, mu)."""
     A_h, C1_h, C2_h, B_h, g_h = A.copy(), C1.copy(), C2.copy(), B.copy(), g.copy()
     _hold_blocks(A_h, C1_h, C2_h, B_h, g_h, held_p)
     B_h[:, :, held_s] = 0.0
@@ -594,15 +599,26 @@ def _damped_step(A, C1, C2, B, g, C, g_s, held_p, held_s, Dp2, Ds2, mu, lim_p, l
     C_h[held_s, held_s] = 1.0
     gs_h = np.where(held_s, 0.0, g_s)
     idx = np.arange(A.shape[1])
+    damp_p = mu * np.where(held_p, 0.0, Dp2)
+    damp_s = mu * np.where(held_s, 0.0, Ds2)
     for _ in range(12):
         A_d = A_h.copy()
-        A_d[:, idx, idx] += mu * np.where(held_p, 0.0, Dp2)
-        dX, ds = solve_banded_arrow(A_d, C1_h, C2_h, B_h, g_h, C_h + np.diag(mu * np.where(held_s, 0.0, Ds2)),
-                                    gs_h)
-        excess = max(np.max(np.abs(dX) / lim_p), np.max(np.abs(ds) / lim_s, initial=0.0))
+        A_d[:, idx, idx] += damp_p
+        dX, ds = solve_banded_arrow(A_d, C1_h, C2_h, B_h, g_h, C_h + np.diag(damp_s), gs_h)
+        over_p, over_s = np.abs(dX) / lim_p, np.abs(ds) / lim_s
+        excess = max(np.max(over_p), np.max(over_s, initial=0.0))
         if excess <= 1.0:
             return dX, ds, mu
-        mu *= 4.0
+        if not per_entry:
+            mu *= 4.0
+            damp_p, damp_s = damp_p * 4.0, damp_s * 4.0
+            continue
+        # the offending entries' damping grows with the square of their excess (a step
+        # scales ~1/damping once the damping dominates), at least 4x
+        grow_p = np.where(over_p > 1.0, np.maximum(4.0, over_p ** 2), 1.0)
+        grow_s = np.where(over_s > 1.0, np.maximum(4.0, over_s ** 2), 1.0)
+        damp_p = np.where(over_p > 1.0, np.maximum(damp_p, mu * Dp2) * grow_p, damp_p)
+        damp_s = np.where(over_s > 1.0, np.maximum(damp_s, mu * Ds2) * grow_s, damp_s)
     return dX / excess, ds / excess, mu
 
 
