@@ -48,8 +48,12 @@ class Options:
     fit_iterations: int = 20
     fit_points: int = 1500  # points per frame used by the fit (subsampled)
     informative_frames: int = 40  # longer sequences estimate the body from that many frames
-    smoothness: float = 0.5  # relative weight of velocity + acceleration terms in the fit
-    body_prior: float = 0.3  # relative weight keeping the body near its start (measured on bench accuracy)
+    # relative weight of velocity + acceleration terms in the fit (balanced at the start
+    # against the data, so a fast motion gets proportionally less: solver/fit.py)
+    smoothness: float = 0.5
+    # relative weight keeping the body near its start: the 24-30 frames of the accuracy bench
+    # determine the bone lengths poorly (fitted bones within 3 % at 1.0, up to 5 % at 0.3)
+    body_prior: float = 1.0
 
 
 @dataclass
@@ -94,8 +98,13 @@ def solver_observations(obs, rig=None):
     origins = np.concatenate([r.origins for r in rays]) if rays else None
     directions = np.concatenate([r.directions for r in rays]) if rays else None
     viewpoints = point_viewpoints(obs, rig) if rig is not None else None
+    background = [r for r in (getattr(obs, "background_rays", None) or {}).values() if len(r)]
     return make_observations(points=obs.points, ray_origins=origins, ray_directions=directions,
-                             point_viewpoints=viewpoints)
+                             point_viewpoints=viewpoints,
+                             background_origins=np.concatenate([r.origins for r in background]) if background
+                             else None,
+                             background_directions=np.concatenate([r.directions for r in background])
+                             if background else None)
 
 
 def source_camera(source, rig):
@@ -134,6 +143,8 @@ def _subsample(observations, n, rng):
         observations.dropped_points,
         observations.dropped_rays,
         None if viewpoints is None else viewpoints[keep],
+        observations.background_origins,
+        observations.background_directions,
     )
 
 

@@ -25,9 +25,9 @@ from ..errors import InputError
 from ..progress import call
 from . import foreground, stereo
 from .files import write_atomic
-from .silhouette import Rays, silhouette_rays
+from .silhouette import Rays, background_rays, silhouette_rays
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: background rays
 
 
 @dataclass
@@ -41,6 +41,8 @@ class Params:
     block_size: int = None             # SGBM block; None: from the resolution
     target_points: int = 3000          # points per frame after subsampling (paper: 2,000-4,000)
     rays_per_camera: int = 200         # silhouette rays per camera per frame
+    background_rays_per_camera: int = 300  # rays through background pixels next to the silhouette
+    background_band: list = (3, 150)   # pixels: [min, max] distance of those pixels from the mask
     background: str = "auto"           # "auto" (clean plate, else median), "none"
     background_frames: int = 25        # frames sampled for the median background
     min_background_frames: int = 8     # fewer frames than this: no median background
@@ -107,6 +109,7 @@ class Observations:
     rays: dict                         # camera name -> silhouette.Rays (Eq. 16)
     flags: list = field(default_factory=list)   # e.g. "no_points", "no_silhouettes"
     normals: np.ndarray = None         # (N, 3) unit, facing the camera; NaN where unknown (edges)
+    background_rays: dict = field(default_factory=dict)  # camera name -> Rays through background pixels
 
     @property
     def empty(self):
@@ -122,6 +125,10 @@ class Observations:
         for k, r in enumerate(self.rays.values()):
             arrays[f"ray{k}_origins"], arrays[f"ray{k}_directions"] = r.origins, r.directions
             arrays[f"ray{k}_pixels"] = r.pixels
+        arrays["background_cameras"] = np.array(list(self.background_rays), dtype=str)
+        for k, r in enumerate(self.background_rays.values()):
+            arrays[f"bg{k}_origins"], arrays[f"bg{k}_directions"] = r.origins, r.directions
+            arrays[f"bg{k}_pixels"] = r.pixels
         write_atomic(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
@@ -129,10 +136,13 @@ class Observations:
         with np.load(path, allow_pickle=False) as z:
             rays = {str(cam): Rays(z[f"ray{k}_origins"], z[f"ray{k}_directions"], z[f"ray{k}_pixels"])
                     for k, cam in enumerate(z["ray_cameras"])}
+            background = {str(cam): Rays(z[f"bg{k}_origins"], z[f"bg{k}_directions"], z[f"bg{k}_pixels"])
+                          for k, cam in enumerate(z["background_cameras"])} \
+                if "background_cameras" in z.files else {}
             return cls(frame=int(z["frame"]), points=z["points"], colours=z["colours"],
                        source_pair=z["source_pair"], sources=[str(s) for s in z["sources"]], rays=rays,
                        flags=[str(s) for s in z["flags"]],
-                       normals=z["normals"] if "normals" in z.files else None)
+                       normals=z["normals"] if "normals" in z.files else None, background_rays=background)
 
 
 # ----------------------------------------------------------------------------- the extractor
@@ -258,6 +268,9 @@ class Extractor:
             normals[mine] = part[2](index[mine] - starts[k])
         rays = {cam: silhouette_rays(seq.rig[cam], m, params.rays_per_camera)
                 for cam, m in masks.items() if m is not None}
+        background = {cam: background_rays(seq.rig[cam], m, params.background_rays_per_camera,
+                                           tuple(params.background_band), seed=(params.seed, i, k))
+                      for k, (cam, m) in enumerate(masks.items()) if m is not None}
         flags = []
         if len(points) == 0:
             flags.append("no_points")
@@ -271,7 +284,7 @@ class Extractor:
             flags.append(f"missing_cameras:{','.join(missing)}")
         return Observations(frame=i, points=points.astype(np.float64), colours=colours.astype(np.uint8),
                             source_pair=sources, sources=list(self.sources), rays=rays, flags=flags,
-                            normals=normals.astype(np.float64))
+                            normals=normals.astype(np.float64), background_rays=background)
 
     def _in_volume_above_floor(self, points):
         """Boolean (N,): inside the working volume and above the floor (found per frame when

@@ -3,6 +3,11 @@
 Each outline point defines the ray through the camera's optical centre that is tangent to
 the body: the input of the silhouette constraint, Eq. 16.  Outline points on the image
 border are dropped (there the outline is the image edge, not the body's).
+
+Background rays go through pixels just outside the mask (a band around the silhouette):
+the whole ray misses the person, so no body part may cross it (the solver's free-space
+term; it keeps a limb from sticking out of the silhouette, which Eq. 16's tangent rays
+alone do not).
 """
 
 from dataclasses import dataclass
@@ -62,4 +67,31 @@ def silhouette_rays(camera, mask, count=200):
         return Rays.empty()
     origins, directions = camera.ray(pixels)       # undistorted (every OpenCV lens model, fisheye)
     ok = np.all(np.isfinite(directions), axis=1)   # NaN: outside the region where the lens model inverts
+    return Rays(origins[ok], directions[ok], pixels[ok])
+
+
+def background_pixels(mask, count=300, band=(3, 40), border=2, seed=0):
+    """About `count` pixels (x, y) outside the person mask (bool (H, W)) but within band[1]
+    pixels of it and at least band[0] from it, away from the image border; evenly random."""
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    if not m.any() or count <= 0:
+        return np.zeros((0, 2))
+    near, far = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) for r in band)
+    ring = (cv2.dilate(m, far) > 0) & ~(cv2.dilate(m, near) > 0)
+    h, w = m.shape
+    ring[:border], ring[h - border:], ring[:, :border], ring[:, w - border:] = False, False, False, False
+    ys, xs = np.nonzero(ring)
+    if len(xs) == 0:
+        return np.zeros((0, 2))
+    pick = np.random.default_rng(seed).choice(len(xs), min(count, len(xs)), replace=False)
+    return np.column_stack([xs[np.sort(pick)], ys[np.sort(pick)]]).astype(np.float64)
+
+
+def background_rays(camera, mask, count=300, band=(3, 40), seed=0):
+    """World-frame camera rays through background pixels next to the silhouette of `mask`."""
+    pixels = background_pixels(mask, count, band, seed=seed)
+    if len(pixels) == 0:
+        return Rays.empty()
+    origins, directions = camera.ray(pixels)
+    ok = np.all(np.isfinite(directions), axis=1)
     return Rays(origins[ok], directions[ok], pixels[ok])

@@ -24,7 +24,7 @@ class LazyObservations:
 
         if k not in self._cache:
             frame = observations.frame_observations(self.seq, self.indices[k])
-            self._cache[k] = pipeline.solver_observations(frame)
+            self._cache[k] = pipeline.solver_observations(frame, self.seq.rig)
         return self._cache[k]
 
     def __getitem__(self, key):

@@ -183,7 +183,7 @@ class TrackSession:
         if k == self.switch:         # backwards from the initialised frame
             self.tracker.reset(self.results[0].state)
         i = self.indices[k]
-        obs = pipeline.solver_observations(observations.frame_observations(self.seq, i))
+        obs = pipeline.solver_observations(observations.frame_observations(self.seq, i), self.seq.rig)
         self.starts.append(self.tracker.state.copy())
         result = self.tracker.step(i, obs)
         if k == 0 and self.from_init and result.status != "lost":

@@ -333,7 +333,8 @@ def coarse_observations(observations, n):
     V = observations.point_viewpoints
     return Observations(np.ascontiguousarray(P[sel]), observations.ray_origins, observations.ray_directions,
                         observations.dropped_points, observations.dropped_rays,
-                        None if V is None else np.ascontiguousarray(V[sel]))
+                        None if V is None else np.ascontiguousarray(V[sel]), observations.background_origins,
+                        observations.background_directions)
 
 
 def _solve_once(model, observations, state, free, options, progress):

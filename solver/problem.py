@@ -18,6 +18,7 @@ from .kinematics import frames
 from .residuals import Terms, free_space_pass, pack_geometry, pack_terms, points_pass, rays_pass
 from .state import StateLayout
 
+BACKGROUND_RAY_LENGTH = 50.0  # m: a background ray is free space this far from its camera
 TWISTS = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")
 DISTAL = ("l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_knee", "r_knee", "l_ankle", "r_ankle", "neck",
           "head")
@@ -101,15 +102,20 @@ class Observations:
     dropped_rays: int = 0
     # [n, 3] the camera centre each stereo point was seen from (free-space term), or None
     point_viewpoints: np.ndarray = None
+    # [k, 3] rays through background pixels (free space: no skin on them), or None
+    background_origins: np.ndarray = None
+    background_directions: np.ndarray = None
 
     @property
     def n(self):
         return self.points.shape[0] + self.ray_origins.shape[0]
 
 
-def make_observations(points=None, ray_origins=None, ray_directions=None, point_viewpoints=None):
+def make_observations(points=None, ray_origins=None, ray_directions=None, point_viewpoints=None,
+                      background_origins=None, background_directions=None):
     """Validate shapes, drop (and count) rows with NaN/inf or zero-length ray directions.
-    point_viewpoints: optional [n, 3] camera centre of each point (enables the free-space term)."""
+    point_viewpoints: optional [n, 3] camera centre of each point; background_*: optional
+    rays through background pixels (both feed the free-space term)."""
     def arr(v, what):
         if v is None:
             return np.zeros((0, 3))
@@ -134,8 +140,15 @@ def make_observations(points=None, ray_origins=None, ray_directions=None, point_
         if V.shape != P.shape:
             raise InputError(f"point viewpoints {V.shape} and points {P.shape} differ in shape")
         V = np.ascontiguousarray(V[ok])  # NaN rows: viewpoint unknown, no free-space segment
+    BO, BU = arr(background_origins, "background ray origins"), arr(background_directions,
+                                                                    "background ray directions")
+    if BO.shape != BU.shape:
+        raise InputError(f"background ray origins {BO.shape} and directions {BU.shape} differ in shape")
+    bnorm = np.linalg.norm(BU, axis=1) if BU.size else np.zeros(0)
+    okb = np.all(np.isfinite(BO), axis=1) & np.all(np.isfinite(BU), axis=1) & (bnorm > 1e-12)
     return Observations(np.ascontiguousarray(P[ok]), np.ascontiguousarray(O[okr]), np.ascontiguousarray(U),
-                        int((~ok).sum()), int((~okr).sum()), V)
+                        int((~ok).sum()), int((~okr).sum()), V, np.ascontiguousarray(BO[okb]),
+                        np.ascontiguousarray(BU[okb] / bnorm[okb, None]))
 
 
 @dataclass
@@ -193,7 +206,7 @@ class Problem:
         self._gr = np.zeros((n_parts, k))
         self._skin_gradient = np.ones(n_parts)
         self._free_space_segments()
-        nf = self._fs_index.size
+        nf = self._fs_O.shape[0]
         self._fs = dict(assign=np.full(nf, -1, np.int64), t=np.zeros(nf), resid=np.zeros(nf),
                         weight=np.zeros(nf), geo=np.zeros(nf))
         self._Hf = np.zeros((n_parts, k, k))
@@ -214,10 +227,14 @@ class Problem:
             sel = sel[np.all(np.isfinite(V[sel]), axis=1)]
         D = P[sel] - V[sel] if sel.size else np.zeros((0, 3))
         L = np.linalg.norm(D, axis=1)
+        BO, BU = self.obs.background_origins, self.obs.background_directions
+        if BO is None or o.lambda_free_space <= 0:
+            BO = BU = np.zeros((0, 3))
         self._fs_index = sel
-        self._fs_O = np.ascontiguousarray(V[sel]) if sel.size else np.zeros((0, 3))
-        self._fs_U = np.ascontiguousarray(D / np.maximum(L, 1e-12)[:, None])
-        self._fs_length = L - o.free_space_margin
+        self._fs_O = np.ascontiguousarray(np.concatenate([V[sel] if sel.size else np.zeros((0, 3)), BO]))
+        self._fs_U = np.ascontiguousarray(np.concatenate([D / np.maximum(L, 1e-12)[:, None], BU]))
+        self._fs_length = np.concatenate([L - o.free_space_margin, np.full(len(BO), BACKGROUND_RAY_LENGTH)])
+        self._fs_kind = np.concatenate([np.zeros(sel.size, np.int64), np.ones(len(BO), np.int64)])
 
     def _geometry(self, x):
         fr = frames(self.model, x, self.layout)
@@ -257,11 +274,14 @@ class Problem:
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
                       R["dist"],
                       R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
-        if self._fs_index.size and rows_p is None:
+        if self._fs_O.shape[0] and rows_p is None:
             F = self._fs
-            free_space_pass(self._fs_O, self._fs_U, self._fs_length, P["assign"][self._fs_index], geo, dofg,
+            n_background = self._fs_O.shape[0] - self._fs_index.size
+            own = np.concatenate([P["assign"][self._fs_index], np.full(n_background, -2, np.int64)])
+            free_space_pass(self._fs_O, self._fs_U, self._fs_length, own, self._fs_kind, geo, dofg,
                             self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
-                            sphere, segment, self.part_scale, self._fs_unit(), want, F["assign"], F["t"],
+                            sphere, segment, self.part_scale, self._skin_gradient, self.mode, want,
+                            F["assign"], F["t"],
                             F["resid"],
                             F["weight"], F["geo"], self._Hf, self._gf, sf)
         self._sf = sf
@@ -295,12 +315,6 @@ class Problem:
     def robust_scales(self, x):
         """Per part: sigma * skin_gradients (so r / scale ~ distance to the skin / sigma)."""
         return self.options.robust_sigma * self.skin_gradients(x)
-
-    def _fs_unit(self):
-        """Free-space rows in metres (coarse stages) or Eq. 15's field units."""
-        if self.mode == 1:
-            return np.ones(self.model.n_parts)
-        return self._skin_gradient
 
     def start(self, x):
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""

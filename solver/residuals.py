@@ -520,20 +520,27 @@ def _segment_entry(Rw, cw, lw, part_prims, lo, hi, O, U, t_max, coef):
 
 
 @njit(cache=True, nogil=True)
-def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, sphere,
-                    segment, part_scale, unit, want, assign, tray, resid, weight, geo_dist, H, g, stats):
+def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw,
+                    sphere, segment, part_scale, skin_gradient, mode, want, assign, tray, resid, weight,
+                    geo_dist, H, g, stats):
     """Free space in front of the observed surface (beyond the paper, cf. §4 and the
     free-space terms of depth trackers): a stereo point X seen from camera centre O means the
     segment O -> X (shortened by a margin: `length`) crosses no skin.  For each such segment
     the body part (other than `own`, the point's own part) whose field peaks highest on it is
     found; where the peak exceeds the skin (f > 1/2) the part's skin lies in front of the
     observed surface, by d = length - t_e along the ray, t_e where the ray enters that skin
-    (f = 1/2): the row is r = unit[bp] d (unit = 1 in the metric coarse stages, the part's
-    skin gradient in the field units of Eq. 15), with dt_e/dS = -(df/dS) / (grad f . U) at
-    the entry point (implicit function theorem).  It pushes the part back along the ray, behind the observed
+    (f = 1/2): the row is r = d in the metric coarse stages (mode 1) and r = k_bp d in the
+    field units of Eq. 15 (mode 0; k_bp = skin_gradient[bp], the part's field gradient at
+    its skin), with dt_e/dS = -(df/dS) / (grad f . U) at the entry point (implicit function
+    theorem).  It pushes the part back along the ray, behind the observed
     surface, even where a segment passes through a limb's core (where grad f vanishes).
     No violation: r = 0 (a one-sided term).  With segment=False the previous part
-    (`assign`) is kept."""
+    (`assign`) is kept.
+
+    kind 1 segments are rays through background pixels (capture.silhouette.background_rays,
+    own = -2: no part excluded): the whole ray is free, so the part is pushed sideways, out
+    of the ray, with Eq. 16's row at the field's peak X* on the ray: r = f(X*) - 1/2 (mode 0),
+    (f(X*) - 1/2) / k_bp in metres (mode 1)."""
     n_prims = geo.shape[0]
     maxp = 1
     for bp in range(n_parts):
@@ -548,7 +555,7 @@ def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, sh
     no_rows = np.zeros((0, 1))
     for o in range(O.shape[0]):
         L = length[o]
-        if own[o] < 0:  # a rejected point (background, blunder) says nothing about free space
+        if own[o] == -1:  # a rejected point (background, blunder) says nothing about free space
             assign[o] = -1
             resid[o] = 0.0
             weight[o] = 0.0
@@ -585,6 +592,19 @@ def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, sh
             geo_dist[o] = 0.0
             continue
         tray[o] = best_t
+        k_bp = skin_gradient[best_bp]
+        if kind[o] == 1:
+            X0, X1, X2 = O[o, 0] + best_t * U[o, 0], O[o, 1] + best_t * U[o, 1], O[o, 2] + best_t * U[o, 2]
+            r, gn = observation_row(X0, X1, X2, best_bp, geo, dofg, terms, idx, n_parts, n_prims, radii,
+                                    shape, work, maxp, want, 0)
+            if mode == 1:
+                r /= k_bp
+                if want:
+                    for c in range(idx[o_nact + best_bp]):
+                        work[oJ + c] /= k_bp
+            _finish(o, best_bp, r, gn, part_scale, want, False, work, oJ, idx[o_nact + best_bp], resid,
+                    weight, geo_dist, H, g, stats, no_rows)
+            continue
         if _part_field(Rw, cw, lw, part_prims, idx[best_bp], idx[best_bp + 1], O[o, 0], O[o, 1], O[o, 2],
                        y) >= 0.5:
             te = 0.0  # the camera itself is inside the part: nothing sensible to push along
@@ -608,9 +628,10 @@ def free_space_pass(O, U, length, own, geo, dofg, terms, idx, n_parts, radii, sh
             weight[o] = 0.0
             geo_dist[o] = 0.0
             continue
-        r = unit[best_bp] * (L - te)
+        unit = k_bp if mode == 0 else 1.0
+        r = unit * (L - te)
         if want:
             for c in range(idx[o_nact + best_bp]):  # dr/dS = unit * (df/dS) / (grad f . U)
-                work[oJ + c] *= unit[best_bp] / along
+                work[oJ + c] *= unit / along
         _finish(o, best_bp, r, gn, part_scale, want, False, work, oJ, idx[o_nact + best_bp], resid, weight,
                 geo_dist, H, g, stats, no_rows)

@@ -120,3 +120,33 @@ def test_no_bias_when_the_model_is_right(tracking_model, known, perturbed):
     print(f"named-joint error (mm) without / with free space: mean {mm[0.0].mean():.1f} / "
           f"{mm[1.0].mean():.1f}, max {mm[0.0].max():.1f} / {mm[1.0].max():.1f}")
     assert errors[1.0].mean() <= errors[0.0].mean() + 0.002
+
+
+@pytest.mark.parametrize("mode", [0, 1])
+def test_background_ray_gradient(tracking_model, known, mode):
+    """Rays through background pixels (kind 1 segments): analytic gradient = central differences,
+    in the Eq. 15 stage (mode 0) and the metric coarse stages (mode 1)."""
+    from metaball_mocap.solver.kinematics import frames
+
+    rng = np.random.default_rng(0)
+    points = synthetic.surface_points(tracking_model, known, 800, rng)
+    targets = frames(tracking_model, known).prim_c[rng.integers(0, tracking_model.n_primitives, 200)]
+    targets = targets + rng.normal(0, 0.03, (200, 3))
+    U = targets - CAMERA
+    obs = make_observations(points, background_origins=np.repeat(CAMERA[None], 200, axis=0),
+                            background_directions=U)
+    problem = Problem(tracking_model, obs, "pose", Options())
+    problem.mode = mode
+    problem.start(known)
+    ev = problem.evaluate(known)
+    assert ev.free_space_counts.sum() > 50  # rays that cross the skin
+    h, worst = 1e-6, 0.0
+    for c, i in enumerate(problem.free):
+        xp, xm = known.copy(), known.copy()
+        xp[i] += h
+        xm[i] -= h
+        problem.evaluate(known)
+        fd = (problem.evaluate(xp, want=False, segment=False).cost
+              - problem.evaluate(xm, want=False, segment=False).cost) / (2 * h)
+        worst = max(worst, abs(fd - ev.g[c]) / np.abs(ev.g).max())
+    assert worst < 1e-5
