@@ -6,6 +6,11 @@ Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, 
 the detailed (~230-primitive) body with perturbed proportions as the truth.  Per sequence: MPJPE over the 12
 limb joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, lost
 frames and stage timings; for tracking alone and after the fit.
+
+Automatic initialisation (no init.json, pipeline.automatic_state): on every sequence, from
+several start frames, the state it finds for the start frame is scored against the truth
+(mean error of the 12 limb joints, and the facing direction); a trial succeeds when the
+error is below AUTO_INIT_MAX_ERROR and the facing within AUTO_INIT_MAX_FACING.
 """
 
 import contextlib
@@ -27,6 +32,9 @@ SEQUENCES = {
     "arms": dict(motion="arms", frames=(0, 30)),
     "fast": dict(motion="fast", frames=(0, 24)),
 }
+AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
+AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame
+AUTO_INIT_MAX_FACING = 45.0           # degrees between the found and the true facing direction
 BONES = ("upper_arm_length", "lower_arm_length", "thigh_length", "shin_length", "shoulder_width", "hip_width")
 
 
@@ -79,6 +87,53 @@ def bone_errors(result, truth_body):
     return {b: abs(x[layout.index(f"skeleton.{b}")] / truth[b] - 1) for b in BONES if b in truth}
 
 
+def truth_joints(folder):
+    """{frame index: [16, 3]} and the joint names of a sequence's ground truth."""
+    with open(os.path.join(folder, "ground_truth", "joints3d.json"), encoding="utf-8") as f:
+        data = json.load(f)
+    return {int(fr["index"]): np.asarray(fr["joints"], float) for fr in data["frames"]}, data["joint_names"]
+
+
+def forward_direction(joints, names):
+    """Horizontal forward direction from named joints: the body's left (l_hip - r_hip) x up
+    (the model faces -Y with its left along +X: X x Z = -Y)."""
+    left = joints[names.index("l_hip")] - joints[names.index("r_hip")]
+    f = np.cross(left, [0.0, 0.0, 1.0])[:2]
+    return f / max(np.linalg.norm(f), 1e-12)
+
+
+def initialisation_error(model, x, truth, names):
+    """(mean limb-joint error m, facing error degrees) of state x against truth joints [16, 3]."""
+    from ..solver.kinematics import named_joint_positions
+
+    J = named_joint_positions(model, x)
+    own = list(model.named_joint_names)
+    ip, it = [own.index(j) for j in accuracy.LIMB_JOINTS], [names.index(j) for j in accuracy.LIMB_JOINTS]
+    error = float(np.linalg.norm(J[ip] - truth[it], axis=1).mean())
+    cos = float(np.clip(forward_direction(J, own) @ forward_direction(truth, names), -1.0, 1.0))
+    return error, float(np.degrees(np.arccos(cos)))
+
+
+def auto_init_trials(result, folder, starts=AUTO_INIT_STARTS):
+    """Automatic initialisation from each start frame of a pipeline result's observations."""
+    truth, names = truth_joints(folder)
+    trials = []
+    for k in starts:
+        if k + 2 > len(result.frames):
+            continue
+        t = time.perf_counter()
+        x = pipeline.automatic_state(result.tracking_model, result.observations[k:])
+        error, facing = initialisation_error(result.tracking_model, x, truth[result.frames[k]], names)
+        trials.append({
+            "frame": int(result.frames[k]),
+            "limb_error_mm": 1000 * error,
+            "facing_error_deg": facing,
+            "succeeded": bool(error < AUTO_INIT_MAX_ERROR and facing < AUTO_INIT_MAX_FACING),
+            "seconds": time.perf_counter() - t,
+        })
+    return trials
+
+
 def evaluate(folder):
     """Scores of tracking alone and after the fit, from one run of the pipeline."""
     import dataclasses
@@ -109,6 +164,7 @@ def evaluate(folder):
         }
     out["timings"] = {k: round(v, 3) for k, v in fitted.timings.items()}
     out["seconds"] = seconds
+    out["auto_init"] = auto_init_trials(fitted, folder)
     return out
 
 
@@ -127,4 +183,14 @@ def run(quick=False):
     results["summary"]["mean_mpjpe_mm_fitted"] = float(
         np.mean([v["mpjpe_mm_fitted"] for v in results["summary"].values()])
     )
+    trials = [dict(t, sequence=name) for name in SEQUENCES if name in results
+              for t in results[name]["auto_init"]]
+    results["auto_init"] = {
+        "trials": len(trials),
+        "succeeded": sum(t["succeeded"] for t in trials),
+        "rate": sum(t["succeeded"] for t in trials) / max(len(trials), 1),
+        "criteria": {"limb_error_mm_below": 1000 * AUTO_INIT_MAX_ERROR,
+                     "facing_error_deg_below": AUTO_INIT_MAX_FACING},
+        "failed": [t for t in trials if not t["succeeded"]],
+    }
     return results

@@ -69,3 +69,18 @@ def test_cli_track_writes_results_and_reports_bad_input(tmp_path):
     bad = subprocess.run([mocap, "track", str(tmp_path / "nowhere"), "--out", str(tmp_path / "p"), "--quiet"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "nowhere" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_automatic_initialisation_finds_an_upright_subject_on_the_demo():
+    """No init.json: the automatic initialisation (orientation and scale from the point
+    cloud, facing from the first frames) puts frame 0's limb joints within 10 cm of the
+    truth, facing the right way (the criteria of ./mocap bench accuracy's auto_init)."""
+    from metaball_mocap.bench import accuracy_bench
+
+    result = pipeline.run(DEMO, pipeline.Options(frames="0:6", init_file="auto", fit=False))
+    assert result.initialisation["method"] == "automatic"
+    truth, names = accuracy_bench.truth_joints(DEMO)
+    state = result.tracks[0].state
+    error, facing = accuracy_bench.initialisation_error(result.tracking_model, state, truth[0], names)
+    assert error < accuracy_bench.AUTO_INIT_MAX_ERROR, error
+    assert facing < accuracy_bench.AUTO_INIT_MAX_FACING, facing
