@@ -53,6 +53,7 @@ class Params:
     floor_margin: float = 0.03         # metres above the floor that still count as floor
     erode: int = 1                     # pixels trimmed off the mask edge before taking stereo points
     working_scale: float = None        # resize every camera by this (sequence.open reads it); None: 1
+    depth_cameras: bool = True         # use SEQ/depth/<cam> as depth-camera (RGB-D) points
     seed: int = 0
 
     @classmethod
@@ -174,7 +175,10 @@ class Extractor:
                 far = np.inf
             self.pairs.append(stereo.rectify_pair(rig[a], rig[b], (near, far), params.block_size,
                                                   volume=None if params.depth_range else params.volume))
-        self.sources = [p.name for p in self.pairs] + [f"depth:{cam}" for cam in seq.depths]
+        # depth cameras (SEQ/depth/<cam>): RGB-D input, unless depth_cameras is off (e.g. the
+        # depth maps of a synthetic sequence are its ground truth)
+        self.depth_cameras = list(seq.depths) if params.depth_cameras else []
+        self.sources = [p.name for p in self.pairs] + [f"depth:{cam}" for cam in self.depth_cameras]
         self.background_disparity, background_points = self._background_stereo()
         self.floor = self._floor(background_points)
         self._pixels = {}
@@ -234,7 +238,7 @@ class Extractor:
 
     def frame(self, i):
         seq, params = self.seq, self.params
-        used = {c.name for p in self.pairs for c in (p.left, p.right)} | set(seq.depths)
+        used = {c.name for p in self.pairs for c in (p.left, p.right)} | set(self.depth_cameras)
         present = set(seq.available(i))
         missing = [cam for cam in seq.cameras if cam not in present]
         images, masks = {}, {}
@@ -250,7 +254,7 @@ class Extractor:
                                                masks[pair.left.name], masks[pair.right.name]))
             else:
                 parts.append(empty)
-        for cam in seq.depths:
+        for cam in self.depth_cameras:
             parts.append(self._depth_points(cam, i, images[cam], masks[cam]) if cam in present else empty)
         points = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 3))
         colours = np.concatenate([p[1] for p in parts]) if parts else np.zeros((0, 3), np.uint8)
@@ -276,7 +280,7 @@ class Extractor:
             flags.append("no_points")
         if not rays:
             flags.append("no_silhouettes")
-        if not self.pairs and not seq.depths:
+        if not self.pairs and not self.depth_cameras:
             flags.append("no_stereo_pairs")
         if not self.backgrounds and not seq.masks:
             flags.append("no_background_model")

@@ -35,3 +35,24 @@ def test_background_rays_go_through_their_pixels():
     X = rays.origins + 2.5 * rays.directions
     uv = camera.project(X)
     assert np.abs(uv - rays.pixels).max() < 1e-6
+
+
+def test_depth_cameras_can_be_switched_off(tmp_path):
+    """depth_cameras = false: SEQ/depth is not used as input (a synthetic sequence's truth)."""
+    import cv2
+
+    from metaball_mocap.capture import calibration, observations, sequence
+
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    rig = calibration.Rig([make_camera("cam", (320, 240), K, np.zeros(5), np.eye(3), np.zeros(3))])
+    calibration.save(rig, tmp_path / "calibration.toml")
+    for kind, image in (("images", np.full((240, 320, 3), 128, np.uint8)), ("masks", _mask() * np.uint8(255)),
+                        ("depth", np.where(_mask(), 2500, 0).astype(np.uint16))):
+        (tmp_path / kind / "cam").mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / kind / "cam" / "000000.png"), image)
+    seq = sequence.open(tmp_path, min_cameras=1)
+    with_depth = observations.frame_observations(seq, 0, observations.Params(), cache=False)
+    without = observations.frame_observations(seq, 0, observations.Params(depth_cameras=False), cache=False)
+    assert len(with_depth.points) > 100 and with_depth.sources == ["depth:cam"]
+    assert len(without.points) == 0 and without.sources == []
+    assert len(without.rays["cam"]) > 0 and len(without.background_rays["cam"]) > 0
