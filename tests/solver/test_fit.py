@@ -131,3 +131,17 @@ def test_transfer_state_keeps_pose_and_skeleton_between_levels_of_detail():
     assert y[ls.index("skeleton.thigh_length")] == x[lt.index("skeleton.thigh_length")]
     np.testing.assert_allclose(kinematics.named_joint_positions(shape, y),
                                kinematics.named_joint_positions(tracking, x), atol=1e-9)
+
+
+def test_smoothness_is_balanced_against_the_data_so_a_fast_motion_is_not_flattened(sequence):
+    """The fixture moves fast (0.9 rad of phase per frame): unit-weight smoothness, relative
+    to the data's curvature alone, outweighs the data ~10^4 to 1 at the start and drags every
+    pose off its points (measured: 31 -> 96 mm); balanced at the start like Eq. 13's type
+    coefficients it smooths without losing the poses (31 -> 23 mm)."""
+    model, layout, truth, observations, start = sequence
+    opts = dict(max_iterations=25, velocity=0.5, acceleration=0.5)
+    balanced = fit.fit_sequence(model, observations, start, fit.FitOptions(**opts))
+    raw = fit.fit_sequence(model, observations, start, fit.FitOptions(balance_smoothness=False, **opts))
+    assert balanced.smoothness_factor < 0.01
+    assert mpjpe(model, balanced.states, truth) < mpjpe(model, start, truth)
+    assert mpjpe(model, balanced.states, truth) < 0.5 * mpjpe(model, raw.states, truth)
