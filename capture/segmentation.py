@@ -147,7 +147,7 @@ def reject_unexplained(mask, prior, min_overlap=0.3, connectivity=8):
 
 
 def refine_with_prior(image, prior, candidate=None, erode=0.02, dilate=0.04, band=0.12, iterations=4,
-                      min_overlap=0.3):
+                      min_overlap=0.3, grow=True):
     """Segment the person in `image` (BGR uint8) from a prior mask (bool (H, W): the body model
     projected into this camera) with cv2.grabCut; returns a bool mask.
 
@@ -158,7 +158,8 @@ def refine_with_prior(image, prior, candidate=None, erode=0.02, dilate=0.04, ban
     foreground; probable background = the rest within `band`
     of the prior, except what is farther than `dilate` and like the background (definite
     background, as is everything farther than `band`).  GrabCut runs on the band's bounding box.
-    Components overlapping the prior by less than `min_overlap` are dropped."""
+    Components overlapping the prior by less than `min_overlap` are dropped.  `grow=False`:
+    only the prior itself is probable foreground (the dilated ring stays probable background)."""
     prior = np.asarray(prior, bool)
     h, w = prior.shape
     if image.shape[:2] != (h, w):
@@ -181,7 +182,7 @@ def refine_with_prior(image, prior, candidate=None, erode=0.02, dilate=0.04, ban
         gc[core] = cv2.GC_FGD
     else:
         gc[near & ~grown & ~candidate] = cv2.GC_BGD       # beyond the prior's reach and like the background
-        gc[(grown & candidate) | prior] = cv2.GC_PR_FGD
+        gc[(grown & candidate) | prior if grow else prior] = cv2.GC_PR_FGD
         gc[core & candidate] = cv2.GC_FGD
     v, u = np.nonzero(near)
     pad = 4
