@@ -290,7 +290,7 @@ def run(sequence_dir, options=None, progress=None):
             f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
         )
     # from the initialised frame forwards, then backwards to the first frame
-    forward = track.track(tracking_model, pairs[at:], start, progress=stage("track"))
+    forward = track.track(tracking_model, pairs[at:], start, progress=stage("track"), start_frame=True)
     backward = track.track(tracking_model, pairs[:at][::-1], start) if at else []
     tracks = backward[::-1] + forward
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)

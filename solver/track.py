@@ -118,8 +118,12 @@ def frame_score(result, reject_distance):
 class Tracker:
     """Step-wise tracker of one sequence (pose parameters only)."""
 
-    def __init__(self, model, start_state, options=None):
+    def __init__(self, model, start_state, options=None, start_frame=False):
+        """start_frame: `start_state` estimates the first frame to be tracked itself (an
+        initialisation of that frame), not the frame before it; it then leaves the history
+        once that frame is tracked, so it adds no false velocity to the prediction."""
         self.model = model
+        self.start_frame = start_frame
         self.layout = StateLayout(model)
         self.options = options or TrackOptions()
         self.pose = self.layout.select("pose")
@@ -244,6 +248,8 @@ class Tracker:
                            n_rays=n_rays, seconds=time.perf_counter() - t0,
                            held=[self.layout.names[k] for k in best.get("held", [])])
         if status != LOST:
+            if self.start_frame:  # the initialisation was of this very frame
+                self.history, self.start_frame = [], False
             self.history = (self.history + [best["x"]])[-max(self.options.history, 2):]
             self.inlier_ratios.append(best["ratio"])
             self.distances.append(best["distance"])
@@ -251,12 +257,13 @@ class Tracker:
         return track
 
 
-def track(model, frames, start_state, options=None, progress=None):
-    """Track `frames`, a list of (index, solver Observations or None), from `start_state`.
+def track(model, frames, start_state, options=None, progress=None, start_frame=False):
+    """Track `frames`, a list of (index, solver Observations or None), from `start_state`
+    (with start_frame, an estimate of the first of those frames; else of the frame before).
 
     Returns the list of FrameTrack.  If `progress` raises `Cancelled`, the exception carries
     the frames tracked so far in `err.results` (nothing computed is lost)."""
-    tracker = Tracker(model, start_state, options)
+    tracker = Tracker(model, start_state, options, start_frame)
     results = []
     for k, (index, observations) in enumerate(frames):
         try:

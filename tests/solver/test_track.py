@@ -136,3 +136,18 @@ def test_a_jump_beyond_the_prediction_is_followed_by_recentring(model):
     assert results[6].start == "recentred"
     assert max(errors) < 0.02
     assert all(r.status == track.TRACKED for r in results)
+
+
+def test_an_initialisation_of_the_first_frame_leaves_the_history(model):
+    """start_frame: the start state estimates frame 0 itself, so it must not make a velocity
+    with frame 0's result (the prediction of frame 1 is frame 0's state, not an extrapolation)."""
+    rng = np.random.default_rng(4)
+    truth = walk(model, 3)
+    init = truth[0].copy()
+    init[:3] += 0.05  # a rough initialisation, 5 cm off
+    tracker = track.Tracker(model, init, start_frame=True)
+    first = tracker.step(0, observations(model, truth[0], rng))
+    np.testing.assert_array_equal(tracker.predicted(), first.state)
+    legacy = track.Tracker(model, init)
+    legacy.step(0, observations(model, truth[0], rng))
+    assert not np.allclose(legacy.predicted(), legacy.state)  # init -> frame 0 made a velocity
