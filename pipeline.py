@@ -52,8 +52,9 @@ class Options:
     # against the data, so a fast motion gets proportionally less: solver/fit.py)
     smoothness: float = 0.5
     # relative weight keeping the body near its start: the 24-30 frames of the accuracy bench
-    # determine the bone lengths poorly (fitted bones within 3 % at 1.0, up to 5 % at 0.3)
-    body_prior: float = 1.0
+    # determine the bone lengths poorly (measured, max bone error walk/arms/fast: 0.3 ->
+    # 2.9/4.5/5.1 %, 1.0 -> 2.4/3.4/1.9 %, 3.0 -> 2.6/2.9/2.2 % and the lowest MPJPE)
+    body_prior: float = 3.0
 
 
 @dataclass
