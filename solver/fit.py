@@ -17,8 +17,11 @@ Beyond the paper (optional; weights are relative to the data's own curvature, so
 means "as stiff as the data on average"):
 - temporal smoothness of the pose: velocity ||x_{f+1} - x_f||^2 and acceleration
   ||x_{f-1} - 2 x_f + x_{f+1}||^2 terms.  They couple neighbouring frames, so the pose part
-  becomes block-tridiagonal (over pairs of frames when accelerations are used) and is
-  eliminated with a block Thomas recursion; still linear in F.
+  becomes block-banded (f with f + 1 and f + 2) and is eliminated by a block Cholesky
+  (numba, one thread); still linear in F.  Like Eq. 13's type coefficients, the temporal
+  terms are balanced at the start: with unit weights they weigh at most as much as the
+  data there, so a fast motion (large accelerations at the frame rate) is smoothed
+  proportionally less instead of being flattened (balance_smoothness).
 - joint-limit priors: a quadratic penalty inside a margin next to each joint limit;
 - floor contact: ankles may not sink below their standing height over the floor plane,
   an ankle within contact_height of it stands on it, and an ankle that is on the floor in
@@ -26,6 +29,12 @@ means "as stiff as the data on average"):
 - "most informative frames" (§4): the shared parameters are estimated from the k frames
   whose data constrain them best (greedy D-optimal choice on each frame's Schur-reduced
   information about s); the other frames only refine their pose.
+
+The LM loop is lm.py's: a trial step is judged with the current segmentation (§3.6) and
+weights (§3.7), which are recomputed once it is accepted (resegment_trial: one evaluation
+per iteration instead, the trial segmented at its own state); the per-frame Problems are
+built once.  Finally a frame whose data cost rose by more than frame_fallback gets its
+start pose back if that explains its data better.
 """
 
 from dataclasses import dataclass, field
