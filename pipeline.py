@@ -55,6 +55,12 @@ class Options:
     # determine the bone lengths poorly (measured, max bone error walk/arms/fast: 0.3 ->
     # 2.9/4.5/5.1 %, 1.0 -> 2.4/3.4/1.9 %, 3.0 -> 2.6/2.9/2.2 % and the lowest MPJPE)
     body_prior: float = 3.0
+    # silhouettes refined by the body model (issue 9): for cameras with neither given masks
+    # nor a clean plate, the tracked model projected into each frame seeds GrabCut over a
+    # median background that excludes it (capture.segmentation), blobs no body explains
+    # (other people, shadows) are dropped, and the sequence is tracked again on the refined
+    # observations.  "auto": when such a camera exists; "on"; "off"
+    refine_silhouettes: str = "auto"
 
 
 @dataclass
@@ -253,7 +259,7 @@ def run(sequence_dir, options=None, progress=None):
     """Track (and fit) a sequence folder; returns a Result (nothing written)."""
     from .capture import observations as capture_observations
     from .capture import sequence
-    from .solver import body, fit, track
+    from .solver import body, fit
 
     o = options or Options()
     timings, warnings = {}, []
@@ -262,9 +268,9 @@ def run(sequence_dir, options=None, progress=None):
     frames = frame_range(o.frames, seq.n_frames)
     stage = _stages(
         progress,
-        {"capture": 0.45, "track": 0.25, "fit": 0.30}
+        {"capture": 0.40, "track": 0.25, "refine": 0.1, "fit": 0.25}
         if o.fit
-        else {"capture": 0.6, "track": 0.4, "fit": 0.0},
+        else {"capture": 0.55, "track": 0.35, "refine": 0.1, "fit": 0.0},
     )
     params = capture_observations.params_for(seq)
     captured = list(
@@ -290,11 +296,23 @@ def run(sequence_dir, options=None, progress=None):
             f"{init_path}: the initialisation is of frame {init_info['frame']}, outside the "
             f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
         )
-    # from the initialised frame forwards, then backwards to the first frame
-    forward = track.track(tracking_model, pairs[at:], start, progress=stage("track"), start_frame=True)
-    backward = track.track(tracking_model, pairs[:at][::-1], start) if at else []
-    tracks = backward[::-1] + forward
+    refine = refined_cameras(seq, o.refine_silhouettes)
+    if refine:  # every frame's silhouettes refined from the predicted body, then tracked
+        tracks, observations = _track_refining(seq, frames, params, tracking_model, start, at, refine,
+                                               stage("track"))
+    else:
+        tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"))
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
+    if refine:  # again with the tracked body, over a median background that excludes it
+        t_refine = time.perf_counter()
+        masks = refined_masks(seq, frames, tracking_model, [t.state for t in tracks], refine,
+                              stage("refine"))
+        captured = [capture_observations.frame_observations(seq, i, params, masks=m)
+                    for i, m in zip(frames, masks, strict=True)]
+        observations = [solver_observations(c, seq.rig) for c in captured]
+        pairs = list(zip(frames, observations, strict=True))
+        tracks = _track_sequence(tracking_model, pairs, start, at, None)
+        timings["refine_s"] = time.perf_counter() - t_refine
     result = Result(
         sequence=str(sequence_dir),
         frames=frames,
@@ -327,6 +345,80 @@ def run(sequence_dir, options=None, progress=None):
         timings["fitting_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t0
     return result
+
+
+def _track_sequence(model, pairs, start, at, progress):
+    """From the initialised frame `at` forwards, then backwards to the first frame."""
+    from .solver import track
+
+    forward = track.track(model, pairs[at:], start, progress=progress, start_frame=True)
+    backward = track.track(model, pairs[:at][::-1], start) if at else []
+    return backward[::-1] + forward
+
+
+def _track_refining(seq, frames, params, model, start, at, cameras, progress):
+    """Track with model-driven silhouettes: at each frame the predicted body, projected into
+    each camera of `cameras`, seeds capture.segmentation.refine_with_prior (GrabCut; blobs no
+    body explains are dropped); the frame's observations come from those masks.  Returns
+    (tracks, solver observations) in frame order."""
+    from .capture import observations as capture_observations
+    from .capture import segmentation
+    from .overlay import model_mask
+    from .progress import call
+    from .solver import track
+
+    done = {}
+
+    def run(order, tracker, offset):
+        for k, i in enumerate(order):
+            call(progress, (offset + k) / max(len(frames), 1), f"frame {i}")
+            predicted = tracker.predicted()
+            masks = {cam: segmentation.refine_with_prior(seq.image(cam, i),
+                                                         model_mask(model, predicted, seq.rig[cam]) > 0)
+                     for cam in cameras if seq.has_frame(cam, i)}
+            obs = solver_observations(capture_observations.frame_observations(seq, i, params, masks=masks),
+                                      seq.rig)
+            done[i] = (tracker.step(i, obs), obs)
+
+    run(frames[at:], track.Tracker(model, start, start_frame=True), 0)
+    if at:
+        run(frames[:at][::-1], track.Tracker(model, start), len(frames) - at)
+    call(progress, 1.0, f"{len(frames)} frames")
+    return [done[i][0] for i in frames], [done[i][1] for i in frames]
+
+
+def refined_cameras(seq, mode):
+    """Cameras whose silhouettes the body model refines (Options.refine_silhouettes)."""
+    if mode == "off":
+        return []
+    if mode == "on":
+        return list(seq.cameras)
+    if mode != "auto":
+        raise InputError(f"refine_silhouettes = {mode!r}: expected 'auto', 'on' or 'off'")
+    return [cam for cam in seq.cameras if cam not in seq.masks and cam not in seq.backgrounds]
+
+
+def refined_masks(seq, frames, model, states, cameras, progress=None):
+    """Per frame {camera: bool mask}: capture.segmentation.model_refined_masks seeded by the
+    model at `states` projected into each camera (overlay.model_mask)."""
+    from .capture import segmentation
+    from .overlay import model_mask
+    from .progress import call
+
+    out = [{} for _ in frames]
+    for k, cam in enumerate(cameras):
+        call(progress, k / max(len(cameras), 1), f"silhouettes of {cam}")
+        camera = seq.rig[cam]
+        have = [j for j, i in enumerate(frames) if seq.has_frame(cam, i)]
+        if not have:
+            continue
+        images = [seq.image(cam, frames[j]) for j in have]
+        priors = [model_mask(model, states[j], camera) > 0 for j in have]
+        masks, _ = segmentation.model_refined_masks(images, priors)
+        for j, m in zip(have, masks, strict=True):
+            out[j][cam] = m
+    call(progress, 1.0, "silhouettes refined")
+    return out
 
 
 def _stages(progress, weights):

@@ -236,16 +236,20 @@ class Extractor:
                                               shadows=self.params.shadows)
         return mask
 
-    def frame(self, i):
+    def frame(self, i, masks=None):
+        """Observations of frame i; `masks` ({camera: bool mask}) override the person masks."""
         seq, params = self.seq, self.params
+        masks_given = masks or {}
         used = {c.name for p in self.pairs for c in (p.left, p.right)} | set(self.depth_cameras)
         present = set(seq.available(i))
         missing = [cam for cam in seq.cameras if cam not in present]
         images, masks = {}, {}
         for cam in seq.cameras:
-            if cam in present and (cam in used or cam in seq.masks or cam in self.backgrounds):
+            if cam in present and (cam in used or cam in seq.masks or cam in self.backgrounds
+                                   or cam in masks_given):
                 images[cam] = seq.image(cam, i)
-                masks[cam] = self.person_mask(cam, images[cam], i)
+                masks[cam] = (np.asarray(masks_given[cam], bool) if cam in masks_given
+                              else self.person_mask(cam, images[cam], i))
         parts = []             # (points, colours, normals-of-indices function) of each source
         empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), lambda idx: np.zeros((0, 3)))
         for pair in self.pairs:
@@ -467,10 +471,14 @@ def extractor(seq, params):
     return seq._extractors[key]
 
 
-def frame_observations(seq, i, params=None, cache=True, cache_dir=None):
-    """The `Observations` of frame `i` (from the disk cache when the inputs are unchanged)."""
+def frame_observations(seq, i, params=None, cache=True, cache_dir=None, masks=None):
+    """The `Observations` of frame `i` (from the disk cache when the inputs are unchanged).
+    masks: {camera: bool (H, W)} person masks to use instead of the sequence's own or
+    background subtraction (e.g. refined by the body model); such frames are not cached."""
     params = params_for(seq, params)
     seq._check_frame(i)
+    if masks:
+        return extractor(seq, params).frame(i, masks)
     path = None
     if cache:
         path = cache_path(seq, i, params, cache_dir)
