@@ -56,10 +56,11 @@ class Options:
     # 2.9/4.5/5.1 %, 1.0 -> 2.4/3.4/1.9 %, 3.0 -> 2.6/2.9/2.2 % and the lowest MPJPE)
     body_prior: float = 3.0
     # silhouettes refined by the body model (issue 9): for cameras with neither given masks
-    # nor a clean plate, the tracked model projected into each frame seeds GrabCut over a
-    # median background that excludes it (capture.segmentation), blobs no body explains
-    # (other people, shadows) are dropped, and the sequence is tracked again on the refined
-    # observations.  "auto": when such a camera exists; "on"; "off"
+    # nor a clean plate, each frame's predicted body projected into the camera seeds GrabCut
+    # (capture.segmentation.refine_with_prior) and blobs no body explains (other people,
+    # shadows) are dropped; the frame is tracked on those silhouettes.  (A second pass over
+    # a median background that excludes the tracked body was measured worse: 62 vs 27 mm
+    # on the 540x960 ring.)  "auto": when such a camera exists; "on"; "off"
     refine_silhouettes: str = "auto"
 
 
@@ -268,9 +269,9 @@ def run(sequence_dir, options=None, progress=None):
     frames = frame_range(o.frames, seq.n_frames)
     stage = _stages(
         progress,
-        {"capture": 0.40, "track": 0.25, "refine": 0.1, "fit": 0.25}
+        {"capture": 0.45, "track": 0.25, "fit": 0.30}
         if o.fit
-        else {"capture": 0.55, "track": 0.35, "refine": 0.1, "fit": 0.0},
+        else {"capture": 0.6, "track": 0.4, "fit": 0.0},
     )
     params = capture_observations.params_for(seq)
     captured = list(
@@ -298,21 +299,13 @@ def run(sequence_dir, options=None, progress=None):
         )
     refine = refined_cameras(seq, o.refine_silhouettes)
     if refine:  # every frame's silhouettes refined from the predicted body, then tracked
+        t_refine = time.perf_counter()
         tracks, observations = _track_refining(seq, frames, params, tracking_model, start, at, refine,
                                                stage("track"))
+        timings["refine_s"] = time.perf_counter() - t_refine
     else:
         tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"))
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
-    if refine:  # again with the tracked body, over a median background that excludes it
-        t_refine = time.perf_counter()
-        masks = refined_masks(seq, frames, tracking_model, [t.state for t in tracks], refine,
-                              stage("refine"))
-        captured = [capture_observations.frame_observations(seq, i, params, masks=m)
-                    for i, m in zip(frames, masks, strict=True)]
-        observations = [solver_observations(c, seq.rig) for c in captured]
-        pairs = list(zip(frames, observations, strict=True))
-        tracks = _track_sequence(tracking_model, pairs, start, at, None)
-        timings["refine_s"] = time.perf_counter() - t_refine
     result = Result(
         sequence=str(sequence_dir),
         frames=frames,
@@ -362,8 +355,6 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress):
     body explains are dropped); the frame's observations come from those masks.  Returns
     (tracks, solver observations) in frame order."""
     from .capture import observations as capture_observations
-    from .capture import segmentation
-    from .overlay import model_mask
     from .progress import call
     from .solver import track
 
@@ -372,10 +363,7 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress):
     def run(order, tracker, offset):
         for k, i in enumerate(order):
             call(progress, (offset + k) / max(len(frames), 1), f"frame {i}")
-            predicted = tracker.predicted()
-            masks = {cam: segmentation.refine_with_prior(seq.image(cam, i),
-                                                         model_mask(model, predicted, seq.rig[cam]) > 0)
-                     for cam in cameras if seq.has_frame(cam, i)}
+            masks = refined_frame_masks(seq, i, model, tracker.predicted(), cameras)
             obs = solver_observations(capture_observations.frame_observations(seq, i, params, masks=masks),
                                       seq.rig)
             done[i] = (tracker.step(i, obs), obs)
@@ -398,27 +386,15 @@ def refined_cameras(seq, mode):
     return [cam for cam in seq.cameras if cam not in seq.masks and cam not in seq.backgrounds]
 
 
-def refined_masks(seq, frames, model, states, cameras, progress=None):
-    """Per frame {camera: bool mask}: capture.segmentation.model_refined_masks seeded by the
-    model at `states` projected into each camera (overlay.model_mask)."""
+def refined_frame_masks(seq, i, model, state, cameras):
+    """{camera: bool mask} of frame i: the body at `state` projected into each camera
+    (overlay.model_mask) seeds capture.segmentation.refine_with_prior (GrabCut over the
+    image; blobs that the body does not explain, e.g. other people, are dropped)."""
     from .capture import segmentation
     from .overlay import model_mask
-    from .progress import call
 
-    out = [{} for _ in frames]
-    for k, cam in enumerate(cameras):
-        call(progress, k / max(len(cameras), 1), f"silhouettes of {cam}")
-        camera = seq.rig[cam]
-        have = [j for j, i in enumerate(frames) if seq.has_frame(cam, i)]
-        if not have:
-            continue
-        images = [seq.image(cam, frames[j]) for j in have]
-        priors = [model_mask(model, states[j], camera) > 0 for j in have]
-        masks, _ = segmentation.model_refined_masks(images, priors)
-        for j, m in zip(have, masks, strict=True):
-            out[j][cam] = m
-    call(progress, 1.0, "silhouettes refined")
-    return out
+    return {cam: segmentation.refine_with_prior(seq.image(cam, i), model_mask(model, state, seq.rig[cam]) > 0)
+            for cam in cameras if seq.has_frame(cam, i)}
 
 
 def _stages(progress, weights):

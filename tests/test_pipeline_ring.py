@@ -44,14 +44,14 @@ def test_model_refined_silhouettes_track_the_ring(ring_without_masks):
     e_refined, e_plain = _limb_error(refined, bare), _limb_error(plain, bare)
     print(f"limb MPJPE: refined silhouettes {1e3 * e_refined['mpjpe']:.1f} mm, median background only "
           f"{1e3 * e_plain['mpjpe']:.1f} mm")
-    assert e_refined["mpjpe"] < 0.5 * e_plain["mpjpe"]  # measured 18.8 vs 60.3 mm
+    assert e_refined["mpjpe"] < 0.5 * e_plain["mpjpe"]  # measured 19.9 vs 60.3 mm
     assert e_refined["mpjpe"] < 0.03
     # the refined masks against the true ones (the second person is not in them)
-    masks = pipeline.refined_masks(seq, refined.frames, refined.tracking_model, refined.states, seq.cameras)
     truth = sequence.open(full)
-    pairs = list(zip(refined.frames, masks, strict=True))
-    ious = {cam: np.mean([segmentation.iou(m[cam], truth.mask(cam, i)) for i, m in pairs])
+    masks = {i: pipeline.refined_frame_masks(seq, i, refined.tracking_model, x, seq.cameras)
+             for i, x in zip(refined.frames, refined.states, strict=True)}
+    ious = {cam: np.mean([segmentation.iou(masks[i][cam], truth.mask(cam, i)) for i in refined.frames])
             for cam in seq.cameras}
     print("IoU of the refined masks:", {c: round(v, 3) for c, v in ious.items()})
-    # measured 0.74-0.91 at this small size (0.93-0.97 at 540x960, capture/README)
+    # measured 0.86-0.94 at this small size
     assert min(ious.values()) > 0.7 and np.mean(list(ious.values())) > 0.8
