@@ -317,10 +317,24 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
         start[3:n_dof] += np.deg2rad(rng.uniform(-spread, spread, n_dof - 3))
         again = _solve_once(model, observations, start, free, options, None)
         s = fit_score(again, options.score_cap)
-        if again.status != Status.NO_OBSERVATIONS and s < score:
+        better = _better_restart(again, s, best, score, observations.points, options)
+        if again.status != Status.NO_OBSERVATIONS and better:
             again.iterations += best.iterations
             best, score = again, s
     return best
+
+
+def _better_restart(again, s, best, score, points, options):
+    """Does a restart's solution replace the best one?  With the fit-score criterion
+    (restart_tolerance > 0): a lower score.  Else it must explain what the best left
+    unexplained (its unexplained fraction at most half the best's, and lower by half the
+    threshold) -- a lower score alone can come from a wrong pose that suits a wrong body
+    shape better (with a 5 % wrong skeleton 15-25 % of the points stay unexplained)."""
+    if options.restart_tolerance > 0.0:
+        return s < score
+    u_again = unexplained_fraction(again, points, options.reject_distance, options.restart_near)
+    u_best = unexplained_fraction(best, points, options.reject_distance, options.restart_near)
+    return u_again < min(u_best - 0.5 * options.restart_unexplained, 0.5 * u_best)
 
 
 def coarse_observations(observations, n):

@@ -37,6 +37,10 @@ class Options:
     lambda_free_space: float = 1.0
     free_space_margin: float = 0.03  # m
     free_space_rays: int = 1000
+    # background rays: "auto" = only in frames without stereo points (with points, the free
+    # space in front of them suffices, and background rays next to the silhouette fight the
+    # tracking model's coarser shape: demo MPJPE 62 -> 154 mm with them), "on", "off"
+    background_rays: str = "auto"
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13
     reject_distance: float = 0.06  # m: observations farther than this from every part are rejected
@@ -228,7 +232,8 @@ class Problem:
         D = P[sel] - V[sel] if sel.size else np.zeros((0, 3))
         L = np.linalg.norm(D, axis=1)
         BO, BU = self.obs.background_origins, self.obs.background_directions
-        if BO is None or o.lambda_free_space <= 0:
+        use = o.background_rays == "on" or (o.background_rays == "auto" and P.shape[0] == 0)
+        if BO is None or o.lambda_free_space <= 0 or not use:
             BO = BU = np.zeros((0, 3))
         self._fs_index = sel
         self._fs_O = np.ascontiguousarray(np.concatenate([V[sel] if sel.size else np.zeros((0, 3)), BO]))
@@ -342,7 +347,9 @@ class Problem:
         sp, sr = self._run(x, segment, want)
         scp, scr, _, _ = self._scales(sp, sr)
         sf = self._sf
-        scf = np.full(self.model.n_parts, self.coef_points * self.options.lambda_free_space)
+        # free-space rows are field residuals like the points' (the rays' without points)
+        coef = self.coef_points if self.obs.points.shape[0] else self.coef_rays
+        scf = np.full(self.model.n_parts, coef * self.options.lambda_free_space)
         nf = self.n_free
         H, g = np.zeros((nf, nf)), np.zeros(nf)
         t = self.terms

@@ -125,7 +125,8 @@ def test_no_bias_when_the_model_is_right(tracking_model, known, perturbed):
 @pytest.mark.parametrize("mode", [0, 1])
 def test_background_ray_gradient(tracking_model, known, mode):
     """Rays through background pixels (kind 1 segments): analytic gradient = central differences,
-    in the Eq. 15 stage (mode 0) and the metric coarse stages (mode 1)."""
+    in the Eq. 15 stage (mode 0) and the metric coarse stages (mode 1); with points, background
+    rays are used only when asked for (Options.background_rays)."""
     from metaball_mocap.solver.kinematics import frames
 
     rng = np.random.default_rng(0)
@@ -135,11 +136,14 @@ def test_background_ray_gradient(tracking_model, known, mode):
     U = targets - CAMERA
     obs = make_observations(points, background_origins=np.repeat(CAMERA[None], 200, axis=0),
                             background_directions=U)
-    problem = Problem(tracking_model, obs, "pose", Options())
+    problem = Problem(tracking_model, obs, "pose", Options(background_rays="on"))
     problem.mode = mode
     problem.start(known)
     ev = problem.evaluate(known)
     assert ev.free_space_counts.sum() > 50  # rays that cross the skin
+    auto = Problem(tracking_model, obs, "pose", Options())
+    auto.start(known)
+    assert auto.evaluate(known).free_space_counts.sum() == 0
     h, worst = 1e-6, 0.0
     for c, i in enumerate(problem.free):
         xp, xm = known.copy(), known.copy()
