@@ -7,6 +7,7 @@ out_dir)` writes joints3d.json, body.json, motion.npz, report.json and the overl
 `progress(fraction, message)`, which may raise `Cancelled`; nothing is written then.
 """
 
+import dataclasses
 import json
 import os
 import platform
@@ -62,6 +63,8 @@ class Options:
     # a median background that excludes the tracked body was measured worse: 62 vs 27 mm
     # on the 540x960 ring.)  "auto": when such a camera exists; "on"; "off"
     refine_silhouettes: str = "auto"
+    capture: dict = None  # capture parameters overriding SEQ/capture.toml (observations.Params)
+    observations: str = "all"  # "all"; "points" (no silhouettes); "silhouettes" (no stereo points)
 
 
 @dataclass
@@ -113,6 +116,23 @@ def solver_observations(obs, rig=None):
                              else None,
                              background_directions=np.concatenate([r.directions for r in background])
                              if background else None)
+
+
+def only(observations, kinds):
+    """Solver observations restricted to `kinds` ("all", "points": stereo points and their
+    free space, "silhouettes": silhouette and background rays) -- to measure what each
+    observation type is worth (./mocap bench accuracy)."""
+    from .solver.problem import Observations
+
+    none = np.zeros((0, 3))
+    if kinds == "points":
+        return Observations(observations.points, none, none, observations.dropped_points, 0,
+                            observations.point_viewpoints)
+    if kinds == "silhouettes":
+        return Observations(none, observations.ray_origins, observations.ray_directions, 0,
+                            observations.dropped_rays, None, observations.background_origins,
+                            observations.background_directions)
+    return observations
 
 
 def source_camera(source, rig):
@@ -274,11 +294,16 @@ def run(sequence_dir, options=None, progress=None):
         else {"capture": 0.6, "track": 0.4, "fit": 0.0},
     )
     params = capture_observations.params_for(seq)
+    if o.capture:
+        params = capture_observations.Params.from_dict({**dataclasses.asdict(params), **o.capture},
+                                                       "pipeline.Options.capture")
+    if o.observations not in ("all", "points", "silhouettes"):
+        raise InputError(f"observations = {o.observations!r}: expected 'all', 'points' or 'silhouettes'")
     captured = list(
         capture_observations.sequence_observations(seq, frames, params, progress=stage("capture"))
     )
     timings["capture_ms_per_frame"] = 1000 * (time.perf_counter() - t0) / len(frames)
-    observations = [solver_observations(c, seq.rig) for c in captured]
+    observations = [only(solver_observations(c, seq.rig), o.observations) for c in captured]
     for c in captured:
         if c.flags:
             warnings.append(f"frame {c.frame}: {', '.join(c.flags)}")
@@ -301,7 +326,7 @@ def run(sequence_dir, options=None, progress=None):
     if refine:  # every frame's silhouettes refined from the predicted body, then tracked
         t_refine = time.perf_counter()
         tracks, observations = _track_refining(seq, frames, params, tracking_model, start, at, refine,
-                                               stage("track"))
+                                               stage("track"), o.observations)
         timings["refine_s"] = time.perf_counter() - t_refine
     else:
         tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"))
@@ -349,7 +374,7 @@ def _track_sequence(model, pairs, start, at, progress):
     return backward[::-1] + forward
 
 
-def _track_refining(seq, frames, params, model, start, at, cameras, progress):
+def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds="all"):
     """Track with model-driven silhouettes: at each frame the predicted body, projected into
     each camera of `cameras`, seeds capture.segmentation.refine_with_prior (GrabCut; blobs no
     body explains are dropped); the frame's observations come from those masks.  Returns
@@ -364,8 +389,8 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress):
         for k, i in enumerate(order):
             call(progress, (offset + k) / max(len(frames), 1), f"frame {i}")
             masks = refined_frame_masks(seq, i, model, tracker.predicted(), cameras)
-            obs = solver_observations(capture_observations.frame_observations(seq, i, params, masks=masks),
-                                      seq.rig)
+            captured = capture_observations.frame_observations(seq, i, params, masks=masks)
+            obs = only(solver_observations(captured, seq.rig), kinds)
             done[i] = (tracker.step(i, obs), obs)
 
     run(frames[at:], track.Tracker(model, start, start_frame=True), 0)

@@ -2,10 +2,15 @@
 
 Sequences (rendered once by synth/ with Cycles, cached in .cache/bench_sequences keyed by
 their parameters): a walk with crossing legs, upper-body arm motion like the paper's
-Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, two cameras,
-the detailed (~230-primitive) body with perturbed proportions as the truth.  Per sequence: MPJPE over the 12
-limb joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, lost
-frames and stage timings; for tracking alone and after the fit.
+Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, two cameras
+(stereo), and the ring4 rig of issue 9 (16 frames of the walk, 4 portrait 540x960 cameras
+60 deg apart with lens distortion, a second person behind, no clean plate); the detailed
+(~230-primitive) body with perturbed proportions as the truth.  The rendered depth maps are
+ground truth and never used (CAPTURE).  Runs (RUNS): every sequence, the walk with points
+only and silhouettes only (what each observation type is worth), the ring with its true
+masks and without them (silhouettes refined by the model).  Per run: MPJPE over the 12 limb
+joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, lost frames and
+stage timings; for tracking alone and after the fit.
 
 Automatic initialisation (no init.json, pipeline.automatic_state): on every sequence, from
 several start frames, the state it finds for the start frame is scored against the truth
@@ -31,7 +36,23 @@ SEQUENCES = {
     "walk": dict(motion="walk", frames=(0, 30)),
     "arms": dict(motion="arms", frames=(0, 30)),
     "fast": dict(motion="fast", frames=(0, 24)),
+    # issue 9: 4 portrait cameras 60 deg apart (no stereo pair), lens distortion, a second
+    # person walking behind, no clean plate
+    "ring4": dict(motion="walk", frames=(0, 16), rig="ring4", resolution=(540, 960)),
 }
+# what each run uses: the depth maps synth/ writes are ground truth, never input
+CAPTURE = {"depth_cameras": False}
+# (label, sequence, pipeline options, without the true masks): the value of each observation
+# type side by side, and the ring without its true masks (silhouettes refined by the model)
+RUNS = (
+    ("walk", "walk", {}, False),
+    ("walk_points_only", "walk", {"observations": "points"}, False),
+    ("walk_silhouettes_only", "walk", {"observations": "silhouettes"}, False),
+    ("arms", "arms", {}, False),
+    ("fast", "fast", {}, False),
+    ("ring4_true_masks", "ring4", {}, False),
+    ("ring4", "ring4", {}, True),
+)
 AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
 AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame
 AUTO_INIT_MAX_FACING = 45.0           # degrees between the found and the true facing direction
@@ -42,13 +63,10 @@ def sequence(name, quick):
     """The cached sequence folder of `name` (rendered if missing)."""
     from ..synth.generate import generate
 
-    params = dict(
-        SEQUENCES[name],
-        resolution=(320, 240) if quick else (640, 480),
-        samples=8,
-        level="shape",
-        seed=1,
-    )
+    params = dict(SEQUENCES[name], samples=8, level="shape", seed=1)
+    params.setdefault("resolution", (640, 480))
+    if quick:
+        params["resolution"] = tuple(v // 2 for v in params["resolution"])
     if quick:
         params["frames"] = (params["frames"][0], params["frames"][0] + 8)
     key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
@@ -134,12 +152,26 @@ def auto_init_trials(result, folder, starts=AUTO_INIT_STARTS):
     return trials
 
 
-def evaluate(folder):
-    """Scores of tracking alone and after the fit, from one run of the pipeline."""
+def without_masks(folder):
+    """A copy of a sequence without its true masks and depth (what a user would have), made once."""
+    import shutil
+
+    bare = folder + "-no-masks"
+    if not os.path.isfile(os.path.join(bare, "ground_truth", "joints3d.json")):
+        tmp = bare + ".tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(folder, tmp, ignore=shutil.ignore_patterns("masks", "depth", ".cache"))
+        os.replace(tmp, bare)
+    return bare
+
+
+def evaluate(folder, options=None):
+    """Scores of tracking alone and after the fit, from one run of the pipeline (and the
+    pipeline's Result)."""
     import dataclasses
 
     t = time.perf_counter()
-    fitted = pipeline.run(folder, pipeline.Options(fit=True))
+    fitted = pipeline.run(folder, pipeline.Options(fit=True, capture=CAPTURE, **(options or {})))
     seconds = time.perf_counter() - t
     tracked = dataclasses.replace(
         fitted, model=fitted.tracking_model, states=[t.state for t in fitted.tracks], fit=None
@@ -164,14 +196,17 @@ def evaluate(folder):
         }
     out["timings"] = {k: round(v, 3) for k, v in fitted.timings.items()}
     out["seconds"] = seconds
-    out["auto_init"] = auto_init_trials(fitted, folder)
-    return out
+    out["options"] = dict(options or {})
+    return out, fitted
 
 
 def run(quick=False):
-    results = {}
-    for name in ["walk"] if quick else list(SEQUENCES):
-        results[name] = evaluate(sequence(name, quick))
+    results, auto = {}, {}
+    for label, name, options, bare in RUNS[:1] if quick else RUNS:
+        folder = sequence(name, quick)
+        results[label], fitted = evaluate(without_masks(folder) if bare else folder, options)
+        if label in ("walk", "arms", "fast"):  # the stereo sequences: automatic initialisation
+            auto[label] = auto_init_trials(fitted, folder)
     results["summary"] = {
         name: {
             "mpjpe_mm_fitted": r["fitted"]["mpjpe_mm"],
@@ -183,8 +218,7 @@ def run(quick=False):
     results["summary"]["mean_mpjpe_mm_fitted"] = float(
         np.mean([v["mpjpe_mm_fitted"] for v in results["summary"].values()])
     )
-    trials = [dict(t, sequence=name) for name in SEQUENCES if name in results
-              for t in results[name]["auto_init"]]
+    trials = [dict(t, sequence=name) for name, ts in auto.items() for t in ts]
     results["auto_init"] = {
         "trials": len(trials),
         "succeeded": sum(t["succeeded"] for t in trials),
