@@ -140,14 +140,11 @@ def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U):
     return part, best, tbest
 
 
-@njit(cache=True, nogil=True)
-def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
-    """§3.4: the ray parameter t maximising the part's field sum_i exp(-2 d_i(O + t U))
-    (Newton on the 1-D field with a guarded step); the silhouette point is O + t U.
-
-    coef is scratch [n_prims_in_part, 3] for the quadratics d_i(t) = a t^2 + 2 b t + c."""
-    m = hi - lo
-    for q in range(m):
+@njit(cache=True, nogil=True, inline="always")
+def ray_quadratics(Rw, cw, lw, part_prims, lo, hi, O, U, coef):
+    """coef[q] = (a, b, c) of d_i(O + t U) = a t^2 + 2 b t + c (Eq. 6 along a ray) for the
+    primitives i = part_prims[lo + q] of a part."""
+    for q in range(hi - lo):
         i = part_prims[lo + q]
         ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
         a = 0.0
@@ -162,6 +159,16 @@ def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
         coef[q, 0] = a
         coef[q, 1] = b
         coef[q, 2] = c
+
+
+@njit(cache=True, nogil=True)
+def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
+    """§3.4: the ray parameter t maximising the part's field sum_i exp(-2 d_i(O + t U))
+    (Newton on the 1-D field with a guarded step); the silhouette point is O + t U.
+
+    coef is scratch [n_prims_in_part, 3] for the quadratics d_i(t) = a t^2 + 2 b t + c."""
+    m = hi - lo
+    ray_quadratics(Rw, cw, lw, part_prims, lo, hi, O, U, coef)
     t = t0
     for _it in range(60):
         f = 0.0

@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import closest_part_grouped, ray_closest_part, ray_field_maximum
+from .field import closest_part_grouped, ray_closest_part, ray_field_maximum, ray_quadratics
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -475,21 +475,7 @@ def _segment_entry(Rw, cw, lw, part_prims, lo, hi, O, U, t_max, coef):
     O + t U, given f(O) < 1/2 <= f(O + t_max U): bisection, then Newton to machine precision
     (the free-space row differentiates through it).  coef: scratch [n_prims_in_part, 3]."""
     m = hi - lo
-    for q in range(m):
-        i = part_prims[lo + q]
-        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
-        a = 0.0
-        b = 0.0
-        c = 0.0
-        for k in range(3):
-            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
-            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
-            a += v * v
-            b += y0 * v
-            c += y0 * y0
-        coef[q, 0] = a
-        coef[q, 1] = b
-        coef[q, 2] = c
+    ray_quadratics(Rw, cw, lw, part_prims, lo, hi, O, U, coef)
     lo_t = 0.0
     hi_t = t_max
     t = t_max
