@@ -65,6 +65,7 @@ class Options:
     refine_silhouettes: str = "auto"
     capture: dict = None  # capture parameters overriding SEQ/capture.toml (observations.Params)
     observations: str = "all"  # "all"; "points" (no silhouettes); "silhouettes" (no stereo points)
+    keep_silhouettes: bool = False  # keep the refined masks in Result.silhouettes (for measuring)
 
 
 @dataclass
@@ -82,6 +83,7 @@ class Result:
     warnings: list = field(default_factory=list)
     rig: object = None
     observations: list = None
+    silhouettes: dict = None  # {frame: {camera: bool mask}} refined by the model (keep_silhouettes)
 
 
 def frame_range(text, n_frames):
@@ -323,10 +325,12 @@ def run(sequence_dir, options=None, progress=None):
             f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
         )
     refine = refined_cameras(seq, o.refine_silhouettes)
+    kept = None
     if refine:  # every frame's silhouettes refined from the predicted body, then tracked
         t_refine = time.perf_counter()
+        kept = {} if o.keep_silhouettes else None
         tracks, observations = _track_refining(seq, frames, params, tracking_model, start, at, refine,
-                                               stage("track"), o.observations)
+                                               stage("track"), o.observations, kept)
         timings["refine_s"] = time.perf_counter() - t_refine
     else:
         tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"))
@@ -344,6 +348,7 @@ def run(sequence_dir, options=None, progress=None):
         warnings=warnings,
         rig=seq.rig,
         observations=observations,
+        silhouettes=kept if refine else None,
     )
     if o.fit:
         t2 = time.perf_counter()
@@ -374,11 +379,11 @@ def _track_sequence(model, pairs, start, at, progress):
     return backward[::-1] + forward
 
 
-def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds="all"):
+def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds="all", kept=None):
     """Track with model-driven silhouettes: at each frame the predicted body, projected into
     each camera of `cameras`, seeds capture.segmentation.refine_with_prior (GrabCut; blobs no
     body explains are dropped); the frame's observations come from those masks.  Returns
-    (tracks, solver observations) in frame order."""
+    (tracks, solver observations) in frame order; `kept` (a dict) receives the masks."""
     from .capture import observations as capture_observations
     from .progress import call
     from .solver import track
@@ -389,6 +394,8 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress, ki
         for k, i in enumerate(order):
             call(progress, (offset + k) / max(len(frames), 1), f"frame {i}")
             masks = refined_frame_masks(seq, i, model, tracker.predicted(), cameras)
+            if kept is not None:
+                kept[i] = masks
             captured = capture_observations.frame_observations(seq, i, params, masks=masks)
             obs = only(solver_observations(captured, seq.rig), kinds)
             done[i] = (tracker.step(i, obs), obs)

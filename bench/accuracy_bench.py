@@ -51,7 +51,7 @@ RUNS = (
     ("arms", "arms", {}, False),
     ("fast", "fast", {}, False),
     ("ring4_true_masks", "ring4", {}, False),
-    ("ring4", "ring4", {}, True),
+    ("ring4", "ring4", {"keep_silhouettes": True}, True),
 )
 AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
 AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame
@@ -165,6 +165,19 @@ def without_masks(folder):
     return bare
 
 
+def silhouette_iou(silhouettes, bare_folder):
+    """Per camera: mean and worst IoU of the refined masks against the true masks of the
+    sequence `bare_folder` was copied from."""
+    from ..capture import segmentation, sequence
+
+    truth = sequence.open(bare_folder[:-len("-no-masks")])
+    per_camera = {}
+    for i, masks in silhouettes.items():
+        for cam, m in masks.items():
+            per_camera.setdefault(cam, []).append(segmentation.iou(m, truth.mask(cam, i)))
+    return {cam: {"mean": float(np.mean(v)), "worst": float(np.min(v))} for cam, v in per_camera.items()}
+
+
 def evaluate(folder, options=None):
     """Scores of tracking alone and after the fit, from one run of the pipeline (and the
     pipeline's Result)."""
@@ -194,6 +207,8 @@ def evaluate(folder, options=None):
             "lost_frames": sum(t.status == "lost" for t in result.tracks),
             "frames": len(result.frames),
         }
+    if fitted.silhouettes:  # the masks the model refined, against the true ones (issue 9)
+        out["silhouette_iou"] = silhouette_iou(fitted.silhouettes, folder)
     out["timings"] = {k: round(v, 3) for k, v in fitted.timings.items()}
     out["seconds"] = seconds
     out["options"] = dict(options or {})
