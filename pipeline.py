@@ -214,6 +214,7 @@ def automatic_candidates(model, observations, yaws=8):
     `yaws` facing directions each refined by a pose fit; returns [(score, state)] best first."""
     from .solver import lm, track
     from .solver.kinematics import named_joint_positions
+    from .solver.problem import Options
     from .solver.state import StateLayout
 
     layout = StateLayout(model)
@@ -239,7 +240,7 @@ def automatic_candidates(model, observations, yaws=8):
         x = x0.copy()
         x[3] = -np.pi + 2 * np.pi * k / yaws
         x = np.clip(x, layout.lower, layout.upper)
-        result = lm.solve(model, observations, x, "pose")
+        result = lm.solve(model, observations, x, "pose", Options(restart_keep="score"))
         candidates.append((track.frame_score(result, 0.15)[0], result.x))
     return sorted(candidates, key=lambda c: c[0])
 

@@ -330,7 +330,7 @@ def _better_restart(again, s, best, score, points, options):
     unexplained (its unexplained fraction at most half the best's, and lower by half the
     threshold) -- a lower score alone can come from a wrong pose that suits a wrong body
     shape better (with a 5 % wrong skeleton 15-25 % of the points stay unexplained)."""
-    if options.restart_tolerance > 0.0:
+    if options.restart_tolerance > 0.0 or options.restart_keep == "score":
         return s < score
     u_again = unexplained_fraction(again, points, options.reject_distance, options.restart_near)
     u_best = unexplained_fraction(best, points, options.reject_distance, options.restart_near)

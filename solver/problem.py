@@ -65,6 +65,10 @@ class Options:
     restart_degrees: float = 15.0
     restart_tolerance: float = 0.0
     restart_unexplained: float = 0.02
+    # which restart replaces the best solution: "explained" = one that halves its
+    # unexplained fraction (lm._better_restart); "score" = any lower fit score (a global
+    # search from crude starts, e.g. the automatic initialisation)
+    restart_keep: str = "explained"
     restart_near: float = 0.3  # m
     score_cap: float = 0.05
     # coarse stages (metric residuals, lm.solve) before Eq. 15/16: (Cauchy scale, rejection
