@@ -51,8 +51,14 @@ def difference_mask(image, background, threshold=30, min_area=0.001, shadows=Tru
         v, u = np.nonzero(mask)                  # only the pixels that differ: cheaper
         shadow = is_shadow(image[v, u], background[v, u])
         mask[v[shadow], u[shadow]] = False
-    mask = mask.astype(np.uint8)
-    k = max(3, int(round(image.shape[1] / 320)) | 1)
+    return clean_mask(mask, min_area)
+
+
+def clean_mask(mask, min_area=0.001):
+    """A raw foreground mask (bool (H, W)) opened, closed (kernels scaled to the width) and
+    without components under `min_area` of the image."""
+    mask = np.asarray(mask).astype(np.uint8)
+    k = max(3, int(round(mask.shape[1] / 320)) | 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
     closing = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from .foreground import difference_mask, remove_small
+from .foreground import clean_mask, difference_mask
 
 
 def _check_images(images, what="images"):
@@ -106,14 +106,7 @@ class Mog2:
 
     def mask(self, image, min_area=0.001):
         """bool (H, W): foreground of `image` under the frozen model (shadows are background)."""
-        fg = self.subtractor.apply(image, learningRate=0)
-        m = (fg == 255).astype(np.uint8)
-        k = max(3, int(round(image.shape[1] / 320)) | 1)
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, kernel)
-        closing = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, closing)
-        return remove_small(m, min_area * m.size) > 0
+        return clean_mask(self.subtractor.apply(image, learningRate=0) == 255, min_area)
 
 
 def median_mask(image, background, threshold=30.0, shadows=True):

@@ -11,14 +11,6 @@ pytestmark = pytest.mark.blender
 FRAMES = 3   # sequence frames 0..2 = scene frames 1..3
 
 
-@pytest.fixture(scope="module")
-def sequence(tmp_path_factory):
-    from metaball_mocap.synth.generate import generate
-
-    out = tmp_path_factory.mktemp("mocap_session_seq") / "seq"
-    generate(out, motion="walk", frames=(0, FRAMES + 1), resolution=(160, 120), samples=4, n_cameras=2,
-             seed=1)
-    return out
 
 
 class Event:

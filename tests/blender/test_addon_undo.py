@@ -19,14 +19,6 @@ DATA = ("objects", "meshes", "armatures", "metaballs", "cameras", "actions", "im
         "node_groups", "materials", "collections")
 
 
-@pytest.fixture(scope="module")
-def sequence(tmp_path_factory):
-    from metaball_mocap.synth.generate import generate
-
-    out = tmp_path_factory.mktemp("mocap_undo_seq") / "seq"
-    generate(out, motion="walk", frames=(0, FRAMES + 1), resolution=(160, 120), samples=4, n_cameras=2,
-             seed=1)
-    return out
 
 
 def _digest(values):
