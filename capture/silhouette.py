@@ -73,11 +73,13 @@ def silhouette_rays(camera, mask, count=200):
 def background_pixels(mask, count=300, band=(3, 40), border=2, seed=0):
     """About `count` pixels (x, y) outside the person mask (bool (H, W)) but within band[1]
     pixels of it and at least band[0] from it, away from the image border; evenly random."""
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    m = np.asarray(mask, dtype=bool)
     if not m.any() or count <= 0:
         return np.zeros((0, 2))
-    near, far = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) for r in band)
-    ring = (cv2.dilate(m, far) > 0) & ~(cv2.dilate(m, near) > 0)
+    # Euclidean distance to the mask: one linear-time transform (dilating by a 150 px disk
+    # cost ~0.3 s per 640x480 image)
+    distance = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    ring = (distance > band[0]) & (distance <= band[1])
     h, w = m.shape
     ring[:border], ring[h - border:], ring[:, :border], ring[:, w - border:] = False, False, False, False
     ys, xs = np.nonzero(ring)
