@@ -282,18 +282,25 @@ def unexplained_fraction(result, points, reject, near, cell=0.08, min_count=3):
     return float((counts[inverse.ravel()] >= min_count).sum()) / points.shape[0]
 
 
-def needs_restart(result, score, points, options):
-    """Does `result` look like a local minimum (see Options.restarts)?"""
+def restart_quality(result, points, options):
+    """(fit score, unexplained fraction) of a solution: what the restarts compare."""
+    return (fit_score(result, options.score_cap),
+            unexplained_fraction(result, points, options.reject_distance, options.restart_near))
+
+
+def needs_restart(quality, options):
+    """Does a solution of `quality` (restart_quality) look like a local minimum (see
+    Options.restarts)?"""
+    score, fraction = quality
     if options.restart_tolerance > 0.0:
         return score > options.restart_tolerance
-    fraction = unexplained_fraction(result, points, options.reject_distance, options.restart_near)
     return fraction > options.restart_unexplained
 
 
 def solve(model, observations, state, free="pose", options=None, progress=None):
     """Fit `model` to one frame's observations from full state `state` (with
     `options.restarts`, also from perturbed copies of the start, or of the best solution so
-    far, see Options.restart_from; the best fit_score wins).
+    far, see Options.restart_from; which solution wins: Options.restart_keep).
 
     observations: an Observations (make_observations) or an [n, 3] array of points.
     free: "pose" (tracking), "fit" (pose + skeleton + shape), or any StateLayout.select input.
@@ -305,36 +312,36 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
     best = _solve_once(model, observations, state, free, options, progress)
     if options.restarts <= 0 or best.status == Status.NO_OBSERVATIONS:
         return best
-    score = fit_score(best, options.score_cap)
+    quality = restart_quality(best, observations.points, options)
     rng = np.random.default_rng(0)
     n_dof = model.n_dof
     for k in range(options.restarts):
-        if not needs_restart(best, score, observations.points, options):
+        if not needs_restart(quality, options):
             break
         from_best = options.restart_from == "best" or (options.restart_from == "alternate" and k % 2 == 1)
         start = best.x.copy() if from_best else np.array(state, float, copy=True)
         spread = options.restart_degrees
         start[3:n_dof] += np.deg2rad(rng.uniform(-spread, spread, n_dof - 3))
         again = _solve_once(model, observations, start, free, options, None)
-        s = fit_score(again, options.score_cap)
-        better = _better_restart(again, s, best, score, observations.points, options)
-        if again.status != Status.NO_OBSERVATIONS and better:
+        if again.status == Status.NO_OBSERVATIONS:
+            continue
+        q = restart_quality(again, observations.points, options)
+        if _better_restart(q, quality, options):
             again.iterations += best.iterations
-            best, score = again, s
+            best, quality = again, q
     return best
 
 
-def _better_restart(again, s, best, score, points, options):
-    """Does a restart's solution replace the best one?  With the fit-score criterion
-    (restart_tolerance > 0): a lower score.  Else it must explain what the best left
-    unexplained (its unexplained fraction at most half the best's, and lower by half the
-    threshold) -- a lower score alone can come from a wrong pose that suits a wrong body
-    shape better (with a 5 % wrong skeleton 15-25 % of the points stay unexplained)."""
+def _better_restart(again, best, options):
+    """Does a restart's solution (quality `again`, restart_quality) replace the best one?
+    With the fit-score criterion (restart_tolerance > 0) or restart_keep="score": a lower
+    score.  Else it must explain what the best left unexplained (its unexplained fraction at
+    most half the best's, and lower by half the threshold) -- a lower score alone can come
+    from a wrong pose that suits a wrong body shape better (with a 5 % wrong skeleton 15-25 %
+    of the points stay unexplained)."""
     if options.restart_tolerance > 0.0 or options.restart_keep == "score":
-        return s < score
-    u_again = unexplained_fraction(again, points, options.reject_distance, options.restart_near)
-    u_best = unexplained_fraction(best, points, options.reject_distance, options.restart_near)
-    return u_again < min(u_best - 0.5 * options.restart_unexplained, 0.5 * u_best)
+        return again[0] < best[0]
+    return again[1] < min(best[1] - 0.5 * options.restart_unexplained, 0.5 * best[1])
 
 
 def coarse_observations(observations, n):

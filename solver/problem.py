@@ -321,10 +321,6 @@ class Problem:
             np.bincount(part, minlength=self.model.n_parts), 1)
         return 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
 
-    def robust_scales(self, x):
-        """Per part: sigma * skin_gradients (so r / scale ~ distance to the skin / sigma)."""
-        return self.options.robust_sigma * self.skin_gradients(x)
-
     def start(self, x):
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""
         o = self.options
@@ -333,7 +329,8 @@ class Problem:
         if self.mode == 1:
             self.part_scale = np.full(self.model.n_parts, self.coarse_sigma)
         elif o.robust_sigma > 0:
-            self.part_scale = self.robust_scales(x)
+            # Cauchy scale per part: sigma in field units (r / scale ~ distance to the skin / sigma)
+            self.part_scale = o.robust_sigma * self._skin_gradient
         else:
             self.part_scale = np.zeros(self.model.n_parts)
         sp, sr = self._run(x, True, True)
