@@ -385,27 +385,22 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress, ki
     each camera of `cameras`, seeds capture.segmentation.refine_with_prior (GrabCut; blobs no
     body explains are dropped); the frame's observations come from those masks.  Returns
     (tracks, solver observations) in frame order; `kept` (a dict) receives the masks."""
+    from functools import partial
+
     from .capture import observations as capture_observations
-    from .progress import call
-    from .solver import track
 
-    done = {}
+    observed = {}
 
-    def run(order, tracker, offset):
-        for k, i in enumerate(order):
-            call(progress, (offset + k) / max(len(frames), 1), f"frame {i}")
-            masks = refined_frame_masks(seq, i, model, tracker.predicted(), cameras)
-            if kept is not None:
-                kept[i] = masks
-            captured = capture_observations.frame_observations(seq, i, params, masks=masks)
-            obs = only(solver_observations(captured, seq.rig), kinds)
-            done[i] = (tracker.step(i, obs), obs)
+    def observe(i, predicted):
+        masks = refined_frame_masks(seq, i, model, predicted, cameras)
+        if kept is not None:
+            kept[i] = masks
+        captured = capture_observations.frame_observations(seq, i, params, masks=masks)
+        observed[i] = only(solver_observations(captured, seq.rig), kinds)
+        return observed[i]
 
-    run(frames[at:], track.Tracker(model, start, start_frame=True), 0)
-    if at:
-        run(frames[:at][::-1], track.Tracker(model, start), len(frames) - at)
-    call(progress, 1.0, f"{len(frames)} frames")
-    return [done[i][0] for i in frames], [done[i][1] for i in frames]
+    tracks = _track_sequence(model, [(i, partial(observe, i)) for i in frames], start, at, progress)
+    return tracks, [observed[i] for i in frames]
 
 
 def refined_cameras(seq, mode):

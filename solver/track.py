@@ -260,6 +260,8 @@ class Tracker:
 def track(model, frames, start_state, options=None, progress=None, start_frame=False):
     """Track `frames`, a list of (index, solver Observations or None), from `start_state`
     (with start_frame, an estimate of the first of those frames; else of the frame before).
+    An entry's observations may also be a function of the predicted state returning them
+    (observations that depend on the model, e.g. silhouettes it seeds).
 
     Returns the list of FrameTrack.  If `progress` raises `Cancelled`, the exception carries
     the frames tracked so far in `err.results` (nothing computed is lost)."""
@@ -271,6 +273,8 @@ def track(model, frames, start_state, options=None, progress=None, start_frame=F
         except Cancelled as err:
             err.results = results
             raise
+        if callable(observations):
+            observations = observations(tracker.predicted())
         results.append(tracker.step(index, observations))
     call(progress, 1.0, f"{len(results)} frames")
     return results
