@@ -102,38 +102,38 @@ def frame_range(text, n_frames):
 
 
 def solver_observations(obs, rig=None):
-    """capture.Observations -> solver Observations (points + every camera's rays; with the
-    rig, also each point's viewpoint, the centre of the camera it was seen from, for the
-    solver's free-space term)."""
+    """capture.Observations -> solver Observations (points + every camera's silhouette and
+    background rays; with the rig, also each point's viewpoint, the centre of the camera it
+    was seen from, for the solver's free-space term)."""
     from .solver.problem import make_observations
 
-    rays = [r for r in obs.rays.values() if len(r)]
-    origins = np.concatenate([r.origins for r in rays]) if rays else None
-    directions = np.concatenate([r.directions for r in rays]) if rays else None
-    viewpoints = point_viewpoints(obs, rig) if rig is not None else None
-    background = [r for r in (getattr(obs, "background_rays", None) or {}).values() if len(r)]
+    origins, directions = _stacked_rays(obs.rays)
+    background_origins, background_directions = _stacked_rays(obs.background_rays)
     return make_observations(points=obs.points, ray_origins=origins, ray_directions=directions,
-                             point_viewpoints=viewpoints,
-                             background_origins=np.concatenate([r.origins for r in background]) if background
-                             else None,
-                             background_directions=np.concatenate([r.directions for r in background])
-                             if background else None)
+                             point_viewpoints=point_viewpoints(obs, rig) if rig is not None else None,
+                             background_origins=background_origins,
+                             background_directions=background_directions)
+
+
+def _stacked_rays(per_camera):
+    """{camera: silhouette.Rays} -> (origins, directions) of all cameras, or (None, None)."""
+    rays = [r for r in per_camera.values() if len(r)]
+    if not rays:
+        return None, None
+    return np.concatenate([r.origins for r in rays]), np.concatenate([r.directions for r in rays])
 
 
 def only(observations, kinds):
     """Solver observations restricted to `kinds` ("all", "points": stereo points and their
     free space, "silhouettes": silhouette and background rays) -- to measure what each
     observation type is worth (./mocap bench accuracy)."""
-    from .solver.problem import Observations
-
     none = np.zeros((0, 3))
     if kinds == "points":
-        return Observations(observations.points, none, none, observations.dropped_points, 0,
-                            observations.point_viewpoints)
+        return dataclasses.replace(observations, ray_origins=none, ray_directions=none, dropped_rays=0,
+                                   background_origins=None, background_directions=None)
     if kinds == "silhouettes":
-        return Observations(none, observations.ray_origins, observations.ray_directions, 0,
-                            observations.dropped_rays, None, observations.background_origins,
-                            observations.background_directions)
+        return dataclasses.replace(observations.point_subset(np.zeros(0, np.int64)), point_viewpoints=None,
+                                   dropped_points=0)
     return observations
 
 
@@ -160,22 +160,9 @@ def point_viewpoints(obs, rig):
 
 
 def _subsample(observations, n, rng):
-    from .solver.problem import Observations
-
     if observations.points.shape[0] <= n:
         return observations
-    keep = np.sort(rng.choice(observations.points.shape[0], n, replace=False))
-    viewpoints = observations.point_viewpoints
-    return Observations(
-        observations.points[keep],
-        observations.ray_origins,
-        observations.ray_directions,
-        observations.dropped_points,
-        observations.dropped_rays,
-        None if viewpoints is None else viewpoints[keep],
-        observations.background_origins,
-        observations.background_directions,
-    )
+    return observations.point_subset(np.sort(rng.choice(observations.points.shape[0], n, replace=False)))
 
 
 # ----------------------------------------------------------------------------- initialisation

@@ -350,12 +350,7 @@ def coarse_observations(observations, n):
     P = observations.points
     if n <= 0 or P.shape[0] <= n:
         return observations
-    sel = np.arange(0, P.shape[0], -(-P.shape[0] // n))
-    V = observations.point_viewpoints
-    return Observations(np.ascontiguousarray(P[sel]), observations.ray_origins, observations.ray_directions,
-                        observations.dropped_points, observations.dropped_rays,
-                        None if V is None else np.ascontiguousarray(V[sel]), observations.background_origins,
-                        observations.background_directions)
+    return observations.point_subset(np.arange(0, P.shape[0], -(-P.shape[0] // n)))
 
 
 def _solve_once(model, observations, state, free, options, progress):

@@ -7,6 +7,7 @@ H = J^T P J, g = J^T P r over the free parameters.  No full Jacobian is stored; 
 small problems can ask for the rows (`Problem.rows`).
 """
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -117,6 +118,12 @@ class Observations:
     @property
     def n(self):
         return self.points.shape[0] + self.ray_origins.shape[0]
+
+    def point_subset(self, index):
+        """The same observations with only the stereo points `index` (and their viewpoints)."""
+        V = self.point_viewpoints
+        return dataclasses.replace(self, points=np.ascontiguousarray(self.points[index]),
+                                   point_viewpoints=None if V is None else np.ascontiguousarray(V[index]))
 
 
 def make_observations(points=None, ray_origins=None, ray_directions=None, point_viewpoints=None,
