@@ -27,7 +27,7 @@ from . import foreground, stereo
 from .files import write_atomic
 from .silhouette import Rays, background_rays, silhouette_rays
 
-CACHE_VERSION = 2  # 2: background rays
+CACHE_VERSION = 3  # 2: background rays; 3: their pixels by distance transform
 
 
 @dataclass
