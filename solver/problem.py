@@ -227,6 +227,8 @@ class Problem:
         self._Hf = np.zeros((n_parts, k, k))
         self._gf = np.zeros((n_parts, k))
         self._no_rows = np.zeros((0, k))
+        self._no_vis = np.zeros((0, n_parts))
+        self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
 
     @property
     def n_free(self):
@@ -280,16 +282,16 @@ class Problem:
             Xm, am = self._m2d
             n = Xm.shape[0]
             points_pass(Xm, *common, False, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
-                        np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows)
+                        np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows, self._no_vis)
         if self.obs.points.shape[0]:
             points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
                         P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
-                        self._no_rows if rows_p is None else rows_p)
+                        self._no_rows if rows_p is None else rows_p, self._vis_p)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
                       R["dist"],
-                      R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r)
+                      R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r, self._vis_r)
         if self._fs_O.shape[0] and rows_p is None:
             F = self._fs
             n_background = self._fs_O.shape[0] - self._fs_index.size

@@ -332,10 +332,14 @@ def robust(resid, scale):
 
 @njit(cache=True, nogil=True)
 def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
-            rows):
+            rows, visible=1.0):
     """Robust weights, per-part normal equations (upper triangle) and stats of one row;
-    weight[o] is the IRLS weight, stats[bp, 3] sums the geometric distances |r| / |grad r|."""
+    weight[o] is the IRLS weight (times `visible`, the observation's visibility weight for
+    part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|."""
     rho, wt, wh = robust(r, part_scale[bp])
+    rho *= visible
+    wt *= visible
+    wh *= visible
     resid[o] = r
     weight[o] = wt
     if gn > 0.0:
@@ -362,10 +366,12 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
-                rows):
+                rows, visible):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
-    (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows."""
+    (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows.
+    visible [n, n_parts] weighs point o's row by visible[o, its part] (visibility.py); with
+    0 rows every point has weight 1."""
     n_prims = geo.shape[0]
     maxp = 1
     for bp in range(n_parts):
@@ -377,6 +383,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     o_nact = o_prims + 2 * n_prims
     part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == X.shape[0]
+    use_visible = visible.shape[0] == X.shape[0]
     need_row = want or store
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
@@ -398,13 +405,13 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, need_row, mode)
         _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
-                H, g, stats, rows)
+                H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
 
 
 @njit(cache=True, nogil=True)
 def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
               segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, geo_dist, H, g,
-              stats, rows):
+              stats, rows, visible):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
     call (the field maximum along the ray, started from tray / the closest primitive)."""
     n_prims = geo.shape[0]
@@ -418,6 +425,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
     o_nact = o_prims + 2 * n_prims
     part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == O.shape[0]
+    use_visible = visible.shape[0] == O.shape[0]
     need_row = want or store
     for o in range(O.shape[0]):
         if segment:
@@ -441,7 +449,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, need_row, mode)
         _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
-                H, g, stats, rows)
+                H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
 
 
 @njit(cache=True, nogil=True)
