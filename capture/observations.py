@@ -361,7 +361,7 @@ class Extractor:
         p = pair.parameters
         margin = p["blockSize"] + 2
         y0, y1 = max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)
-        x0 = cols[0] - pair.search_end - margin
+        x0 = cols[0] - max(0, pair.search_end) - margin
         x1 = min(w, cols[-1] + 1 + margin + max(0, -p["minDisparity"]))     # negative: matches to the right
         pad = max(0, -x0)
         x0 = max(0, x0)

@@ -84,6 +84,7 @@ def compute_disparity(matcher, left, right, pad=0):
     black columns added on the left give disparities to as many of them (their matches are
     still inside the right image).
     """
+    pad = max(0, int(pad))                      # a verged pair's search can end left of column 0
     if pad:
         left, right = (cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
                        for a in (left, right))

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from . import weights
+from . import visibility, weights
 from .field import SQRT_D_SKIN, part_distances, part_spheres
 from .kinematics import frames
 from .residuals import Terms, free_space_pass, pack_geometry, pack_terms, points_pass, rays_pass
@@ -42,6 +42,15 @@ class Options:
     # space in front of them suffices, and background rays next to the silhouette fight the
     # tracking model's coarser shape: demo MPJPE 62 -> 154 mm with them), "on", "off"
     background_rays: str = "auto"
+    # visibility (visibility.py): a point or silhouette ray that segmentation gives to a part
+    # the start state predicts hidden on its line of sight (another part in front, by more
+    # than visibility_margin) is weighted by visibility_floor; 1 = off (the default: measured
+    # on the accuracy bench, weighting hidden parts down also drops the evidence that would
+    # correct a wrong prediction -- ring without masks 26.8 -> 145 mm, fast 83 -> 97 mm;
+    # README "Visibility").  Points need Observations.point_viewpoints; rays start at their
+    # camera
+    visibility_floor: float = 1.0
+    visibility_margin: float = 0.03  # m
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13
     reject_distance: float = 0.06  # m: observations farther than this from every part are rejected
@@ -282,7 +291,8 @@ class Problem:
             Xm, am = self._m2d
             n = Xm.shape[0]
             points_pass(Xm, *common, False, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
-                        np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows, self._no_vis)
+                        np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows,
+                        self._no_vis)
         if self.obs.points.shape[0]:
             points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
                         P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
@@ -290,8 +300,8 @@ class Problem:
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
-                      R["dist"],
-                      R["geo"], self._Hr, self._gr, sr, self._no_rows if rows_r is None else rows_r, self._vis_r)
+                      R["dist"], R["geo"], self._Hr, self._gr, sr,
+                      self._no_rows if rows_r is None else rows_r, self._vis_r)
         if self._fs_O.shape[0] and rows_p is None:
             F = self._fs
             n_background = self._fs_O.shape[0] - self._fs_index.size
@@ -335,6 +345,7 @@ class Problem:
         o = self.options
         self.coef_points = self.coef_rays = 1.0
         self._skin_gradient = self.skin_gradients(x)
+        self._visibility(x)
         if self.mode == 1:
             self.part_scale = np.full(self.model.n_parts, self.coarse_sigma)
         elif o.robust_sigma > 0:
@@ -350,6 +361,20 @@ class Problem:
             self.coef_rays = weights.type_coefficient(o.lambda_rays, (Pr * sr[:, 2]).sum(), sr[:, 0].sum())
         else:
             self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
+
+    def _visibility(self, x):
+        """Visibility weights of every point and ray at the start state (visibility.py)."""
+        o, obs = self.options, self.obs
+        self._vis_p = self._vis_r = self._no_vis
+        if o.visibility_floor >= 1.0:
+            return
+        if obs.point_viewpoints is not None and obs.points.shape[0]:
+            self._vis_p = visibility.visibility(self.model, x, *visibility.point_lines(
+                obs.points, obs.point_viewpoints), o.visibility_margin, o.visibility_floor, self.layout)
+        if obs.ray_origins.shape[0]:
+            self._vis_r = visibility.visibility(self.model, x, *visibility.ray_lines(
+                obs.ray_origins, obs.ray_directions, BACKGROUND_RAY_LENGTH), o.visibility_margin,
+                o.visibility_floor, self.layout)
 
     def evaluate(self, x, want=True, segment=True):
         """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights

@@ -1,0 +1,89 @@
+"""Visibility weights (solver/visibility.py, Options.visibility_floor).
+
+- seen from the subject's left, the right arm and right thigh are hidden behind the torso
+  and the left limbs, the left hand (nearest the camera) never is;
+- silhouette rays on the true outline of the true pose are all visible: at the right state
+  nothing is discounted;
+- with visibility_floor < 1 exactly the rows of hidden parts are scaled by the floor, and the
+  default (1) leaves every weight as without viewpoints.
+"""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.solver import field, synthetic, visibility
+from metaball_mocap.solver.problem import Options, Problem, make_observations
+from metaball_mocap.solver.state import StateLayout
+
+SIDE = np.array([3.0, 0.0, 1.0])  # on the subject's left (+X), at pelvis height
+
+
+@pytest.fixture(scope="module")
+def t_pose(tracking_model):
+    return StateLayout(tracking_model).default_state()
+
+
+def own_part_weights(model, x, points, camera, floor=0.1):
+    V = np.repeat(camera[None], len(points), axis=0)
+    vis = visibility.visibility(model, x, *visibility.point_lines(points, V), 0.03, floor)
+    own = np.argmax(field.part_fields(model, x, points), axis=1)
+    return vis[np.arange(len(points)), own], own
+
+
+def test_side_camera_hides_the_far_limbs(tracking_model, t_pose):
+    rng = np.random.default_rng(0)
+    names = tracking_model.part_names
+    for part, hidden in (("r_upper_arm", 1.0), ("r_lower_arm", 1.0), ("r_hand", 1.0), ("r_thigh", 1.0),
+                         ("l_hand", 0.0), ("l_thigh", 0.0), ("l_foot", 0.0)):
+        X = synthetic.surface_points(tracking_model, t_pose, 300, rng, parts=[part])
+        w, own = own_part_weights(tracking_model, t_pose, X, SIDE)
+        w = w[own == names.index(part)]
+        assert w.size > 100
+        fraction = float(np.mean(w < 1.0))
+        assert abs(fraction - hidden) <= 0.05, (part, fraction)
+
+
+def test_outline_rays_of_the_true_pose_are_visible(tracking_model, known):
+    rng = np.random.default_rng(0)
+    camera = np.array([2.0, -2.5, 1.2])
+    O, U = [], []
+    for part in tracking_model.part_names:
+        o, u = synthetic.silhouette_rays(tracking_model, known, part, camera, 40, rng)
+        O.append(o)
+        U.append(u)
+    O, U = np.vstack(O), np.vstack(U)
+    t = np.linspace(0.0, 6.0, 2000)
+    f = field.field(tracking_model, known, (O[:, None] + t[None, :, None] * U[:, None]).reshape(-1, 3))
+    outline = f.reshape(len(O), -1).max(axis=1) < 0.52  # tangent rays no other part crosses
+    assert outline.sum() > 150
+    obs = make_observations(ray_origins=O[outline], ray_directions=U[outline])
+    problem = Problem(tracking_model, obs, "pose", Options(visibility_floor=0.1))
+    problem.start(known)
+    ev = problem.evaluate(known)
+    used = ev.ray_part >= 0
+    w = problem._vis_r[np.flatnonzero(used), ev.ray_part[used]]
+    assert np.mean(w < 1.0) <= 0.01
+
+
+def test_floor_scales_exactly_the_hidden_rows(tracking_model, t_pose):
+    rng = np.random.default_rng(1)
+    X = synthetic.surface_points(tracking_model, t_pose, 1500, rng, noise=0.003)
+    obs = make_observations(X, point_viewpoints=np.repeat(SIDE[None], len(X), axis=0))
+    weights = {}
+    for floor in (1.0, 0.25):
+        problem = Problem(tracking_model, obs, "pose", Options(visibility_floor=floor))
+        problem.start(t_pose)
+        ev = problem.evaluate(t_pose)
+        weights[floor] = (ev.stats["point_weight"], ev.point_part, problem._vis_p)
+    w1, part, _ = weights[1.0]
+    w2, part2, vis = weights[0.25]
+    assert np.array_equal(part, part2)
+    used = part >= 0
+    hidden = np.zeros(len(X), bool)
+    hidden[used] = vis[np.flatnonzero(used), part[used]] < 1.0
+    assert 100 < hidden.sum() < used.sum() - 100
+    np.testing.assert_allclose(w2[hidden], 0.25 * w1[hidden], rtol=1e-12)
+    np.testing.assert_allclose(w2[~hidden], w1[~hidden], rtol=1e-12)
+    plain = Problem(tracking_model, make_observations(X), "pose", Options())
+    plain.start(t_pose)
+    np.testing.assert_allclose(plain.evaluate(t_pose).stats["point_weight"], w1, rtol=1e-12)
