@@ -64,6 +64,8 @@ class Options:
     # on the 540x960 ring.)  "auto": when such a camera exists; "on"; "off"
     refine_silhouettes: str = "auto"
     capture: dict = None  # capture parameters overriding SEQ/capture.toml (observations.Params)
+    # solver.problem.Options overrides for frame-to-frame tracking, e.g. {"visibility_floor": 0.1}
+    tracking: dict = None
     observations: str = "all"  # "all"; "points" (no silhouettes); "silhouettes" (no stereo points)
     keep_silhouettes: bool = False  # keep the refined masks in Result.silhouettes (for measuring)
 
@@ -312,16 +314,17 @@ def run(sequence_dir, options=None, progress=None):
             f"{init_path}: the initialisation is of frame {init_info['frame']}, outside the "
             f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
         )
+    track_options = tracking_options(o.tracking)
     refine = refined_cameras(seq, o.refine_silhouettes)
     kept = None
     if refine:  # every frame's silhouettes refined from the predicted body, then tracked
         t_refine = time.perf_counter()
         kept = {} if o.keep_silhouettes else None
         tracks, observations = _track_refining(seq, frames, params, tracking_model, start, at, refine,
-                                               stage("track"), o.observations, kept)
+                                               stage("track"), o.observations, kept, track_options)
         timings["refine_s"] = time.perf_counter() - t_refine
     else:
-        tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"))
+        tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"), track_options)
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
     result = Result(
         sequence=str(sequence_dir),
@@ -358,16 +361,32 @@ def run(sequence_dir, options=None, progress=None):
     return result
 
 
-def _track_sequence(model, pairs, start, at, progress):
+def tracking_options(overrides):
+    """solver.track.TrackOptions whose solver options have `overrides` (a dict or None);
+    an unknown name is an InputError."""
+    from .solver import track
+
+    options = track.TrackOptions()
+    if overrides:
+        known = {f.name for f in dataclasses.fields(options.solver)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise InputError(f"pipeline.Options.tracking: unknown solver option(s) {', '.join(unknown)}")
+        options.solver = dataclasses.replace(options.solver, **overrides)
+    return options
+
+
+def _track_sequence(model, pairs, start, at, progress, options=None):
     """From the initialised frame `at` forwards, then backwards to the first frame."""
     from .solver import track
 
-    forward = track.track(model, pairs[at:], start, progress=progress, start_frame=True)
-    backward = track.track(model, pairs[:at][::-1], start) if at else []
+    forward = track.track(model, pairs[at:], start, options, progress=progress, start_frame=True)
+    backward = track.track(model, pairs[:at][::-1], start, options) if at else []
     return backward[::-1] + forward
 
 
-def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds="all", kept=None):
+def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds="all", kept=None,
+                    options=None):
     """Track with model-driven silhouettes: at each frame the predicted body, projected into
     each camera of `cameras`, seeds capture.segmentation.refine_with_prior (GrabCut; blobs no
     body explains are dropped); the frame's observations come from those masks.  Returns
@@ -386,7 +405,7 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress, ki
         observed[i] = only(solver_observations(captured, seq.rig), kinds)
         return observed[i]
 
-    tracks = _track_sequence(model, [(i, partial(observe, i)) for i in frames], start, at, progress)
+    tracks = _track_sequence(model, [(i, partial(observe, i)) for i in frames], start, at, progress, options)
     return tracks, [observed[i] for i in frames]
 
 

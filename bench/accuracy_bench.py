@@ -8,7 +8,8 @@ Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, 
 (~230-primitive) body with perturbed proportions as the truth.  The rendered depth maps are
 ground truth and never used (CAPTURE).  Runs (RUNS): every sequence, the walk with points
 only and silhouettes only (what each observation type is worth), the ring with its true
-masks and without them (silhouettes refined by the model).  Per run: MPJPE over the 12 limb
+masks and without them (silhouettes refined by the model), and without them with the
+visibility weighting of solver/visibility.py (off by default: this run shows why).  Per run: MPJPE over the 12 limb
 joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, lost frames and
 stage timings; for tracking alone and after the fit.
 
@@ -52,6 +53,8 @@ RUNS = (
     ("fast", "fast", {}, False),
     ("ring4_true_masks", "ring4", {}, False),
     ("ring4", "ring4", {"keep_silhouettes": True}, True),
+    # visibility weighting (solver/visibility.py), off by default: what it does to the ring
+    ("ring4_visibility", "ring4", {"tracking": {"visibility_floor": 0.1}}, True),
 )
 AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
 AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame
