@@ -10,8 +10,8 @@ ground truth and never used (CAPTURE).  Runs (RUNS): every sequence, the walk wi
 only and silhouettes only (what each observation type is worth), the ring with its true
 masks and without them (silhouettes refined by the model), and without them with the
 visibility weighting of solver/visibility.py (off by default: this run shows why).  Per
-run: MPJPE over the 12 limb joints, PA-MPJPE, worst-frame error, bone-length error of the fitted body, lost frames and
-stage timings; for tracking alone and after the fit.
+run: MPJPE over the 12 limb joints, PA-MPJPE, worst-frame error, bone-length error of the
+fitted body, lost frames and stage timings; for tracking alone and after the fit.
 
 Automatic initialisation (no init.json, pipeline.automatic_state): on every sequence, from
 several start frames, the state it finds for the start frame is scored against the truth
