@@ -64,7 +64,7 @@ class Options:
     # on the 540x960 ring.)  "auto": when such a camera exists; "on"; "off"
     refine_silhouettes: str = "auto"
     capture: dict = None  # capture parameters overriding SEQ/capture.toml (observations.Params)
-    # solver.problem.Options overrides for frame-to-frame tracking, e.g. {"visibility_floor": 0.1}
+    # solver.problem.Options overrides for frame-to-frame tracking, e.g. {"visibility": True}
     tracking: dict = None
     observations: str = "all"  # "all"; "points" (no silhouettes); "silhouettes" (no stereo points)
     keep_silhouettes: bool = False  # keep the refined masks in Result.silhouettes (for measuring)

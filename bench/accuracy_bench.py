@@ -54,7 +54,7 @@ RUNS = (
     ("ring4_true_masks", "ring4", {}, False),
     ("ring4", "ring4", {"keep_silhouettes": True}, True),
     # visibility weighting (solver/visibility.py), off by default: what it does to the ring
-    ("ring4_visibility", "ring4", {"tracking": {"visibility_floor": 0.1}}, True),
+    ("ring4_visibility", "ring4", {"tracking": {"visibility": True, "visibility_floor": 0.1}}, True),
 )
 AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
 AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame

@@ -42,13 +42,12 @@ class Options:
     # space in front of them suffices, and background rays next to the silhouette fight the
     # tracking model's coarser shape: demo MPJPE 62 -> 154 mm with them), "on", "off"
     background_rays: str = "auto"
-    # visibility (visibility.py): a point or silhouette ray that segmentation gives to a part
-    # the start state predicts hidden on its line of sight (another part in front, by more
-    # than visibility_margin) is weighted by visibility_floor; 1 = off (the default: measured
-    # on the accuracy bench, weighting hidden parts down also drops the evidence that would
-    # correct a wrong prediction -- ring without masks 26.8 -> 145 mm, fast 83 -> 97 mm;
-    # README "Visibility").  Points need Observations.point_viewpoints; rays start at their
-    # camera
+    # visibility (visibility.py): per point and silhouette ray, which body parts the start
+    # state shows visible on its line of sight (another part in front, by more than
+    # visibility_margin, hides one).  Segmentation (§3.6) then prefers the closest visible
+    # part, and rows left on a hidden part are weighted by visibility_floor.  Points need
+    # Observations.point_viewpoints; rays start at their camera
+    visibility: bool = False
     visibility_floor: float = 1.0
     visibility_margin: float = 0.03  # m
     part_weighting: bool = True  # §3.7 dynamic weights
@@ -366,15 +365,17 @@ class Problem:
         """Visibility weights of every point and ray at the start state (visibility.py)."""
         o, obs = self.options, self.obs
         self._vis_p = self._vis_r = self._no_vis
-        if o.visibility_floor >= 1.0:
+        if not o.visibility:
             return
+        # hidden parts are marked by a weight below 1, even with no down-weighting asked for
+        floor = min(o.visibility_floor, 1.0 - 1e-9)
         if obs.point_viewpoints is not None and obs.points.shape[0]:
             self._vis_p = visibility.visibility(self.model, x, *visibility.point_lines(
-                obs.points, obs.point_viewpoints), o.visibility_margin, o.visibility_floor, self.layout)
+                obs.points, obs.point_viewpoints), o.visibility_margin, floor, self.layout)
         if obs.ray_origins.shape[0]:
             self._vis_r = visibility.visibility(self.model, x, *visibility.ray_lines(
-                obs.ray_origins, obs.ray_directions, BACKGROUND_RAY_LENGTH), o.visibility_margin,
-                o.visibility_floor, self.layout)
+                obs.ray_origins, obs.ray_directions, BACKGROUND_RAY_LENGTH), o.visibility_margin, floor,
+                self.layout)
 
     def evaluate(self, x, want=True, segment=True):
         """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights

@@ -4,8 +4,10 @@
   and the left limbs, the left hand (nearest the camera) never is;
 - silhouette rays on the true outline of the true pose are all visible: at the right state
   nothing is discounted;
-- with visibility_floor < 1 exactly the rows of hidden parts are scaled by the floor, and the
-  default (1) leaves every weight as without viewpoints.
+- with visibility on, a point the closest-part rule would give to a hidden part goes to the
+  closest visible part when one is within the rejection distance, the rows left on hidden
+  parts are scaled by exactly visibility_floor, and visibility off leaves every weight and
+  assignment as without viewpoints.
 """
 
 import numpy as np
@@ -57,7 +59,7 @@ def test_outline_rays_of_the_true_pose_are_visible(tracking_model, known):
     outline = f.reshape(len(O), -1).max(axis=1) < 0.52  # tangent rays no other part crosses
     assert outline.sum() > 150
     obs = make_observations(ray_origins=O[outline], ray_directions=U[outline])
-    problem = Problem(tracking_model, obs, "pose", Options(visibility_floor=0.1))
+    problem = Problem(tracking_model, obs, "pose", Options(visibility=True, visibility_floor=0.1))
     problem.start(known)
     ev = problem.evaluate(known)
     used = ev.ray_part >= 0
@@ -65,25 +67,40 @@ def test_outline_rays_of_the_true_pose_are_visible(tracking_model, known):
     assert np.mean(w < 1.0) <= 0.01
 
 
-def test_floor_scales_exactly_the_hidden_rows(tracking_model, t_pose):
+def test_visible_parts_preferred_and_hidden_rows_scaled_by_the_floor(tracking_model, t_pose):
     rng = np.random.default_rng(1)
     X = synthetic.surface_points(tracking_model, t_pose, 1500, rng, noise=0.003)
     obs = make_observations(X, point_viewpoints=np.repeat(SIDE[None], len(X), axis=0))
-    weights = {}
-    for floor in (1.0, 0.25):
-        problem = Problem(tracking_model, obs, "pose", Options(visibility_floor=floor))
+    runs = {}
+    for name, options in (("off", Options()), ("on", Options(visibility=True, visibility_floor=0.25)),
+                          ("no floor", Options(visibility=True))):
+        problem = Problem(tracking_model, obs, "pose", options)
         problem.start(t_pose)
         ev = problem.evaluate(t_pose)
-        weights[floor] = (ev.stats["point_weight"], ev.point_part, problem._vis_p)
-    w1, part, _ = weights[1.0]
-    w2, part2, vis = weights[0.25]
-    assert np.array_equal(part, part2)
-    used = part >= 0
+        runs[name] = (ev.stats["point_weight"], ev.point_part, problem._vis_p, ev.stats["point_distance"])
+    w_off, part_off, _, _ = runs["off"]
+    w_on, part_on, vis, distance_on = runs["on"]
+    reject = Options().reject_distance
+    # reassigned: the off-run part is hidden there, the new one visible
+    moved = (part_on != part_off) & (part_off >= 0)
+    assert moved.sum() > 20
+    assert np.all(vis[np.flatnonzero(moved), part_off[moved]] < 1.0)
+    assert np.all(vis[np.flatnonzero(moved), part_on[moved]] == 1.0)
+    assert np.all(distance_on[moved] <= reject)
+    # rows left on a hidden part (no visible part near enough) carry exactly the floor
+    same = (part_on == part_off) & (part_on >= 0)
     hidden = np.zeros(len(X), bool)
-    hidden[used] = vis[np.flatnonzero(used), part[used]] < 1.0
-    assert 100 < hidden.sum() < used.sum() - 100
-    np.testing.assert_allclose(w2[hidden], 0.25 * w1[hidden], rtol=1e-12)
-    np.testing.assert_allclose(w2[~hidden], w1[~hidden], rtol=1e-12)
+    hidden[same] = vis[np.flatnonzero(same), part_on[same]] < 1.0
+    assert hidden.sum() > 20
+    np.testing.assert_allclose(w_on[hidden], 0.25 * w_off[hidden], rtol=1e-12)
+    visible = same & ~hidden
+    np.testing.assert_allclose(w_on[visible], w_off[visible], rtol=1e-12)
+    # without a floor the assignment still prefers visible parts, the weights stay ~1x
+    w_nf, part_nf, _, _ = runs["no floor"]
+    assert np.array_equal(part_nf, part_on)
+    np.testing.assert_allclose(w_nf[same], w_off[same], rtol=1e-8)
     plain = Problem(tracking_model, make_observations(X), "pose", Options())
     plain.start(t_pose)
-    np.testing.assert_allclose(plain.evaluate(t_pose).stats["point_weight"], w1, rtol=1e-12)
+    ev = plain.evaluate(t_pose)
+    np.testing.assert_allclose(ev.stats["point_weight"], w_off, rtol=1e-12)
+    assert np.array_equal(ev.point_part, part_off)
