@@ -56,6 +56,10 @@ RUNS = (
     # visibility weighting (solver/visibility.py), off by default: what it does to the ring
     ("ring4_visibility", "ring4", {"tracking": {"visibility": True, "visibility_floor": 0.1}}, True),
 )
+# capture seeds (which points and rays each frame samples) of the repeat runs: single runs
+# of these sequences depend strongly on the sample (the far arm's fate), so the stereo
+# sequences are also run with these seeds and their spread reported
+SPREAD_SEEDS = (1, 2, 3)
 AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
 AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame
 AUTO_INIT_MAX_FACING = 45.0           # degrees between the found and the true facing direction
@@ -181,13 +185,14 @@ def silhouette_iou(silhouettes, bare_folder):
     return {cam: {"mean": float(np.mean(v)), "worst": float(np.min(v))} for cam, v in per_camera.items()}
 
 
-def evaluate(folder, options=None):
+def evaluate(folder, options=None, capture=None):
     """Scores of tracking alone and after the fit, from one run of the pipeline (and the
-    pipeline's Result)."""
+    pipeline's Result); `capture` adds capture parameters to CAPTURE."""
     import dataclasses
 
     t = time.perf_counter()
-    fitted = pipeline.run(folder, pipeline.Options(fit=True, capture=CAPTURE, **(options or {})))
+    fitted = pipeline.run(folder, pipeline.Options(fit=True, capture=dict(CAPTURE, **(capture or {})),
+                                                   **(options or {})))
     seconds = time.perf_counter() - t
     tracked = dataclasses.replace(
         fitted, model=fitted.tracking_model, states=[t.state for t in fitted.tracks], fit=None
@@ -218,6 +223,22 @@ def evaluate(folder, options=None):
     return out, fitted
 
 
+def seed_spread(results, labels=("walk", "arms", "fast")):
+    """Fitted MPJPE of the stereo sequences with the default sample (seed 0, from `results`)
+    and with each of SPREAD_SEEDS: {label: {"seeds", "fitted_mm", "mean", "min", "max"}}."""
+    spread = {}
+    for label in labels:
+        seeds, values = [0], [results[label]["fitted"]["mpjpe_mm"]]
+        for seed in SPREAD_SEEDS:
+            scores, _ = evaluate(sequence(label, False), capture={"seed": seed})
+            seeds.append(seed)
+            values.append(scores["fitted"]["mpjpe_mm"])
+        spread[label] = {"seeds": seeds, "fitted_mm": [round(v, 1) for v in values],
+                         "mean": round(float(np.mean(values)), 1), "min": round(min(values), 1),
+                         "max": round(max(values), 1)}
+    return spread
+
+
 def run(quick=False):
     results, auto = {}, {}
     for label, name, options, bare in RUNS[:1] if quick else RUNS:
@@ -236,6 +257,8 @@ def run(quick=False):
     results["summary"]["mean_mpjpe_mm_fitted"] = float(
         np.mean([v["mpjpe_mm_fitted"] for v in results["summary"].values()])
     )
+    if not quick:
+        results["seed_spread"] = seed_spread(results)
     trials = [dict(t, sequence=name) for name, ts in auto.items() for t in ts]
     results["auto_init"] = {
         "trials": len(trials),
