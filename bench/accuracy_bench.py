@@ -4,11 +4,12 @@ Sequences (rendered once by synth/ with Cycles, cached in .cache/bench_sequences
 their parameters): a walk with crossing legs, upper-body arm motion like the paper's
 Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, two cameras
 (stereo), and the ring4 rig of issue 9 (16 frames of the walk, 4 portrait 540x960 cameras
-60 deg apart with lens distortion, a second person behind, no clean plate); the detailed
-(~230-primitive) body with perturbed proportions as the truth.  The rendered depth maps are
+60 deg apart -- three verged stereo pairs -- with lens distortion, a second person behind,
+no clean plate); the detailed (~230-primitive) body with perturbed proportions as the truth.  The rendered depth maps are
 ground truth and never used (CAPTURE).  Runs (RUNS): every sequence, the walk with points
 only and silhouettes only (what each observation type is worth), the ring with its true
-masks and without them (silhouettes refined by the model), and without them with the
+masks (all observations, points from its 60-degree pairs only, silhouettes only) and without
+them (silhouettes refined by the model), and without them with the
 visibility weighting of solver/visibility.py (off by default: this run shows why).  Per
 run: MPJPE over the 12 limb joints, PA-MPJPE, worst-frame error, bone-length error of the
 fitted body, lost frames and stage timings; for tracking alone and after the fit.
@@ -52,6 +53,8 @@ RUNS = (
     ("arms", "arms", {}, False),
     ("fast", "fast", {}, False),
     ("ring4_true_masks", "ring4", {}, False),
+    ("ring4_points_only", "ring4", {"observations": "points"}, False),
+    ("ring4_silhouettes_only", "ring4", {"observations": "silhouettes"}, False),
     ("ring4", "ring4", {"keep_silhouettes": True}, True),
     # visibility weighting (solver/visibility.py), off by default: what it does to the ring
     ("ring4_visibility", "ring4", {"tracking": {"visibility": True, "visibility_floor": 0.1}}, True),

@@ -27,7 +27,7 @@ from . import foreground, stereo
 from .files import write_atomic
 from .silhouette import Rays, background_rays, silhouette_rays
 
-CACHE_VERSION = 3  # 2: background rays; 3: their pixels by distance transform
+CACHE_VERSION = 4  # 2: background rays; 3: their pixels by distance transform; 4: verged search
 
 
 @dataclass
@@ -35,7 +35,7 @@ class Params:
     """Capture parameters; any of them can be set in ``SEQ/capture.toml``."""
 
     pairs: list = None                 # [[left, right], ...]; None: choose (stereo.choose_pairs)
-    max_pair_angle: float = 45.0       # degrees between viewing directions of a pair (measured: README)
+    max_pair_angle: float = 65.0       # degrees between viewing directions of a pair (measured: README)
     volume: list = None                # working volume [[x0, y0, z0], [x1, y1, z1]] (world, metres)
     depth_range: list = None           # [near, far] metres; None: from the volume (else 1-8 m)
     block_size: int = None             # SGBM block; None: from the resolution
@@ -321,14 +321,17 @@ class Extractor:
         rows = np.flatnonzero(mask_rect.any(axis=1))
         if len(rows) == 0:
             return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), lambda idx: np.zeros((0, 3))
-        d = self._cropped_disparity(pair, left_rect, right_rect, mask_rect, rows)
+        other = None
+        if pair.shift and right_mask is not None:   # verged: the masks bound the search too
+            other = cv2.remap(right_mask.astype(np.uint8), pair.maps[2], pair.maps[3], cv2.INTER_NEAREST)
+            other = cv2.dilate(other, np.ones((5, 5), np.uint8)) > 0
+        search = self._mask_search(pair, mask_rect, other) if other is not None else None
+        d = self._cropped_disparity(pair, left_rect, right_rect, mask_rect, rows, search)
         valid = mask_rect & np.isfinite(d)
         background = self.background_disparity.get(pair.name)
         if background is not None:      # the person stands in front of the static scene
             valid &= ~(background + self.params.background_disparity >= d)
-        if pair.shift and right_mask is not None:
-            other = cv2.remap(right_mask.astype(np.uint8), pair.maps[2], pair.maps[3], cv2.INTER_NEAREST)
-            other = cv2.dilate(other, np.ones((5, 5), np.uint8)) > 0
+        if other is not None:
             v, u = np.nonzero(valid)
             ur = np.round(u - d[v, u]).astype(int)
             inside = (ur >= 0) & (ur < other.shape[1])
@@ -346,7 +349,7 @@ class Extractor:
                 lambda idx: grid_normals(sample, u[idx], v[idx], points[idx], pair.left.center))
 
     @staticmethod
-    def _cropped_disparity(pair, left_rect, right_rect, mask_rect, rows):
+    def _cropped_disparity(pair, left_rect, right_rect, mask_rect, rows, search=None):
         """SGBM on the bounding box of the mask only (plus the search range), NaN elsewhere.
 
         After rectification left pixel (x, y) matches right pixels (x - d, y) with d in
@@ -354,20 +357,47 @@ class Extractor:
         masked pixels (the row margin keeps SGBM's vertical smoothing paths around them).
         SGBM gives no disparity in the first minDisparity + numDisparities columns of its
         input: when the mask comes that close to the image's left edge, the crop is padded on
-        the left instead.
+        the left instead; a crop narrower than the search is padded on the right.
+        `search` = (minDisparity, numDisparities) replaces the pair's own range.
         """
         h, w = mask_rect.shape
         cols = np.flatnonzero(mask_rect.any(axis=0))
         p = pair.parameters
+        low, num = search if search is not None else (p["minDisparity"], p["numDisparities"])
+        matcher = pair.matcher
+        if search is not None:
+            matcher = cv2.StereoSGBM_create(**dict(p, minDisparity=int(low), numDisparities=int(num)))
         margin = p["blockSize"] + 2
         y0, y1 = max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)
-        x0 = cols[0] - max(0, pair.search_end) - margin
-        x1 = min(w, cols[-1] + 1 + margin + max(0, -p["minDisparity"]))     # negative: matches to the right
+        x0 = cols[0] - max(0, low + num) - margin
+        x1 = min(w, cols[-1] + 1 + margin + max(0, -low))     # negative: matches to the right
         pad = max(0, -x0)
         x0 = max(0, x0)
+        left, right = left_rect[y0:y1, x0:x1], right_rect[y0:y1, x0:x1]
+        short = max(0, num + 2 * margin - (x1 - x0 + pad))     # SGBM needs the search to fit
+        if short:
+            left, right = (cv2.copyMakeBorder(a, 0, 0, 0, short, cv2.BORDER_CONSTANT, value=0)
+                           for a in (left, right))
         d = np.full((h, w), np.nan, np.float32)
-        d[y0:y1, x0:x1] = pair.disparity(left_rect[y0:y1, x0:x1], right_rect[y0:y1, x0:x1], pad)
+        d[y0:y1, x0:x1] = stereo.compute_disparity(matcher, left, right, pad)[:, :x1 - x0]
         return d
+
+    @staticmethod
+    def _mask_search(pair, mask_rect, other_rect, margin=8):
+        """(minDisparity, numDisparities) that a verged pair's person needs: the left rectified
+        mask's columns [a0, a1] can only match the right one's [b0, b1], so d lies in
+        [a0 - b1, a1 - b0] (plus a margin), within the working volume's range -- which on its
+        own, at 60 degrees, can exceed what SGBM can search; None if a mask is empty."""
+        a = np.flatnonzero(mask_rect.any(axis=0))
+        b = np.flatnonzero(other_rect.any(axis=0))
+        if not len(a) or not len(b):
+            return None
+        lo = int(a[0] - b[-1]) - margin
+        hi = int(a[-1] - b[0]) + margin
+        if pair.volume_disparities is not None:
+            v_lo, v_hi = pair.volume_disparities
+            lo, hi = max(lo, int(np.floor(v_lo)) - 2), min(hi, int(np.ceil(v_hi)) + 2)
+        return lo, int(np.ceil(max(hi - lo, 16) / 16.0)) * 16
 
     def _depth_points(self, cam, i, image, mask):
         """World points, colours and normals of a depth camera's frame (16-bit mm, `cam`'s intrinsics)."""

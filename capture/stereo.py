@@ -18,16 +18,17 @@ from ..errors import CalibrationError
 DEFAULT_DEPTH_RANGE = (1.0, 8.0)       # metres, when neither a depth range nor a volume is given
 
 
-def choose_pairs(rig, max_angle=45.0, names=None):
+def choose_pairs(rig, max_angle=65.0, names=None):
     """Stereo pairs of the rig: [(left name, right name), ...].
 
     `names` overrides the choice.  Otherwise every two cameras whose viewing directions are
     within `max_angle` degrees and whose baseline is non-zero and mostly horizontal in the
     first camera's image (SGBM matches along rows) form a pair, ordered left to right; a
-    fisheye and a pinhole camera do not.  45 degrees: on a textured ball seen from a ring of
-    cameras, pairwise SGBM gives median errors of 3.6 / 4.1 / 5.5 mm and 92 / 87 / 74 % of its
-    points within 2 cm at 20 / 30 / 45 degrees, but 10 mm and 58 % at 60 degrees and ~0.1 m,
-    < 11 % beyond (tests/capture/test_wide_baseline.py); wider pairs give silhouettes only.
+    fisheye and a pinhole camera do not.  65 degrees: on a textured ball seen from a ring of
+    cameras, pairwise SGBM gives median errors of 3.6 / 4.1 / 5.5 / 10.9 mm and 92 / 87 / 74 /
+    57 % of its points within 2 cm at 20 / 30 / 45 / 60 degrees, 50-100 mm beyond
+    (tests/capture/test_wide_baseline.py); on the rendered ring4 person at 60 degrees 6.3 mm
+    and 89 %.  Wider pairs give silhouettes only.
     """
     if names is not None:
         return [(str(a), str(b)) for a, b in names]
@@ -112,6 +113,7 @@ class Pair:
     matcher: object               # cv2.StereoSGBM
     parameters: dict
     rectification: tuple = None   # (R1, R2, P1, P2) of cv2.stereoRectify
+    volume_disparities: tuple = None  # (lowest, highest) disparity of the working volume (uncapped)
 
     def rectify_points(self, uv, right=False):
         """Original (distorted) pixels (N, 2) of the left (or right) camera -> rectified pixels (N, 2)."""
@@ -212,7 +214,8 @@ def rectify_pair(left, right, depth_range=DEFAULT_DEPTH_RANGE, block_size=None, 
     matcher = cv2.StereoSGBM_create(**parameters)
     return Pair(name=f"{left.name}-{right.name}", left=left, right=right, size=size,
                 maps=(m1[0], m1[1], m2[0], m2[1]), Q=Q, to_world=left.R.T @ R1.T, matcher=matcher,
-                parameters=parameters, rectification=(R1, R2, P1, P2))
+                parameters=parameters, rectification=(R1, R2, P1, P2),
+                volume_disparities=(d_min - shift, d_max - shift))
 
 
 def _subject_point(left, right, volume):

@@ -101,7 +101,7 @@ def test_no_pair_qualifies_rays_from_every_camera(tmp_path):
 
 
 def test_only_qualifying_pairs_give_points(tmp_path):
-    # 0, 30 (a pair within 45 degrees), 100, 200: one pair
+    # 0, 30 (a pair within 65 degrees), 100, 200: one pair
     write_ring(str(tmp_path), [0, 30, 100, 200])
     seq = sequence.open(tmp_path)
     assert stereo.choose_pairs(seq.rig) == [("cam1", "cam0")]      # cam1 is to the left of cam0
@@ -138,7 +138,9 @@ def test_measure_pairwise_sgbm_against_the_angle(tmp_path, angle):
     median, precision, coverage, n = measure(tmp_path, angle)
     print(f"\nangle {angle:3d} deg: {n:6d} points, median error {median * 1000:6.1f} mm, "
           f"{100 * precision:5.1f} % within 2 cm, {100 * coverage:5.1f} % of the co-visible pixels")
-    if angle <= 45:                     # what choose_pairs' 45 degree limit rests on
+    if angle <= 45:
         assert median < 0.008 and precision > 0.7 and coverage > 0.35
-    if angle >= 75:
+    if angle == 60:                     # what choose_pairs' 65 degree limit rests on
+        assert median < 0.015 and precision > 0.5
+    if angle >= 90:
         assert precision < 0.3
