@@ -144,3 +144,13 @@ def test_measure_pairwise_sgbm_against_the_angle(tmp_path, angle):
         assert median < 0.015 and precision > 0.5
     if angle >= 90:
         assert precision < 0.3
+
+
+def test_wide_volume_verged_pair_searches_what_the_masks_allow(tmp_path):
+    # a working volume much larger than the subject: at 60 degrees its disparity range is
+    # wider than the image, more than SGBM can search (this failed inside OpenCV before);
+    # the person masks bound it per frame.  Measured: 40 mm median, 42 % within 2 cm -- the
+    # masks allow a wider search than the ball's own box (10.9 mm, 57 %), so a tight
+    # working volume still pays
+    median, precision, coverage, n = measure(tmp_path, 60, volume=[[-2.5, -2.5, -2.5], [2.5, 2.5, 2.5]])
+    assert n > 2000 and median < 0.06 and precision > 0.35, (median, precision, n)
