@@ -313,6 +313,31 @@ def _coarse_distance(X0, X1, X2, lo, hi, geo, idx, o_prims, o_slot, work, maxp, 
 
 
 @njit(cache=True, nogil=True)
+def cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode):
+    """The residual of observation_row alone (Eq. 15, or the coarse radial distance in mode
+    1), computed in the same order (bit for bit the same r) without gradients or rows: what a
+    trial evaluation (cost only) needs."""
+    o_prims = 2 * (n_parts + 1)
+    f = 0.0
+    best = np.inf
+    for q in range(idx[bp], idx[bp + 1]):
+        i = idx[o_prims + q]
+        dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
+        y0 = (geo[i, 0] * dx + geo[i, 3] * dy + geo[i, 6] * dz) / geo[i, 12]
+        y1 = (geo[i, 1] * dx + geo[i, 4] * dy + geo[i, 7] * dz) / geo[i, 13]
+        y2 = (geo[i, 2] * dx + geo[i, 5] * dy + geo[i, 8] * dz) / geo[i, 14]
+        d = y0 * y0 + y1 * y1 + y2 * y2
+        if mode == 1:
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dist = n * (1.0 - SQRT_D_COARSE / math.sqrt(max(d, 1e-300)))
+            if dist < best:
+                best = dist
+        else:
+            f += math.exp(-2.0 * d) if d < D_CUTOFF else 0.0
+    return best if mode == 1 else f - 0.5
+
+
+@njit(cache=True, nogil=True)
 def robust(resid, scale):
     """Cauchy loss rho = c^2 log(1 + z), z = r^2 / c^2: returns (rho, gradient weight rho',
     curvature weight).  The curvature weight is the exact second derivative of rho along r,
@@ -385,8 +410,27 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     store = rows.shape[0] == X.shape[0]
     use_visible = visible.shape[0] == X.shape[0]
     need_row = want or store
+    # a trial evaluation (no segmentation, no normal equations, no rows) needs the cost only:
+    # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
+    cost_only = not segment and not need_row
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
+        if cost_only:
+            bp = assign[o]
+            if bp < 0:
+                resid[o] = 0.0
+                weight[o] = 0.0
+                geo_dist[o] = np.inf
+                continue
+            r = cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode)
+            rho, wt, _wh = robust(r, part_scale[bp])
+            vis = visible[o, bp] if use_visible else 1.0
+            resid[o] = r
+            weight[o] = wt * vis
+            geo_dist[o] = np.nan
+            stats[bp, 0] += 1.0
+            stats[bp, 1] += rho * vis
+            continue
         if segment:
             bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
                                           X0, X1, X2, y)
