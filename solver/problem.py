@@ -229,6 +229,7 @@ class Problem:
         self._no_rows = np.zeros((0, k))
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
+        self._fresh = None  # (x, stats) of the pass Problem.start ran, until the next pass
 
     @property
     def n_free(self):
@@ -264,6 +265,7 @@ class Problem:
 
     def _run(self, x, segment, want, rows_p=None, rows_r=None):
         """Both kernels; returns per-type stats arrays."""
+        self._fresh = None
         a = self.model.arrays
         fr, reach, radii, shape = self._geometry(x)
         n_parts = self.model.n_parts
@@ -343,6 +345,8 @@ class Problem:
         else:
             self.part_scale = np.zeros(self.model.n_parts)
         sp, sr = self._run(x, True, True)
+        # what evaluate(x) would compute again right after (lm.levenberg_marquardt): kept
+        self._fresh = (self._pass_key(x), sp, sr)
         _, _, Pp, Pr = self._scales(sp, sr)
         if o.type_normalisation:
             self.coef_points = weights.type_coefficient(o.lambda_points, (Pp * sp[:, 2]).sum(),
@@ -351,10 +355,23 @@ class Problem:
         else:
             self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
 
+    def _pass_key(self, x):
+        """What a full pass (_run with segment and want) depends on besides the observations."""
+        return (np.array(x, float, copy=True), self.mode, self.reject, self.part_scale, self._vis_p,
+                self._vis_r)
+
+    def _same_pass(self, key, x):
+        return (np.array_equal(key[0], x) and key[1] == self.mode and key[2] == self.reject
+                and all(a is b for a, b in zip(key[3:], (self.part_scale, self._vis_p, self._vis_r))))
+
     def evaluate(self, x, want=True, segment=True):
         """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights
         recomputed here unless segment=False, which reuses the previous assignment)."""
-        sp, sr = self._run(x, segment, want)
+        fresh, self._fresh = self._fresh, None
+        if segment and want and fresh is not None and self._same_pass(fresh[0], x):
+            sp, sr = fresh[1], fresh[2]  # start(x) just ran this pass: its buffers hold it
+        else:
+            sp, sr = self._run(x, segment, want)
         scp, scr, _, _ = self._scales(sp, sr)
         sf = self._sf
         # free-space rows are field residuals like the points' (the rays' without points)

@@ -413,6 +413,9 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     # a trial evaluation (no segmentation, no normal equations, no rows) needs the cost only:
     # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
     cost_only = not segment and not need_row
+    count = np.zeros(n_parts, np.int64)
+    bufJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
+    bufWJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if cost_only:
@@ -448,8 +451,46 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         assign[o] = bp
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, need_row, mode)
-        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
-                H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
+        nact = idx[o_nact + bp]
+        vis = visible[o, bp] if use_visible else 1.0
+        # H, g: rows buffered per part and added BLOCK at a time (_flush_rows)
+        _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
+                rows, vis)
+        if want:
+            _, wt, wh = robust(r, part_scale[bp])
+            wt *= vis
+            wh *= vis
+            k = count[bp]
+            s = 0.0
+            for a in range(nact):
+                ja = work[oJ + a]
+                s += ja * ja
+                g[bp, a] += wt * ja * r
+                bufJ[bp, a, k] = ja
+                bufWJ[bp, a, k] = wh * ja
+            stats[bp, 2] += wt * s
+            count[bp] = k + 1
+            if k + 1 == BLOCK:
+                _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
+                count[bp] = 0
+    if want:
+        for bp in range(n_parts):
+            if count[bp] > 0:
+                _flush_rows(H, bufJ, bufWJ, bp, idx[o_nact + bp], count[bp])
+
+
+BLOCK = 8  # points_pass: rows per part added to H at a time
+
+
+@njit(cache=True, nogil=True)
+def _flush_rows(H, bufJ, bufWJ, bp, nact, k):
+    """H[bp] += sum over the k buffered rows of wh J J^T (upper triangle)."""
+    for a in range(nact):
+        for b in range(a, nact):
+            s = 0.0
+            for q in range(k):
+                s += bufWJ[bp, a, q] * bufJ[bp, b, q]
+            H[bp, a, b] += s
 
 
 @njit(cache=True, nogil=True)

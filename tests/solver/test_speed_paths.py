@@ -29,3 +29,28 @@ def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, pertu
     y = x.copy()
     y[StateLayout(model).index("l_elbow.rz")] += 0.05  # a trial step away from the segmentation
     assert problem.evaluate(y, want=False, segment=False).cost == problem.evaluate(y, segment=False).cost
+
+
+def test_evaluation_after_start_reuses_its_pass(tracking_model, known, recovery_data, perturbed):
+    """Problem.start(x) runs the full pass at x; evaluate(x) right after reuses it and returns
+    exactly what a fresh pass gives."""
+    model = tracking_model
+    x = perturbed(model, known, np.random.default_rng(6), 3.0, 0.01)
+    obs = make_observations(recovery_data)
+    reused = Problem(model, obs, "pose", Options())
+    reused.start(x)
+    a = reused.evaluate(x)
+    fresh = Problem(model, obs, "pose", Options())
+    fresh.start(x)
+    fresh._fresh = None  # force the pass
+    b = fresh.evaluate(x)
+    assert a.cost == b.cost
+    np.testing.assert_array_equal(a.H, b.H)
+    np.testing.assert_array_equal(a.g, b.g)
+    np.testing.assert_array_equal(a.point_part, b.point_part)
+    np.testing.assert_array_equal(a.stats["point_skin_distance"], b.stats["point_skin_distance"])
+    assert reused._fresh is None  # used once
+    reused.start(x)
+    reused.part_scale = reused.part_scale.copy()  # anything the pass depends on changed: no reuse
+    c = reused.evaluate(x)
+    assert reused._fresh is None and c.cost == b.cost
