@@ -356,6 +356,16 @@ def robust(resid, scale):
 
 
 @njit(cache=True, nogil=True)
+def _curvature_weight(resid, scale):
+    """The curvature weight of robust(resid, scale), without the loss itself."""
+    if scale <= 0.0:
+        return 1.0
+    z = resid * resid / (scale * scale)
+    wg = 1.0 / (1.0 + z)
+    return max((1.0 - z) * wg * wg, 0.1 * wg)
+
+
+@njit(cache=True, nogil=True)
 def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
             rows, visible=1.0):
     """Robust weights, per-part normal equations (upper triangle) and stats of one row;
@@ -457,9 +467,8 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
                 rows, vis)
         if want:
-            _, wt, wh = robust(r, part_scale[bp])
-            wt *= vis
-            wh *= vis
+            wt = weight[o]  # robust gradient weight times vis (_finish)
+            wh = _curvature_weight(r, part_scale[bp]) * vis
             k = count[bp]
             s = 0.0
             for a in range(nact):
