@@ -149,6 +149,7 @@ def _iteration_ms(model, n_points, reps):
     pts = synthetic.surface_points(model, x, n_points, rng, noise=0.005)
     problem = Problem(model, make_observations(pts), "pose", Options())
     problem.start(x)
+    problem.evaluate(x)  # the first evaluation after start reuses start's pass: not timed
     free = problem.free
     lo, hi = layout.lower[free], layout.upper[free]
     limit = lm.step_limits(layout, problem.options)[free]
