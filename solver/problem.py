@@ -361,8 +361,9 @@ class Problem:
                 self._vis_r)
 
     def _same_pass(self, key, x):
+        now = (self.part_scale, self._vis_p, self._vis_r)
         return (np.array_equal(key[0], x) and key[1] == self.mode and key[2] == self.reject
-                and all(a is b for a, b in zip(key[3:], (self.part_scale, self._vis_p, self._vis_r), strict=True)))
+                and all(a is b for a, b in zip(key[3:], now, strict=True)))
 
     def evaluate(self, x, want=True, segment=True):
         """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights
