@@ -5,14 +5,17 @@ their parameters): a walk with crossing legs, upper-body arm motion like the pap
 Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, two cameras
 (stereo), and the ring4 rig of issue 9 (16 frames of the walk, 4 portrait 540x960 cameras
 60 deg apart -- three verged stereo pairs -- with lens distortion, a second person behind,
-no clean plate); the detailed (~230-primitive) body with perturbed proportions as the truth.  The rendered depth maps are
-ground truth and never used (CAPTURE).  Runs (RUNS): every sequence, the walk with points
-only and silhouettes only (what each observation type is worth), the ring with its true
-masks (all observations, points from its 60-degree pairs only, silhouettes only) and without
-them (silhouettes refined by the model), and without them with the
-visibility weighting of solver/visibility.py (off by default: this run shows why).  Per
-run: MPJPE over the 12 limb joints, PA-MPJPE, worst-frame error, bone-length error of the
-fitted body, lost frames and stage timings; for tracking alone and after the fit.
+no clean plate); the detailed (~230-primitive) body with perturbed proportions as the
+truth.  The rendered depth maps are ground truth and never used (CAPTURE).
+
+Runs (RUNS): every sequence; the walk with points only and silhouettes only (what each
+observation type is worth); the ring with its true masks (all observations, points from
+its 60-degree pairs only, silhouettes only) and without them (silhouettes refined by the
+model), and without them with the visibility weighting of solver/visibility.py (off by
+default: this run shows why).  Per run: MPJPE over the 12 limb joints, PA-MPJPE,
+worst-frame error, bone-length error of the fitted body, lost frames and stage timings;
+for tracking alone and after the fit.  seed_spread: the stereo sequences again with other
+capture samples (single runs depend strongly on the sample).
 
 Automatic initialisation (no init.json, pipeline.automatic_state): on every sequence, from
 several start frames, the state it finds for the start frame is scored against the truth

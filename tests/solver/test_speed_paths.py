@@ -1,0 +1,56 @@
+"""Shortcuts taken for speed give exactly what the full computation gives."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.solver import synthetic
+from metaball_mocap.solver.problem import Options, Problem, make_observations
+from metaball_mocap.solver.state import StateLayout
+
+
+@pytest.mark.parametrize("mode", [0, 1])
+def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, perturbed, mode):
+    """A trial evaluation (no segmentation, no normal equations) takes the cost-only path of
+    points_pass; its cost, residuals and weights are bit for bit those of the full path."""
+    model = tracking_model
+    O, U = synthetic.silhouette_rays(model, known, "l_thigh", [0.5, -3.0, 0.5], 10, spread=0.6)
+    obs = make_observations(recovery_data, O, U)
+    problem = Problem(model, obs, "pose", Options())
+    problem.mode = mode
+    problem.start(known)
+    x = perturbed(model, known, np.random.default_rng(5), 3.0, 0.01)
+    ev_seg = problem.evaluate(x)  # segmentation at x, kept by the next two evaluations
+    full = problem.evaluate(x, want=True, segment=False)
+    trial = problem.evaluate(x, want=False, segment=False)
+    assert trial.cost == full.cost == ev_seg.cost
+    np.testing.assert_array_equal(trial.point_residual, full.point_residual)
+    np.testing.assert_array_equal(trial.stats["point_weight"], full.stats["point_weight"])
+    np.testing.assert_array_equal(trial.point_part, full.point_part)
+    y = x.copy()
+    y[StateLayout(model).index("l_elbow.rz")] += 0.05  # a trial step away from the segmentation
+    assert problem.evaluate(y, want=False, segment=False).cost == problem.evaluate(y, segment=False).cost
+
+
+def test_evaluation_after_start_reuses_its_pass(tracking_model, known, recovery_data, perturbed):
+    """Problem.start(x) runs the full pass at x; evaluate(x) right after reuses it and returns
+    exactly what a fresh pass gives."""
+    model = tracking_model
+    x = perturbed(model, known, np.random.default_rng(6), 3.0, 0.01)
+    obs = make_observations(recovery_data)
+    reused = Problem(model, obs, "pose", Options())
+    reused.start(x)
+    a = reused.evaluate(x)
+    fresh = Problem(model, obs, "pose", Options())
+    fresh.start(x)
+    fresh._fresh = None  # force the pass
+    b = fresh.evaluate(x)
+    assert a.cost == b.cost
+    np.testing.assert_array_equal(a.H, b.H)
+    np.testing.assert_array_equal(a.g, b.g)
+    np.testing.assert_array_equal(a.point_part, b.point_part)
+    np.testing.assert_array_equal(a.stats["point_skin_distance"], b.stats["point_skin_distance"])
+    assert reused._fresh is None  # used once
+    reused.start(x)
+    reused.part_scale = reused.part_scale.copy()  # anything the pass depends on changed: no reuse
+    c = reused.evaluate(x)
+    assert reused._fresh is None and c.cost == b.cost
