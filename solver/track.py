@@ -38,8 +38,14 @@ TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
 @dataclass
 class TrackOptions:
     # problem.Options: from the previous frame or the prediction the start is close, and a
-    # few iterations per frame suffice (more let unobserved limbs drift; measured on the demo)
-    solver: object = field(default_factory=lambda: tracking_options(max_iterations=10, coarse_iterations=5))
+    # few iterations per frame suffice (more let unobserved limbs drift; measured on the demo).
+    # No §3.7 part weights: they give a part with few observations as much total weight as
+    # any other, and the few a hidden limb gets are other parts' (the walk's far arm takes
+    # 10-170 torso, pelvis and near-thigh points per frame).  Fitted MPJPE over 4 capture
+    # samples with / without them: walk 73.7 / 51.7, ring 40.6 / 30.2 (3 samples), ring with
+    # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results")
+    solver: object = field(default_factory=lambda: tracking_options(max_iterations=10, coarse_iterations=5,
+                                                                    part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # A frame is lost when its median inlier distance to the model exceeds both max_distance
