@@ -14,8 +14,8 @@ its 60-degree pairs only, silhouettes only) and without them (silhouettes refine
 model), and without them with the visibility weighting of solver/visibility.py (off by
 default: this run shows why).  Per run: MPJPE over the 12 limb joints, PA-MPJPE,
 worst-frame error, bone-length error of the fitted body, lost frames and stage timings;
-for tracking alone and after the fit.  seed_spread: the stereo sequences again with other
-capture samples (single runs depend strongly on the sample).
+for tracking alone and after the fit.  seed_spread: the stereo sequences and the ring again
+with other capture samples (single runs depend strongly on the sample).
 
 Automatic initialisation (no init.json, pipeline.automatic_state): on every sequence, from
 several start frames, the state it finds for the start frame is scored against the truth
@@ -63,8 +63,8 @@ RUNS = (
     ("ring4_visibility", "ring4", {"tracking": {"visibility": True, "visibility_floor": 0.1}}, True),
 )
 # capture seeds (which points and rays each frame samples) of the repeat runs: single runs
-# of these sequences depend strongly on the sample (the far arm's fate), so the stereo
-# sequences are also run with these seeds and their spread reported
+# of these sequences depend strongly on the sample (the far arm's fate, the ring's refined
+# silhouettes), so they are also run with these seeds and their spread reported
 SPREAD_SEEDS = (1, 2, 3)
 AUTO_INIT_STARTS = (0, 12)             # start frames of the automatic-initialisation trials
 AUTO_INIT_MAX_ERROR = 0.10            # m, mean over the 12 limb joints at the start frame
@@ -229,14 +229,17 @@ def evaluate(folder, options=None, capture=None):
     return out, fitted
 
 
-def seed_spread(results, labels=("walk", "arms", "fast")):
-    """Fitted MPJPE of the stereo sequences with the default sample (seed 0, from `results`)
+def seed_spread(results, labels=("walk", "arms", "fast", "ring4_true_masks", "ring4")):
+    """Fitted MPJPE of runs (RUNS labels) with the default sample (seed 0, from `results`)
     and with each of SPREAD_SEEDS: {label: {"seeds", "fitted_mm", "mean", "min", "max"}}."""
+    runs = {r[0]: r for r in RUNS}
     spread = {}
     for label in labels:
+        _, name, options, bare = runs[label]
+        folder = sequence(name, False)
         seeds, values = [0], [results[label]["fitted"]["mpjpe_mm"]]
         for seed in SPREAD_SEEDS:
-            scores, _ = evaluate(sequence(label, False), capture={"seed": seed})
+            scores, _ = evaluate(without_masks(folder) if bare else folder, options, capture={"seed": seed})
             seeds.append(seed)
             values.append(scores["fitted"]["mpjpe_mm"])
         spread[label] = {"seeds": seeds, "fitted_mm": [round(v, 1) for v in values],
