@@ -33,15 +33,18 @@ def local_scaled(Rw, cw, lw, i, X0, X1, X2, y):
     return y[0] * y[0] + y[1] * y[1] + y[2] * y[2], dx * dx + dy * dy + dz * dz
 
 
-@njit(cache=True, nogil=True, inline="always")
-def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y):
-    """§3.6: (part, radial distance) of the primitive whose skin is closest to X.
+@njit(cache=True, nogil=True)
+def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible=None):
+    """§3.6: (part, radial distance) of the primitive whose skin is closest to X (among the
+    parts with visible[part] == 1 if `visible` is given, see visibility.py).
 
     prim_reach[i] = max radius * sqrt(d_T) bounds the lone skin, which lets far primitives
     be skipped without evaluating Eq. 6."""
     best = np.inf
     part = -1
     for i in range(cw.shape[0]):
+        if visible is not None and visible[prim_part[i]] < 1.0:
+            continue
         dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
         n2 = dx * dx + dy * dy + dz * dz
         t = best + prim_reach[i]
@@ -106,13 +109,16 @@ def part_spheres(prim_c, reach, part_ptr, part_prims):
 
 
 @njit(cache=True, nogil=True)
-def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U):
+def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U, visible=None):
     """§3.6 for a ray (origin O, unit direction U): (part, radial distance, t) of the
-    primitive closest to the ray, t the ray parameter of that primitive's smallest d."""
+    primitive closest to the ray, t the ray parameter of that primitive's smallest d (among
+    the parts with visible[part] == 1 if `visible` is given)."""
     best = np.inf
     part = -1
     tbest = 0.0
     for i in range(cw.shape[0]):
+        if visible is not None and visible[prim_part[i]] < 1.0:
+            continue
         ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
         along = ox * U[0] + oy * U[1] + oz * U[2]
         line2 = ox * ox + oy * oy + oz * oz - along * along  # squared distance centre-line

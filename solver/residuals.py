@@ -25,8 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import closest_part_grouped, ray_closest_part, ray_field_maximum, ray_quadratics
-from .visibility import closest_visible_part, ray_closest_visible_part
+from .field import closest_part, closest_part_grouped, ray_closest_part, ray_field_maximum, ray_quadratics
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -449,7 +448,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
                                           X0, X1, X2, y)
             if use_visible and bp >= 0 and visible[o, bp] < 1.0:  # prefer a part visible there
-                b2, d2 = closest_visible_part(Rw, cw, lw, prim_part, prim_reach, visible[o], X0, X1, X2, y)
+                b2, d2 = closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible[o])
                 if b2 >= 0 and d2 <= reject:
                     bp, dd = b2, d2
             dist[o] = dd
@@ -530,8 +529,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         if segment:
             bp, dd, t0 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o])
             if use_visible and bp >= 0 and visible[o, bp] < 1.0:  # prefer a part visible there
-                b2, d2, t2 = ray_closest_visible_part(Rw, cw, lw, prim_part, prim_reach, visible[o], O[o],
-                                                      U[o])
+                b2, d2, t2 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o], visible[o])
                 if b2 >= 0 and d2 <= reject:
                     bp, dd, t0 = b2, d2, t2
             dist[o] = dd

@@ -25,76 +25,11 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import SQRT_D_SKIN, THRESHOLD, local_scaled, part_spheres, ray_quadratics
+from .field import SQRT_D_SKIN, THRESHOLD, part_spheres, ray_quadratics
 from .kinematics import frames
+from .residuals import D_CUTOFF, _segment_hits_sphere
 
 BEHIND_POINT = 0.5  # m: a point's line of sight extends this far behind it (parts just behind it)
-D_CUTOFF = 40.0  # exp(-2 d) < 2e-35 beyond: taken as 0 (as residuals.D_CUTOFF)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _segment_hits_sphere(O, U, length, sphere, bp):
-    """Does O + t U, t in [0, length], pass within sphere[bp]'s radius of its centre?"""
-    ox, oy, oz = sphere[bp, 0] - O[0], sphere[bp, 1] - O[1], sphere[bp, 2] - O[2]
-    t = min(max(ox * U[0] + oy * U[1] + oz * U[2], 0.0), length)
-    px, py, pz = ox - t * U[0], oy - t * U[1], oz - t * U[2]
-    return px * px + py * py + pz * pz < sphere[bp, 3] * sphere[bp, 3]
-
-
-@njit(cache=True, nogil=True)
-def closest_visible_part(Rw, cw, lw, prim_part, prim_reach, visible, X0, X1, X2, y):
-    """field.closest_part (§3.6) among the parts with visible[bp] == 1 only."""
-    best = np.inf
-    part = -1
-    for i in range(cw.shape[0]):
-        if visible[prim_part[i]] < 1.0:
-            continue
-        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
-        n2 = dx * dx + dy * dy + dz * dz
-        t = best + prim_reach[i]
-        if t <= 0.0 or n2 >= t * t:
-            continue
-        d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
-        dist = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
-        if dist < best:
-            best = dist
-            part = prim_part[i]
-    return part, best
-
-
-@njit(cache=True, nogil=True)
-def ray_closest_visible_part(Rw, cw, lw, prim_part, prim_reach, visible, O, U):
-    """field.ray_closest_part (§3.6 for a ray) among the parts with visible[bp] == 1 only."""
-    best = np.inf
-    part = -1
-    tbest = 0.0
-    for i in range(cw.shape[0]):
-        if visible[prim_part[i]] < 1.0:
-            continue
-        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
-        along = ox * U[0] + oy * U[1] + oz * U[2]
-        line2 = ox * ox + oy * oy + oz * oz - along * along
-        tb = best + prim_reach[i]
-        if tb <= 0.0 or line2 >= tb * tb:
-            continue
-        a = 0.0
-        b = 0.0
-        c = 0.0
-        for k in range(3):
-            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
-            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
-            a += v * v
-            b += y0 * v
-            c += y0 * y0
-        t = -b / a
-        d = max(c - b * b / a, 1e-300)
-        px, py, pz = ox + t * U[0], oy + t * U[1], oz + t * U[2]
-        dist = math.sqrt(px * px + py * py + pz * pz) * (1.0 - SQRT_D_SKIN / math.sqrt(d))
-        if dist < best:
-            best = dist
-            part = prim_part[i]
-            tbest = t
-    return part, best, tbest
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -181,7 +116,8 @@ def visibility_kernel(O, U, t_end, Rw, cw, lw, part_ptr, part_prims, sphere, mar
         if not t_end[o] > 0.0:
             continue
         for bp in range(n_parts):
-            if _segment_hits_sphere(O[o], U[o], t_end[o], sphere, bp):
+            hit, _ = _segment_hits_sphere(O[o], U[o], t_end[o], sphere, bp)
+            if hit:
                 depth[bp], close[bp] = _part_depth(Rw, cw, lw, part_prims, part_ptr[bp], part_ptr[bp + 1],
                                                    O[o], U[o], t_end[o], coef)
         for bp in range(n_parts):
