@@ -21,6 +21,7 @@ from .progress import TerminalProgress
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 DEMO_SEQUENCE = os.path.join(ROOT, "demo")
+REFINE_PASSES = 2  # model-refined silhouettes: masks from the prediction, then from the body fitted to them
 # The skeleton drawn in overlays: pairs of named joints.
 BONES = (
     ("pelvis", "spine"),
@@ -394,15 +395,22 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress, ki
     from functools import partial
 
     from .capture import observations as capture_observations
+    from .solver import lm, track
 
     observed = {}
 
+    solver_options = (options or track.TrackOptions()).solver
+
     def observe(i, predicted):
-        masks = refined_frame_masks(seq, i, model, predicted, cameras)
+        state = predicted
+        for k in range(REFINE_PASSES):
+            masks = refined_frame_masks(seq, i, model, state, cameras)
+            captured = capture_observations.frame_observations(seq, i, params, masks=masks)
+            observed[i] = only(solver_observations(captured, seq.rig), kinds)
+            if k + 1 < REFINE_PASSES:  # the body fitted to these masks seeds the next ones
+                state = lm.solve(model, observed[i], state, "pose", solver_options).x
         if kept is not None:
             kept[i] = masks
-        captured = capture_observations.frame_observations(seq, i, params, masks=masks)
-        observed[i] = only(solver_observations(captured, seq.rig), kinds)
         return observed[i]
 
     tracks = _track_sequence(model, [(i, partial(observe, i)) for i in frames], start, at, progress, options)
