@@ -189,6 +189,9 @@ def refine_with_prior(image, prior, candidate=None, erode=0.02, dilate=0.04, ban
     has_fg = np.any((crop_gc == cv2.GC_FGD) | (crop_gc == cv2.GC_PR_FGD))
     if has_bg and has_fg:
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        # grabCut seeds its colour models by k-means on OpenCV's global RNG: without a fixed
+        # seed a run's masks (and so its tracking) depend on what ran before in the process
+        cv2.setRNGSeed(0)
         try:
             cv2.grabCut(crop, crop_gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
         except cv2.error as e:            # degenerate colour models: keep the initial labels

@@ -140,3 +140,13 @@ def test_model_refined_masks_over_a_sequence():
     assert np.median(kept) == 0 and max(kept) < 0.5
     with pytest.raises(InputError, match="prior masks"):
         segmentation.model_refined_masks(images, priors[:-1])
+
+
+def test_refine_does_not_depend_on_what_ran_before():
+    # grabCut's k-means draws from OpenCV's global RNG: a run must not depend on its history
+    images, masks, _ = scene()
+    prior = np.roll(masks[8], (4, -5), axis=(0, 1))
+    first = segmentation.refine_with_prior(images[8], prior)
+    cv2.kmeans(np.random.default_rng(0).random((500, 3)).astype(np.float32), 5, None,
+               (cv2.TERM_CRITERIA_MAX_ITER, 5, 1.0), 1, cv2.KMEANS_PP_CENTERS)
+    assert np.array_equal(segmentation.refine_with_prior(images[8], prior), first)
