@@ -315,17 +315,17 @@ def run(sequence_dir, options=None, progress=None):
             f"{init_path}: the initialisation is of frame {init_info['frame']}, outside the "
             f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
         )
-    track_options = tracking_options(o.tracking)
+    tracker_options = track_options(o.tracking)
     refine = refined_cameras(seq, o.refine_silhouettes)
     kept = None
     if refine:  # every frame's silhouettes refined from the predicted body, then tracked
         t_refine = time.perf_counter()
         kept = {} if o.keep_silhouettes else None
         tracks, observations = _track_refining(seq, frames, params, tracking_model, start, at, refine,
-                                               stage("track"), o.observations, kept, track_options)
+                                               stage("track"), o.observations, kept, tracker_options)
         timings["refine_s"] = time.perf_counter() - t_refine
     else:
-        tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"), track_options)
+        tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"), tracker_options)
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
     result = Result(
         sequence=str(sequence_dir),
@@ -362,7 +362,7 @@ def run(sequence_dir, options=None, progress=None):
     return result
 
 
-def tracking_options(overrides):
+def track_options(overrides):
     """solver.track.TrackOptions whose solver options have `overrides` (a dict or None);
     an unknown name is an InputError."""
     from .solver import track

@@ -167,6 +167,32 @@ def ray_quadratics(Rw, cw, lw, part_prims, lo, hi, O, U, coef):
         coef[q, 2] = c
 
 
+@njit(cache=True, nogil=True, inline="always")
+def line_field(coef, m, t):
+    """(f, df/dt, d2f/dt2) of a part's field sum_i exp(-2 d_i) at O + t U, from the m
+    quadratics d_i(t) = a t^2 + 2 b t + c of ray_quadratics."""
+    f = 0.0
+    g = 0.0
+    h = 0.0
+    for q in range(m):
+        a, b, c = coef[q, 0], coef[q, 1], coef[q, 2]
+        d = (a * t + 2.0 * b) * t + c
+        e = math.exp(-2.0 * d)
+        dd = 2.0 * (a * t + b)
+        f += e
+        g += -2.0 * e * dd
+        h += e * (4.0 * dd * dd - 4.0 * a)
+    return f, g, h
+
+
+@njit(cache=True, nogil=True, inline="always")
+def newton_step(g, h, limit):
+    """A guarded Newton step towards a maximum of a 1-D function with slope g and curvature
+    h: -g / h where h < 0, else uphill by `limit`; never longer than `limit`."""
+    step = -g / h if h < 0.0 else (limit if g > 0.0 else -limit)
+    return min(max(step, -limit), limit)
+
+
 @njit(cache=True, nogil=True)
 def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
     """§3.4: the ray parameter t maximising the part's field sum_i exp(-2 d_i(O + t U))
@@ -175,30 +201,14 @@ def ray_field_maximum(Rw, cw, lw, part_prims, lo, hi, O, U, t0, coef):
     coef is scratch [n_prims_in_part, 3] for the quadratics d_i(t) = a t^2 + 2 b t + c."""
     m = hi - lo
     ray_quadratics(Rw, cw, lw, part_prims, lo, hi, O, U, coef)
+    amax = 0.0
+    for q in range(m):
+        amax = max(amax, coef[q, 0])
+    limit = 0.5 / math.sqrt(amax)  # at most half the smallest radius along the ray
     t = t0
     for _it in range(60):
-        f = 0.0
-        g = 0.0
-        h = 0.0
-        amax = 0.0
-        for q in range(m):
-            a, b, c = coef[q, 0], coef[q, 1], coef[q, 2]
-            d = (a * t + 2.0 * b) * t + c
-            e = math.exp(-2.0 * d)
-            dd = 2.0 * (a * t + b)
-            f += e
-            g += -2.0 * e * dd
-            h += e * (4.0 * dd * dd - 4.0 * a)
-            amax = max(amax, a)
-        limit = 0.5 / math.sqrt(amax)  # at most half the smallest radius along the ray
-        if h < 0.0:
-            step = -g / h
-        else:
-            step = limit if g > 0.0 else -limit
-        if step > limit:
-            step = limit
-        elif step < -limit:
-            step = -limit
+        _f, g, h = line_field(coef, m, t)
+        step = newton_step(g, h, limit)
         t += step
         if abs(step) <= 1e-13 * (1.0 + abs(t)):
             break

@@ -21,7 +21,6 @@ from ..progress import call as report
 from .problem import Observations, Options, Problem, make_observations
 
 DEBUG = False
-BOX = False  # see levenberg_marquardt
 
 
 class Status(IntEnum):
@@ -74,21 +73,16 @@ def update_scaling(D, H, floor_fraction):
 
 
 @njit(cache=True, nogil=True)
-def damped_step(H, g, D, mu, x, lo, hi, limit, box=False):
+def damped_step(H, g, D, mu, x, lo, hi, limit):
     """(H + mu D^2) dx = -g, a projected Newton step for the bounds: parameters at a bound
     that the gradient pushes outwards are held, parameters whose step would cross a bound are
-    put on it and the rest re-solved (at most 6 rounds).
-
-    Per-iteration step limits |dx_j| <= limit_j: with `box`, the limits of the parameters
-    whose first (unconstrained) step exceeds them become part of the box (lo_j' =
-    max(lo_j, x_j - limit_j), hi_j' likewise: put on the limit, the others re-solved); any
-    step still beyond a limit (always, without `box`) is then shortened as a whole, keeping
-    its direction.  Returns (step, predicted cost reduction of the local model)."""
+    put on it and the rest re-solved (at most 6 rounds); finally shortened so that no |dx_j|
+    exceeds limit_j (as a whole, keeping its direction; a box of step limits was tried and
+    measured worse, solver/README.md).  Returns (step, predicted cost reduction of the local
+    model)."""
     n = g.shape[0]
     held = np.zeros(n, np.bool_)
     dx = np.zeros(n)
-    blo = lo.copy()
-    bhi = hi.copy()
     for j in range(n):
         if (x[j] <= lo[j] and g[j] > 0.0) or (x[j] >= hi[j] and g[j] < 0.0):
             held[j] = True
@@ -110,22 +104,16 @@ def damped_step(H, g, D, mu, x, lo, hi, limit, box=False):
                 A[a, c] = H[ia, idx[c]]
             A[a, a] += mu * D[ia] * D[ia]
         sol = np.linalg.solve(A, b)
-        if box and _round == 0:
-            for a in range(m):
-                j = idx[a]
-                if abs(sol[a]) > limit[j]:
-                    blo[j] = max(lo[j], x[j] - limit[j])
-                    bhi[j] = min(hi[j], x[j] + limit[j])
         crossed = False
         for a in range(m):
             j = idx[a]
             dx[j] = sol[a]
-            if x[j] + dx[j] < blo[j]:
-                dx[j] = blo[j] - x[j]
+            if x[j] + dx[j] < lo[j]:
+                dx[j] = lo[j] - x[j]
                 held[j] = True
                 crossed = True
-            elif x[j] + dx[j] > bhi[j]:
-                dx[j] = bhi[j] - x[j]
+            elif x[j] + dx[j] > hi[j]:
+                dx[j] = hi[j] - x[j]
                 held[j] = True
                 crossed = True
         if not crossed:
@@ -222,21 +210,13 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
     history = [ev.cost]
     status = Status.MAX_ITERATIONS
     it = 0
-    # BOX: in the coarse stages, make the step limits a box for the parameters whose raw
-    # step exceeds them (damped_step), so that a barely observable twist swung by a radian
-    # does not shorten everybody's step.  Off: on the solver benchmark it saves ~25 % of the
-    # iterations (10 + 16.5 -> 7.5 + 13) at the same accuracy, but the walk tracking test
-    # (15.8 mm > 10 mm), the global fit test (upper arm length 9 %) and the hidden-limb
-    # free-space test fail with it; with the box in the Eq. 15/16 stage too, the Fig. 7 fit
-    # cycles between two segmentations (box corners)
-    box = BOX and problem.mode == 1
     while it < max_iterations:
         if scaled_gradient(ev.g, D, ev.cost) <= o.gtol:
             status = Status.GRADIENT
             break
         it += 1
         xf = x[free]
-        dx, pred = damped_step(ev.H, ev.g, D, mu, xf, lo, hi, limit, box)
+        dx, pred = damped_step(ev.H, ev.g, D, mu, xf, lo, hi, limit)
         if not np.any(dx):
             status = Status.STEP
             break

@@ -25,7 +25,14 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import closest_part, closest_part_grouped, ray_closest_part, ray_field_maximum, ray_quadratics
+from .field import (
+    closest_part,
+    closest_part_grouped,
+    line_field,
+    ray_closest_part,
+    ray_field_maximum,
+    ray_quadratics,
+)
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -356,21 +363,12 @@ def robust(resid, scale):
 
 
 @njit(cache=True, nogil=True)
-def _curvature_weight(resid, scale):
-    """The curvature weight of robust(resid, scale), without the loss itself."""
-    if scale <= 0.0:
-        return 1.0
-    z = resid * resid / (scale * scale)
-    wg = 1.0 / (1.0 + z)
-    return max((1.0 - z) * wg * wg, 0.1 * wg)
-
-
-@njit(cache=True, nogil=True)
 def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
             rows, visible=1.0):
     """Robust weights, per-part normal equations (upper triangle) and stats of one row;
     weight[o] is the IRLS weight (times `visible`, the observation's visibility weight for
-    part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|."""
+    part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|.
+    Returns the row's curvature weight (times `visible`)."""
     rho, wt, wh = robust(r, part_scale[bp])
     rho *= visible
     wt *= visible
@@ -396,6 +394,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
             for b in range(a, nact):
                 H[bp, a, b] += hj * work[oJ + b]
         stats[bp, 2] += wt * s
+    return wh
 
 
 @njit(cache=True, nogil=True)
@@ -468,11 +467,10 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
         # H, g: rows buffered per part and added BLOCK at a time (_flush_rows)
-        _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
-                rows, vis)
+        wh = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H, g,
+                     stats, rows, vis)
         if want:
             wt = weight[o]  # robust gradient weight times vis (_finish)
-            wh = _curvature_weight(r, part_scale[bp]) * vis
             k = count[bp]
             s = 0.0
             for a in range(nact):
@@ -592,13 +590,7 @@ def _segment_entry(Rw, cw, lw, part_prims, lo, hi, O, U, t_max, coef):
     for it in range(64):
         if it < 30:
             t = 0.5 * (lo_t + hi_t)
-        f = 0.0
-        df = 0.0
-        for q in range(m):
-            a, b, c = coef[q, 0], coef[q, 1], coef[q, 2]
-            e = math.exp(-2.0 * ((a * t + 2.0 * b) * t + c))
-            f += e
-            df += -4.0 * e * (a * t + b)
+        f, df, _h = line_field(coef, m, t)
         if f >= 0.5:
             hi_t = t
         else:

@@ -25,29 +25,11 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import SQRT_D_SKIN, THRESHOLD, part_spheres, ray_quadratics
+from .field import SQRT_D_SKIN, THRESHOLD, line_field, newton_step, part_spheres, ray_quadratics
 from .kinematics import frames
-from .residuals import D_CUTOFF, _segment_hits_sphere
+from .residuals import _segment_hits_sphere
 
 BEHIND_POINT = 0.5  # m: a point's line of sight extends this far behind it (parts just behind it)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _line_field(coef, m, t):
-    """(f, df/dt, d2f/dt2) of a part on the line at t, from its quadratics (field.ray_quadratics)."""
-    f = 0.0
-    g = 0.0
-    h = 0.0
-    for q in range(m):
-        a, b, c = coef[q, 0], coef[q, 1], coef[q, 2]
-        d = (a * t + 2.0 * b) * t + c
-        if d < D_CUTOFF:
-            e = math.exp(-2.0 * d)
-            dd = 2.0 * (a * t + b)
-            f += e
-            g -= 2.0 * e * dd
-            h += e * (4.0 * dd * dd - 4.0 * a)
-    return f, g, h
 
 
 @njit(cache=True, nogil=True)
@@ -70,24 +52,23 @@ def _part_depth(Rw, cw, lw, part_prims, lo, hi, O, U, t_end, coef):
         if dq < best:
             best, t = dq, tq
     limit = 0.5 / math.sqrt(amax)
-    f, g, h = _line_field(coef, m, t)
+    f, g, h = line_field(coef, m, t)
     for _it in range(12):
         if f >= THRESHOLD:
             break
-        step = -g / h if h < 0.0 else (limit if g > 0.0 else -limit)
-        step = min(max(step, -limit), limit)
+        step = newton_step(g, h, limit)
         t = min(max(t + step, 0.0), t_end)
-        f, g, h = _line_field(coef, m, t)
+        f, g, h = line_field(coef, m, t)
         if abs(step) < 1e-4:
             break
     if f < THRESHOLD:
         return t, f
-    if _line_field(coef, m, 0.0)[0] >= THRESHOLD:
+    if line_field(coef, m, 0.0)[0] >= THRESHOLD:
         return 0.0, THRESHOLD  # the line starts inside the part
     lo_t, hi_t = 0.0, t
     while hi_t - lo_t > 1e-3:
         mid = 0.5 * (lo_t + hi_t)
-        if _line_field(coef, m, mid)[0] >= THRESHOLD:
+        if line_field(coef, m, mid)[0] >= THRESHOLD:
             hi_t = mid
         else:
             lo_t = mid

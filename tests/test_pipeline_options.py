@@ -41,8 +41,8 @@ def test_bad_options_are_named():
 
 
 def test_tracking_overrides_reach_the_solver_and_unknown_names_are_errors():
-    options = pipeline.tracking_options({"visibility_floor": 0.1, "max_iterations": 7})
+    options = pipeline.track_options({"visibility_floor": 0.1, "max_iterations": 7})
     assert options.solver.visibility_floor == 0.1 and options.solver.max_iterations == 7
-    assert options.solver.coarse_iterations == pipeline.tracking_options(None).solver.coarse_iterations
+    assert options.solver.coarse_iterations == pipeline.track_options(None).solver.coarse_iterations
     with pytest.raises(InputError, match="visibilty_floor"):
-        pipeline.tracking_options({"visibilty_floor": 0.1})
+        pipeline.track_options({"visibilty_floor": 0.1})
