@@ -5,7 +5,8 @@ their parameters): a walk with crossing legs, upper-body arm motion like the pap
 Fig. 10, and a fast motion (the CMU jumps at three times their speed), 640x480, two cameras
 (stereo), and the ring4 rig of issue 9 (16 frames of the walk, 4 portrait 540x960 cameras
 60 deg apart -- three verged stereo pairs -- with lens distortion, a second person behind,
-no clean plate); the detailed (~230-primitive) body with perturbed proportions as the
+no clean plate; and the same rendered at the issue's 1080x1920, run at working_scale 0.5);
+the detailed (~230-primitive) body with perturbed proportions as the
 truth.  The rendered depth maps are ground truth and never used (CAPTURE).
 
 Runs (RUNS): every sequence; the walk with points only and silhouettes only (what each
@@ -44,7 +45,12 @@ SEQUENCES = {
     # issue 9: 4 portrait cameras 60 deg apart (no stereo pair), lens distortion, a second
     # person walking behind, no clean plate
     "ring4": dict(motion="walk", frames=(0, 16), rig="ring4", resolution=(540, 960)),
+    # the same at the issue's full 1080x1920, run at working_scale 0.5 (capture/sequence.py);
+    # 2 samples per pixel = the 8 of "ring4" per working pixel
+    "ring4_hd": dict(motion="walk", frames=(0, 16), rig="ring4", resolution=(1080, 1920), samples=2),
 }
+# sequences run at a working resolution: SEQ/capture.toml gets this working_scale
+WORKING_SCALE = {"ring4_hd": 0.5}
 # what each run uses: the depth maps synth/ writes are ground truth, never input
 CAPTURE = {"depth_cameras": False}
 # (label, sequence, pipeline options, without the true masks): the value of each observation
@@ -59,6 +65,8 @@ RUNS = (
     ("ring4_points_only", "ring4", {"observations": "points"}, False),
     ("ring4_silhouettes_only", "ring4", {"observations": "silhouettes"}, False),
     ("ring4", "ring4", {"keep_silhouettes": True}, True),
+    # the issue's 1080x1920 images, run at half resolution (SEQ/capture.toml working_scale)
+    ("ring4_hd", "ring4_hd", {"keep_silhouettes": True}, True),
     # visibility weighting (solver/visibility.py), off by default: what it does to the ring
     ("ring4_visibility", "ring4", {"tracking": {"visibility": True, "visibility_floor": 0.1}}, True),
 )
@@ -76,7 +84,8 @@ def sequence(name, quick):
     """The cached sequence folder of `name` (rendered if missing)."""
     from ..synth.generate import generate
 
-    params = dict(SEQUENCES[name], samples=8, level="shape", seed=1)
+    params = dict(samples=8, level="shape", seed=1)
+    params.update(SEQUENCES[name])
     params.setdefault("resolution", (640, 480))
     if quick:
         params["resolution"] = tuple(v // 2 for v in params["resolution"])
@@ -90,6 +99,10 @@ def sequence(name, quick):
         with _stdout_to_stderr():  # Blender prints "Saved: ..." per render; keep --json clean
             generate(tmp, **params)
         os.replace(tmp, folder)
+    settings = os.path.join(folder, "capture.toml")
+    if name in WORKING_SCALE and not os.path.isfile(settings):
+        with open(settings, "w") as f:
+            f.write(f"working_scale = {WORKING_SCALE[name]}\n")
     return folder
 
 
@@ -229,7 +242,7 @@ def evaluate(folder, options=None, capture=None):
     return out, fitted
 
 
-def seed_spread(results, labels=("walk", "arms", "fast", "ring4_true_masks", "ring4")):
+def seed_spread(results, labels=("walk", "arms", "fast", "ring4_true_masks", "ring4", "ring4_hd")):
     """Fitted MPJPE of runs (RUNS labels) with the default sample (seed 0, from `results`)
     and with each of SPREAD_SEEDS: {label: {"seeds", "fitted_mm", "mean", "min", "max"}}."""
     runs = {r[0]: r for r in RUNS}
