@@ -377,7 +377,7 @@ def track_options(overrides):
     return options
 
 
-def _track_sequence(model, pairs, start, at, progress, options=None):
+def _track_sequence(model, pairs, start, at, progress, options):
     """From the initialised frame `at` forwards, then backwards to the first frame."""
     from .solver import track
 
@@ -386,8 +386,7 @@ def _track_sequence(model, pairs, start, at, progress, options=None):
     return backward[::-1] + forward
 
 
-def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds="all", kept=None,
-                    options=None):
+def _track_refining(seq, frames, params, model, start, at, cameras, progress, kinds, kept, options):
     """Track with model-driven silhouettes: at each frame the predicted body, projected into
     each camera of `cameras`, seeds capture.segmentation.refine_with_prior (GrabCut; blobs no
     body explains are dropped); the frame's observations come from those masks.  Returns
@@ -395,11 +394,9 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress, ki
     from functools import partial
 
     from .capture import observations as capture_observations
-    from .solver import lm, track
+    from .solver import lm
 
     observed = {}
-
-    solver_options = (options or track.TrackOptions()).solver
 
     def observe(i, predicted):
         state = predicted
@@ -408,7 +405,7 @@ def _track_refining(seq, frames, params, model, start, at, cameras, progress, ki
             captured = capture_observations.frame_observations(seq, i, params, masks=masks)
             observed[i] = only(solver_observations(captured, seq.rig), kinds)
             if k + 1 < REFINE_PASSES:  # the body fitted to these masks seeds the next ones
-                state = lm.solve(model, observed[i], state, "pose", solver_options).x
+                state = lm.solve(model, observed[i], state, "pose", options.solver).x
         if kept is not None:
             kept[i] = masks
         return observed[i]

@@ -80,19 +80,24 @@ AUTO_INIT_MAX_FACING = 45.0           # degrees between the found and the true f
 BONES = ("upper_arm_length", "lower_arm_length", "thigh_length", "shin_length", "shoulder_width", "hip_width")
 
 
-def sequence(name, quick):
-    """The cached sequence folder of `name` (rendered if missing)."""
-    from ..synth.generate import generate
-
+def sequence_folder(name, quick):
+    """(cache folder, synth.generate parameters) of sequence `name`: the folder is keyed by
+    the parameters."""
     params = dict(samples=8, level="shape", seed=1)
     params.update(SEQUENCES[name])
     params.setdefault("resolution", (640, 480))
     if quick:
         params["resolution"] = tuple(v // 2 for v in params["resolution"])
-    if quick:
         params["frames"] = (params["frames"][0], params["frames"][0] + 8)
     key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
-    folder = os.path.join(CACHE, f"{name}-{key}")
+    return os.path.join(CACHE, f"{name}-{key}"), params
+
+
+def sequence(name, quick):
+    """The cached sequence folder of `name` (rendered if missing)."""
+    from ..synth.generate import generate
+
+    folder, params = sequence_folder(name, quick)
     if not os.path.isfile(os.path.join(folder, "ground_truth", "joints3d.json")):
         os.makedirs(CACHE, exist_ok=True)
         tmp = tempfile.mkdtemp(prefix=f"{name}-", dir=CACHE)

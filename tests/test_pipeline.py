@@ -89,7 +89,6 @@ def test_automatic_initialisation_finds_an_upright_subject_on_the_demo():
 def test_bench_sequence_at_a_working_resolution(tmp_path, monkeypatch):
     """A bench sequence listed in WORKING_SCALE gets SEQ/capture.toml with its working_scale,
     which capture.sequence.open then reads (the 1080x1920 ring runs at 540x960)."""
-    import hashlib
     import shutil
 
     from metaball_mocap.bench import accuracy_bench
@@ -98,12 +97,10 @@ def test_bench_sequence_at_a_working_resolution(tmp_path, monkeypatch):
     monkeypatch.setattr(accuracy_bench, "CACHE", str(tmp_path))
     monkeypatch.setitem(accuracy_bench.SEQUENCES, "demo_hd", dict(motion="walk", frames=(0, 2)))
     monkeypatch.setitem(accuracy_bench.WORKING_SCALE, "demo_hd", 0.5)
-    params = dict(samples=8, level="shape", seed=1, resolution=(640, 480), motion="walk", frames=(0, 2))
-    key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
-    folder = tmp_path / f"demo_hd-{key}"
+    folder, _ = accuracy_bench.sequence_folder("demo_hd", False)
     shutil.copytree(DEMO, folder)  # already "rendered": sequence() must not render it again
-    assert accuracy_bench.sequence("demo_hd", False) == str(folder)
-    seq = sequence.open(str(folder))
+    assert accuracy_bench.sequence("demo_hd", False) == folder
+    seq = sequence.open(folder)
     assert seq.working_scale == 0.5
     full = sequence.open(DEMO)
     cam = seq.cameras[0]
