@@ -49,6 +49,9 @@ SEQUENCES = {
     # 2 samples per pixel = the 8 of "ring4" per working pixel
     "ring4_hd": dict(motion="walk", frames=(0, 16), rig="ring4", resolution=(1080, 1920), samples=2),
 }
+# bumped when synth/ changes what a motion generates, so that cached sequences are rendered
+# again: 2 = the CMU file's leading T-pose skipped (synth.motions.reference_frames)
+MOTION_VERSION = {"fast": 2}
 # sequences run at a working resolution: SEQ/capture.toml gets this working_scale
 WORKING_SCALE = {"ring4_hd": 0.5}
 # what each run uses: the depth maps synth/ writes are ground truth, never input
@@ -89,7 +92,10 @@ def sequence_folder(name, quick):
     if quick:
         params["resolution"] = tuple(v // 2 for v in params["resolution"])
         params["frames"] = (params["frames"][0], params["frames"][0] + 8)
-    key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
+    keyed = dict(params)
+    if params["motion"] in MOTION_VERSION:
+        keyed["motion_version"] = MOTION_VERSION[params["motion"]]
+    key = hashlib.sha1(json.dumps(keyed, sort_keys=True).encode()).hexdigest()[:12]
     return os.path.join(CACHE, f"{name}-{key}"), params
 
 

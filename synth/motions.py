@@ -250,11 +250,28 @@ def arms_targets(rest, lengths, times, yaw_deg=-15.0):
 # ----------------------------------------------------------------------------- CMU
 
 
+def reference_frames(bvh, check=8):
+    """How many leading BVH frames are a reference pose rather than the recording: 1 when
+    the first frame's joints are far from the second's (by more than 5 % of the body's size
+    and 20 times the median frame-to-frame motion of the next `check` frames), else 0.  The
+    cgspeed.com conversion of the CMU database adds a T-pose as every file's first frame."""
+    n = min(bvh.n_frames, check + 2)
+    if n < 3:
+        return 0
+    P, _ends = bvh.world_positions(np.arange(n), end_sites=True)
+    step = np.linalg.norm(np.diff(P, axis=0), axis=2).max(axis=1)  # largest joint move per frame
+    size = np.ptp(P[1], axis=0).max()
+    return int(step[0] > 0.05 * size and step[0] > 20.0 * max(np.median(step[1:]), 1e-12))
+
+
 def cmu_joint_positions(bvh, times):
     """CMU named-joint positions [len(times), 16, 3] (file units, converted to Z up,
-    facing -Y) at `times` (s), linearly interpolated between BVH frames, and the names."""
+    facing -Y) at `times` (s, from the first frame of the recording: a leading reference
+    pose is skipped, see reference_frames), linearly interpolated between BVH frames, and
+    the names."""
     names = list(CMU_MAP)
-    f = np.clip(np.asarray(times, float) * bvh.fps, 0, bvh.n_frames - 1)
+    first = reference_frames(bvh)
+    f = np.clip(first + np.asarray(times, float) * bvh.fps, first, bvh.n_frames - 1)
     i0 = np.floor(f).astype(int)
     i1 = np.minimum(i0 + 1, bvh.n_frames - 1)
     need = np.unique(np.concatenate([i0, i1]))
