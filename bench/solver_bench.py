@@ -30,6 +30,7 @@ import numpy as np
 from ..solver import body, lm, synthetic
 from ..solver.kinematics import frames, named_joint_positions
 from ..solver.problem import Options, Problem, make_observations, tracking_options
+from ..solver.residuals import SQRT_D_T
 from ..solver.state import StateLayout
 
 POSE = {"pelvis.rz": 0.3, "spine1.rx": 0.1, "head.rz": 0.3, "l_shoulder.ry": 1.0, "l_shoulder.rz": -0.4,
@@ -83,6 +84,9 @@ def _scipy_track(model, layout, obs, x0, options, max_nfev=None):
         d = X[:, None, :] - fr.prim_c[idx]  # Eq. 6 in numpy
         y = np.einsum("npji,npj->npi", fr.prim_R[idx], d) / fr.prim_l[idx]
         f = (np.exp(-2.0 * (y * y).sum(axis=2)) * mask).sum(axis=1)  # Eq. 15
+        if options.field_residual == "distance":  # residuals.field_distance
+            outside = -2.0 * SQRT_D_T * (np.sqrt(-0.5 * np.log(np.maximum(f, 1e-290))) - SQRT_D_T)
+            return sw * np.where(f >= 0.5, 0.5 * np.log(2.0 * np.maximum(f, 0.5)), outside)
         return sw * (f - 0.5)
 
     t = time.perf_counter()

@@ -383,7 +383,7 @@ def _solve_once(model, observations, state, free, options, progress):
         state = coarse.x
         iterations += coarse.iterations
         evaluations += coarse.evaluations
-    problem.mode, problem.reject = 0, options.reject_distance
+    problem.mode, problem.reject = problem.fine_mode, options.reject_distance
     result = levenberg_marquardt(problem, state, progress)
     result.iterations += iterations
     result.evaluations += evaluations

@@ -50,6 +50,10 @@ class Options:
     visibility: bool = False
     visibility_floor: float = 1.0
     visibility_margin: float = 0.03  # m
+    # Eq. 15/16 residual: "field" = f - 1/2 as in the paper; "distance" = the same residual
+    # in its distance form (residuals.field_distance: same skin, same slope there, linear in
+    # the distance outside it)
+    field_residual: str = "field"
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13
     reject_distance: float = 0.06  # m: observations farther than this from every part are rejected
@@ -101,9 +105,10 @@ class Options:
 
 def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
-    one narrow coarse stage, looser cost tolerance."""
+    one narrow coarse stage, looser cost tolerance, Eq. 15/16 in their distance form."""
     kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2,
-              restarts=0)  # the tracker has its own recovery (track.py)
+              restarts=0,  # the tracker has its own recovery (track.py)
+              field_residual="distance")
     kw.update(overrides)
     return Options(**kw)
 
@@ -211,7 +216,11 @@ class Problem:
         self.coef_points = 1.0
         self.coef_rays = 1.0
         self.part_scale = np.zeros(model.n_parts)
-        self.mode = 0  # 0: Eq. 15/16 residuals; 1: coarse radial-distance residuals (lm.solve)
+        # 0: Eq. 15/16 residuals; 2: their distance form; 1: coarse radial distances (lm.solve)
+        if self.options.field_residual not in ("field", "distance"):
+            raise InputError(f"solver option field_residual must be 'field' or 'distance', "
+                             f"got {self.options.field_residual!r}")
+        self.mode = self.fine_mode = 2 if self.options.field_residual == "distance" else 0
         self.coarse_sigma = 0.03
         self.reject = self.options.reject_distance
         self._m2d = None

@@ -6,6 +6,9 @@ Silhouette ray (origin O, unit direction U) assigned to bp (Eq. 16):
     r = sum_{i in bp} exp(-2 d_i(X*)) - 1/2,   X* = O + t* U maximising the part's field.
 Because X* maximises the field along the ray, dr/dS = df/dS at fixed X* (envelope theorem),
 so Eq. 17 is implied at convergence (the paper's argument) and rays reuse the point row.
+Both also come in a distance form (Options.field_residual, `field_distance`): r = g(f)
+with g monotone, g(1/2) = 0, g'(1/2) = 1, so X* is the same and the row is Eq. 15's
+times g'(f).
 
 Jacobian of one row.  With e_i = exp(-2 d_i), y_i = x_i / L_i, G_i = grad_X d_i =
 2 R_i (y_i / L_i) (world) and W = sum_i e_i G_i over the primitives that a parameter moves:
@@ -41,6 +44,23 @@ MAX_SLOTS = 16  # bones per body part
 T_COARSE = 0.5  # = the skin; larger level sets were tried and widen the basin less
 SQRT_D_COARSE = math.sqrt(-math.log(T_COARSE) / 2.0)
 D_CUTOFF = 40.0  # exp(-2 d) < 2e-35 beyond: taken as 0 (avoids slow denormals, changes nothing)
+SQRT_D_T = math.sqrt(math.log(2.0) / 2.0)  # sqrt(d) on a lone primitive's skin (exp(-2 d) = 1/2)
+
+
+@njit(cache=True, nogil=True)
+def field_distance(f):
+    """Eq. 15's residual f - 1/2 in its distance form (mode 2): the same zero set (the skin
+    f = 1/2) and the same value and slope there (r ~ f - 1/2 to first order), but outside the
+    skin r = -2 s_T (sqrt(-ln(f) / 2) - s_T), which for a lone primitive is the normalised
+    radial distance |y| - s_T times the skin gradient, linear in the point's position (the
+    field itself saturates at -1/2 and its slope vanishes a few cm out, which makes
+    Gauss-Newton steps far too short); inside r = ln(2 f) / 2.  Returns (r, dr/df)."""
+    if f >= 0.5:
+        return 0.5 * math.log(2.0 * f), 0.5 / f
+    if f < 1e-290:
+        return -2.0 * SQRT_D_T * (math.sqrt(0.5 * 290.0 * math.log(10.0)) - SQRT_D_T), 0.0
+    s = math.sqrt(-0.5 * math.log(f))
+    return -2.0 * SQRT_D_T * (s - SQRT_D_T), SQRT_D_T / (2.0 * f * s)
 
 
 class Terms:
@@ -184,7 +204,8 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     row J (work[J0:J0 + nact]).
 
     mode 1 (coarse stage, see lm.solve) replaces Eq. 15 by the radial distance to the part's
-    closest primitive, a metric residual with a long reach."""
+    closest primitive, a metric residual with a long reach; mode 2 is Eq. 15 in its distance
+    form (field_distance: r and the row scaled by dr/df)."""
     lo, hi = idx[bp], idx[bp + 1]
     o_prims = 2 * (n_parts + 1)
     o_slot = o_prims + n_prims
@@ -217,6 +238,9 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
             work[s + r] += ei * Gr
         f += ei
     resid = f - 0.5  # Eq. 15: T = 1/2
+    kf = 1.0
+    if mode == 2:
+        resid, kf = field_distance(f)
     qbest = -1
     cn = 0.0
     cd = 1.0
@@ -230,7 +254,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
         W0 += work[oW + 3 * s]
         W1 += work[oW + 3 * s + 1]
         W2 += work[oW + 3 * s + 2]
-    gradnorm = 2.0 * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W|
+    gradnorm = 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W| (dr/df)
     if not want_row:
         return resid, gradnorm
     for c in range(nact):
@@ -285,6 +309,9 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
                 val = 4.0 * work[q] * ya * ya
                 val /= radii[i, ax] if kind == RADIUS else shape[terms[t, 4]]
         work[oJ + terms[t, 1]] += val
+    if mode == 2:
+        for c in range(nact):
+            work[oJ + c] *= kf
     return resid, gradnorm
 
 
@@ -341,7 +368,11 @@ def cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode):
                 best = dist
         else:
             f += math.exp(-2.0 * d) if d < D_CUTOFF else 0.0
-    return best if mode == 1 else f - 0.5
+    if mode == 1:
+        return best
+    if mode == 2:
+        return field_distance(f)[0]
+    return f - 0.5
 
 
 @njit(cache=True, nogil=True)
@@ -716,7 +747,7 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
             weight[o] = 0.0
             geo_dist[o] = 0.0
             continue
-        unit = k_bp if mode == 0 else 1.0
+        unit = 1.0 if mode == 1 else k_bp
         r = unit * (L - te)
         if want:
             for c in range(idx[o_nact + best_bp]):  # dr/dS = unit * (df/dS) / (grad f . U)

@@ -65,6 +65,15 @@ class TrackOptions:
     # available": joint DoFs that move fewer than min_support observations keep their last
     # tracked value (a constant-velocity prediction runs away over a long occlusion)
     min_support: int = 25
+    # ... where a part's silhouette rays count only if they come from cameras at least this
+    # many degrees apart as seen from it (view_supported_rays; in frames with stereo points).
+    # The walk's far arm, hidden behind the torso from the stereo pair, keeps ~20 of the
+    # torso's outline rays per part (at frame 3, 18 of the far upper arm's 21) and drifted
+    # into the body with them.  Fitted MPJPE, mean over capture samples 0-3, with / without,
+    # the tracker's Eq. 15 in its distance form: walk 40.8 / 56.9, fast 74.7 / 89.0, arms
+    # 18.4 / 18.4; with f - 1/2: walk 55.2 / 52.9, fast 73.2 / 100.5; the 4-camera ring
+    # (views 60 deg apart) is unaffected (README, "Results")
+    support_views: float = 20.0
     seed: int = 0
 
 
@@ -121,6 +130,27 @@ def frame_score(result, reject_distance):
     return float(np.mean(capped ** 2)), median, float(used.mean())
 
 
+def view_supported_rays(ray_part, origins, ray_points, n_parts, min_angle_deg):
+    """Per body part, its silhouette rays where they come from cameras at least
+    min_angle_deg apart as seen from the part (its rays' X*), else 0: the rays of one
+    viewpoint (or of a narrow stereo pair) fix a limb across the line of sight only, not its
+    depth, and those next to the torso's outline are the torso's."""
+    out = np.zeros(n_parts)
+    cos_max = np.cos(np.radians(min_angle_deg))
+    for bp in range(n_parts):
+        sel = ray_part == bp
+        if not sel.any():
+            continue
+        cams = np.unique(origins[sel], axis=0)
+        if cams.shape[0] < 2:
+            continue
+        V = cams - ray_points[sel].mean(axis=0)
+        V /= np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-12)
+        if np.min(V @ V.T) <= cos_max:
+            out[bp] = sel.sum()
+    return out
+
+
 class Tracker:
     """Step-wise tracker of one sequence (pose parameters only)."""
 
@@ -174,7 +204,7 @@ class Tracker:
 
     def _solve(self, observations, start, label, predicted):
         result = lm.solve(self.model, observations, start, "pose", self.options.solver)
-        held = self._unobserved(result)
+        held = self._unobserved(result, observations)
         if held.size:
             # unobserved joints keep their last value; the rest is re-fitted around them
             x = result.x.copy()
@@ -185,13 +215,18 @@ class Tracker:
         score, distance, ratio = frame_score(result, self.options.solver.reject_distance)
         return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label, held=held)
 
-    def _unobserved(self, result):
+    def _unobserved(self, result, observations):
         """Joint DoFs (not the root) whose moving parts carry fewer than min_support
-        observations at the solution."""
+        observations at the solution (silhouette rays count where they see the part from
+        views support_views apart, or in frames without stereo points)."""
         ev = result.evaluation
         if ev is None or self.options.min_support <= 0:
             return np.zeros(0, np.int64)
-        counts = ev.point_counts + ev.ray_counts
+        rays = ev.ray_counts
+        if ev.point_counts.sum() > 0 and self.options.support_views > 0:
+            rays = view_supported_rays(ev.ray_part, observations.ray_origins, ev.ray_points, len(rays),
+                                       self.options.support_views)
+        counts = ev.point_counts + rays
         if ev.free_space_counts is not None:  # a limb in front of the observed surface must move
             counts = counts + ev.free_space_counts
         seen = self.support @ counts

@@ -48,9 +48,11 @@ def max_relative_errors(problem, x, h=1e-6):
 
 
 @pytest.mark.parametrize("level", ["tracking", "shape"])
-def test_jacobian_matches_central_differences(level, tracking_model, shape_model):
+@pytest.mark.parametrize("mode", [0, 2], ids=["field", "distance"])
+def test_jacobian_matches_central_differences(level, mode, tracking_model, shape_model):
+    """Eq. 15/16 as f - 1/2 (mode 0) and in its distance form (mode 2, the default)."""
     model = tracking_model if level == "tracking" else shape_model
-    problem, x = _problem(model, seed=3)
+    problem, x = _problem(model, seed=3, mode=mode)
     errors, used = max_relative_errors(problem, x)
     assert used > 300
     for name, (err, n_cols) in errors.items():
@@ -97,3 +99,22 @@ def test_normal_equations_match_the_rows(tracking_model):
         np.testing.assert_allclose(np.concatenate([ne["g_p"], ne["g_s"]]), np.concatenate([g[ip], g[is_]]),
                                    rtol=1e-10, atol=1e-10)
         assert ne["cost"] == pytest.approx(0.5 * float(w @ (r * r)), rel=1e-10)
+
+
+def test_field_distance_is_the_field_residual_at_the_skin_and_a_distance_outside():
+    """residuals.field_distance: zero on the skin with Eq. 15's slope; for a lone primitive,
+    outside the skin, the radial distance in units of the radius times the skin gradient."""
+    from metaball_mocap.solver.residuals import SQRT_D_T, field_distance
+
+    r, slope = field_distance(0.5)
+    assert abs(r) < 1e-15 and slope == pytest.approx(1.0)
+    for f in (0.45, 0.55):  # first order: f - 1/2
+        assert field_distance(f)[0] == pytest.approx(f - 0.5, abs=3e-3)  # second order: (f - 1/2)^2
+    for y in (0.7, 1.0, 2.0, 4.0):  # |y| of a point outside a lone primitive's skin (|y| = s_T)
+        f = np.exp(-2.0 * y * y)
+        assert field_distance(f)[0] == pytest.approx(-2.0 * SQRT_D_T * (y - SQRT_D_T), rel=1e-12)
+    h = 1e-7
+    for f in (0.01, 0.3, 0.7, 1.5):  # the slope it returns
+        fd = (field_distance(f + h)[0] - field_distance(f - h)[0]) / (2 * h)
+        assert field_distance(f)[1] == pytest.approx(fd, rel=1e-6)
+    assert field_distance(0.0) == (field_distance(1e-300)[0], 0.0)  # beyond the cutoff: finite, flat

@@ -151,3 +151,49 @@ def test_an_initialisation_of_the_first_frame_leaves_the_history(model):
     legacy = track.Tracker(model, init)
     legacy.step(0, observations(model, truth[0], rng))
     assert not np.allclose(legacy.predicted(), legacy.state)  # init -> frame 0 made a velocity
+
+
+def _hidden_arm_frames(model, truth, rng, ray_cameras):
+    """Points on every part but the left forearm and hand (two cameras in front); the
+    forearm and hand only in silhouette, from `ray_cameras` (offsets from the pelvis)."""
+    seen = [p for p in model.part_names if p not in ("l_lower_arm", "l_hand")]
+    frames = []
+    for i, x in enumerate(truth):
+        cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-0.3, 0.3)]
+        P = np.concatenate([synthetic.surface_points(model, x, 700, rng, noise=0.005, parts=seen, camera=c)
+                            for c in cams])
+        rays = [synthetic.silhouette_rays(model, x, part, x[:3] + np.asarray(c), 20)
+                for part in ("l_lower_arm", "l_hand") for c in ray_cameras]
+        O, U = np.vstack([r[0] for r in rays]), np.vstack([r[1] for r in rays])
+        frames.append((i, make_observations(points=P, ray_origins=O, ray_directions=U)))
+    return frames
+
+
+def test_a_limb_in_silhouette_from_one_viewpoint_only_keeps_its_last_value(model):
+    """Silhouette rays of a narrow stereo pair fix a limb across the line of sight only (and
+    next to the torso's outline they are the torso's): with stereo points in the frame, a
+    limb whose only support is such rays keeps its last value; rays from views 60 degrees
+    apart support it."""
+    layout = StateLayout(model)
+    elbow = layout.index("l_elbow.rz")
+    truth = walk(model, 5)
+    for i, x in enumerate(truth):
+        x[elbow] = -0.3 - 0.08 * i  # the forearm bends
+    pair = [(-0.3, -3.5, 0.2), (0.3, -3.5, 0.2)]
+    results = track.track(model, _hidden_arm_frames(model, truth, np.random.default_rng(4), pair), truth[0])
+    assert all("l_elbow.rz" in r.held for r in results)
+    assert all(r.state[elbow] == truth[0][elbow] for r in results)
+    ring = [(0.0, -3.5, 0.2), (-3.5 * np.sin(np.pi / 3), -3.5 * np.cos(np.pi / 3), 0.2)]
+    results = track.track(model, _hidden_arm_frames(model, truth, np.random.default_rng(4), ring), truth[0])
+    assert not any("l_elbow.rz" in r.held for r in results)
+    assert abs(results[-1].state[elbow] - truth[-1][elbow]) < abs(truth[0][elbow] - truth[-1][elbow])
+
+
+def test_view_supported_rays_counts_rays_from_views_apart():
+    parts = np.array([0, 0, 1, 1, 2])
+    X = np.zeros((5, 3))
+    near = np.array([[0.0, -3.5, 0.0], [0.0, -3.5, 0.0], [-0.2, -3.5, 0.0], [0.2, -3.5, 0.0], [0, -3.5, 0]])
+    assert track.view_supported_rays(parts, near, X, 3, 20.0).tolist() == [0.0, 0.0, 0.0]
+    apart = near.copy()
+    apart[1] = [3.5, 0.0, 0.0]  # 90 degrees from the first camera, as seen from the origin
+    assert track.view_supported_rays(parts, apart, X, 3, 20.0).tolist() == [2.0, 0.0, 0.0]

@@ -88,3 +88,22 @@ def test_true_body_is_perturbed_within_bounds(model):
     assert np.all(x >= layout.lower) and np.all(x <= layout.upper)
     assert np.allclose(true_body_state(model, -1), x0)
     assert np.allclose(true_body_state(model, 3), x)
+
+
+@pytest.mark.skipif(not os.path.exists(motions.CMU_BVH), reason="CMU BVH not available")
+def test_the_bvh_reference_pose_is_skipped(model, tmp_path):
+    """cgspeed.com's CMU conversion adds a T-pose as every file's first frame: the motion
+    starts at the recording (frame 0 of 'fast' was that T-pose, 70 cm from frame 1)."""
+    b = motions.load_bvh(motions.CMU_BVH)
+    assert motions.reference_frames(b) == 1
+    body = true_body_state(model, 0)
+    fast = motions.make_motion("fast", model, body, range(0, 3), 25.0)
+    assert _check(model, fast, 3) < 0.15  # m per frame (was 0.76)
+    # the same file without its T-pose: nothing more is skipped
+    lines = open(motions.CMU_BVH).read().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("Frame Time"))
+    n = int(lines[at - 1].split()[1])
+    trimmed = lines[:at - 1] + [f"Frames: {n - 1}", lines[at]] + lines[at + 2:]
+    path = tmp_path / "no_tpose.bvh"
+    path.write_text("\n".join(trimmed) + "\n")
+    assert motions.reference_frames(motions.load_bvh(str(path))) == 0
