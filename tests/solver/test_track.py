@@ -101,16 +101,27 @@ def test_cancel_keeps_the_frames_already_tracked(model):
     assert [r.index for r in err.value.results] == [0, 1]
 
 
-def test_joints_without_data_keep_their_last_value(model):
-    rng = np.random.default_rng(4)
-    truth = walk(model, 5)
+def _hidden_arm_frames(model, truth, rng, ray_cameras):
+    """Points on every part but the left forearm and hand (two cameras in front); the
+    forearm and hand only in silhouette from `ray_cameras` (offsets from the pelvis), if any."""
     seen = [p for p in model.part_names if p not in ("l_lower_arm", "l_hand")]
     frames = []
     for i, x in enumerate(truth):
         cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-0.3, 0.3)]
         P = np.concatenate([synthetic.surface_points(model, x, 700, rng, noise=0.005, parts=seen, camera=c)
                             for c in cams])
-        frames.append((i, make_observations(points=P)))
+        O = U = None
+        if ray_cameras:
+            rays = [synthetic.silhouette_rays(model, x, part, x[:3] + np.asarray(c), 20)
+                    for part in ("l_lower_arm", "l_hand") for c in ray_cameras]
+            O, U = np.vstack([r[0] for r in rays]), np.vstack([r[1] for r in rays])
+        frames.append((i, make_observations(points=P, ray_origins=O, ray_directions=U)))
+    return frames
+
+
+def test_joints_without_data_keep_their_last_value(model):
+    truth = walk(model, 5)
+    frames = _hidden_arm_frames(model, truth, np.random.default_rng(4), ())
     results = track.track(model, frames, truth[0])
     layout = StateLayout(model)
     elbow = layout.index("l_elbow.rz")
@@ -151,22 +162,6 @@ def test_an_initialisation_of_the_first_frame_leaves_the_history(model):
     legacy = track.Tracker(model, init)
     legacy.step(0, observations(model, truth[0], rng))
     assert not np.allclose(legacy.predicted(), legacy.state)  # init -> frame 0 made a velocity
-
-
-def _hidden_arm_frames(model, truth, rng, ray_cameras):
-    """Points on every part but the left forearm and hand (two cameras in front); the
-    forearm and hand only in silhouette, from `ray_cameras` (offsets from the pelvis)."""
-    seen = [p for p in model.part_names if p not in ("l_lower_arm", "l_hand")]
-    frames = []
-    for i, x in enumerate(truth):
-        cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-0.3, 0.3)]
-        P = np.concatenate([synthetic.surface_points(model, x, 700, rng, noise=0.005, parts=seen, camera=c)
-                            for c in cams])
-        rays = [synthetic.silhouette_rays(model, x, part, x[:3] + np.asarray(c), 20)
-                for part in ("l_lower_arm", "l_hand") for c in ray_cameras]
-        O, U = np.vstack([r[0] for r in rays]), np.vstack([r[1] for r in rays])
-        frames.append((i, make_observations(points=P, ray_origins=O, ray_directions=U)))
-    return frames
 
 
 def test_a_limb_in_silhouette_from_one_viewpoint_only_keeps_its_last_value(model):
