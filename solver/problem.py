@@ -21,6 +21,9 @@ from .state import StateLayout
 
 BACKGROUND_RAY_LENGTH = 50.0  # m: a background ray is free space this far from its camera
 TWISTS = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")
+# kernel modes (residuals.py): 0 Eq. 15/16 as f - 1/2, 2 their distance form; 1 is the
+# coarse stages' radial distance (lm.solve)
+FIELD_RESIDUAL_MODES = {"field": 0, "distance": 2}
 DISTAL = ("l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_knee", "r_knee", "l_ankle", "r_ankle", "neck",
           "head")
 
@@ -216,11 +219,10 @@ class Problem:
         self.coef_points = 1.0
         self.coef_rays = 1.0
         self.part_scale = np.zeros(model.n_parts)
-        # 0: Eq. 15/16 residuals; 2: their distance form; 1: coarse radial distances (lm.solve)
-        if self.options.field_residual not in ("field", "distance"):
+        if self.options.field_residual not in FIELD_RESIDUAL_MODES:
             raise InputError(f"solver option field_residual must be 'field' or 'distance', "
                              f"got {self.options.field_residual!r}")
-        self.mode = self.fine_mode = 2 if self.options.field_residual == "distance" else 0
+        self.mode = self.fine_mode
         self.coarse_sigma = 0.03
         self.reject = self.options.reject_distance
         self._m2d = None
@@ -247,6 +249,11 @@ class Problem:
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
         self._fresh = None  # (x, stats) of the pass Problem.start ran, until the next pass
+
+    @property
+    def fine_mode(self):
+        """The kernels' mode of the Eq. 15/16 stage (Options.field_residual)."""
+        return FIELD_RESIDUAL_MODES[self.options.field_residual]
 
     @property
     def n_free(self):

@@ -1,10 +1,10 @@
 """The paper's Fig. 7 effect (§3.4): fitting arm shape to stereo points alone, from a start
 offset from the cloud, moves the arm away and inflates it; silhouette rays fix it.
 
-Set-up (per capture sample): the left arm in a slightly bent T-pose seen by one camera in front; 600 points on
-the arm's visible side with 1 cm stereo noise; 20 tangent rays per arm segment.  Free:
-shoulder + elbow angles and the "upper_arm_width" / "lower_arm_width" shape parameters
-(truth 1).  Start: arm swung 0.1 rad back, away from the camera.  The points get
+Set-up (per capture sample): the left arm in a slightly bent T-pose seen by one camera in
+front; 600 points on the arm's visible side with 1 cm stereo noise; 20 tangent rays per arm
+segment.  Free: shoulder + elbow angles and the "upper_arm_width" / "lower_arm_width" shape
+parameters (truth 1).  Start: arm swung 0.1 rad back, away from the camera.  The points get
 lambda = 0.003 against the rays' 1 (Eq. 11/13: the rays are exact here, the points carry
 1 cm noise, and Eq. 13 gives each type a total weight proportional to its count).
 """
@@ -43,8 +43,8 @@ def _fit_arm(model, seed, form):
 
 @pytest.mark.parametrize("form", ["field", "distance"])
 def test_silhouettes_stop_the_arms_inflating(tracking_model, form):
-    """Over 8 capture samples, with Eq. 15 as f - 1/2 (the paper's) and in its distance form
-    (the default, residuals.field_distance).  Measured width errors with the rays: field
+    """Over 8 capture samples, with Eq. 15 as f - 1/2 (the paper's, Options' default) and in
+    its distance form (the tracker's, residuals.field_distance).  Measured width errors with the rays: field
     <= 1.6 % on 7 samples, 6.3 % on one; distance <= 0.7 % on 6, 5.0 and 7.0 % on two."""
     layout = StateLayout(tracking_model)
     widths = [layout.index("shape.upper_arm_width"), layout.index("shape.lower_arm_width")]

@@ -50,7 +50,7 @@ def max_relative_errors(problem, x, h=1e-6):
 @pytest.mark.parametrize("level", ["tracking", "shape"])
 @pytest.mark.parametrize("mode", [0, 2], ids=["field", "distance"])
 def test_jacobian_matches_central_differences(level, mode, tracking_model, shape_model):
-    """Eq. 15/16 as f - 1/2 (mode 0) and in its distance form (mode 2, the default)."""
+    """Eq. 15/16 as f - 1/2 (mode 0) and in their distance form (mode 2, the tracker's)."""
     model = tracking_model if level == "tracking" else shape_model
     problem, x = _problem(model, seed=3, mode=mode)
     errors, used = max_relative_errors(problem, x)
