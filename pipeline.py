@@ -326,6 +326,10 @@ def run(sequence_dir, options=None, progress=None):
         timings["refine_s"] = time.perf_counter() - t_refine
     else:
         tracks = _track_sequence(tracking_model, pairs, start, at, stage("track"), tracker_options)
+    from .solver.state import StateLayout
+    from .solver.track import bridge_held
+
+    tracks = bridge_held(tracks, StateLayout(tracking_model))  # hidden limbs: seen before and after
     timings["tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t1) / len(frames)
     result = Result(
         sequence=str(sequence_dir),
@@ -499,6 +503,10 @@ def report(result):
                 "status": t.status,
                 "start": t.start,
                 "bridged": t.bridged,
+                # DoFs no observation saw (held by the tracker), and those of them interpolated
+                # between the frames that saw them (solver.track.bridge_held)
+                "held": list(t.held),
+                "interpolated": list(t.bridged_dofs),
                 "distance_m": round(t.distance, 5) if np.isfinite(t.distance) else None,
                 "inlier_ratio": round(t.inlier_ratio, 4),
                 "iterations": t.iterations,

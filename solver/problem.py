@@ -182,6 +182,19 @@ def make_observations(points=None, ray_origins=None, ray_directions=None, point_
                         np.ascontiguousarray(BU[okb] / bnorm[okb, None]))
 
 
+def _terms(model, layout, free):
+    """The Jacobian term tables (residuals.Terms, packed) of `model` for the free indices
+    `free`, built once per model and selection: they depend only on the model's structure,
+    which no code changes after loading (0.55 ms a build; a tracker builds 4-6 problems a
+    frame)."""
+    cache = model.__dict__.setdefault("_terms_cache", {})
+    key = free.tobytes()
+    if key not in cache:
+        terms = Terms(model, layout, free)
+        cache[key] = (terms, *pack_terms(terms, model.n_parts, model.n_primitives))
+    return cache[key]
+
+
 @dataclass
 class Evaluation:
     """Everything `Problem.evaluate` computes at one state."""
@@ -214,8 +227,7 @@ class Problem:
         self.options = options or Options()
         self.layout = StateLayout(model)
         self.free = self.layout.select(free)
-        self.terms = Terms(model, self.layout, self.free)
-        self._terms, self._idx = pack_terms(self.terms, model.n_parts, model.n_primitives)
+        self.terms, self._terms, self._idx = _terms(model, self.layout, self.free)
         self.coef_points = 1.0
         self.coef_rays = 1.0
         self.part_scale = np.zeros(model.n_parts)

@@ -20,7 +20,7 @@ can `reset` it to a pose the artist corrected, the paper's interactive correctio
 """
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -96,6 +96,8 @@ class FrameTrack:
     n_rays: int = 0
     seconds: float = 0.0
     held: list = field(default_factory=list)   # DoF names held at the last value (no data)
+    # DoF names whose value bridge_held interpolated (held here, seen before and after)
+    bridged_dofs: list = field(default_factory=list)
 
 
 def dof_support(model):
@@ -319,3 +321,46 @@ def track(model, frames, start_state, options=None, progress=None, start_frame=F
         results.append(tracker.step(index, observations))
     call(progress, 1.0, f"{len(results)} frames")
     return results
+
+
+def bridge_held(tracks, layout):
+    """`tracks` (in frame order) with every DoF that was held over a run of frames
+    (FrameTrack.held: no observation saw the parts it moves, so the tracker kept its last
+    value) interpolated linearly in frame number between its values at the frames on either
+    side of the run, where it was observed; runs at either end of the tracks, or next to a
+    lost frame, keep the held value.  Beyond the paper (§3.5 holds nothing): a limb hidden
+    behind the body then moves from where it was last seen to where it is seen again,
+    instead of freezing and snapping back (the walk's far arm: fitted MPJPE 35.4 -> 30.5 mm,
+    README "Results").  The interpolated DoFs are listed in FrameTrack.bridged_dofs."""
+    n = len(tracks)
+    if n < 3:
+        return list(tracks)
+    held = np.zeros((n, layout.size), bool)
+    for f, t in enumerate(tracks):
+        for name in t.held:
+            held[f, layout.index(name)] = True
+    states = np.array([t.state for t in tracks], float)
+    index = np.array([t.index for t in tracks], float)
+    bridged = np.zeros_like(held)
+    for k in np.flatnonzero(held.any(axis=0)):
+        f = 0
+        while f < n:
+            if not held[f, k]:
+                f += 1
+                continue
+            g = f
+            while g < n and held[g, k]:
+                g += 1
+            a, b = f - 1, g  # the observed frames around the run f..g-1
+            if a >= 0 and b < n and LOST not in (tracks[a].status, tracks[b].status):
+                w = (index[f:g] - index[a]) / (index[b] - index[a])
+                states[f:g, k] = states[a, k] + w * (states[b, k] - states[a, k])
+                bridged[f:g, k] = True
+            f = g
+    out = []
+    for f, t in enumerate(tracks):
+        if bridged[f].any():
+            names = [layout.names[k] for k in np.flatnonzero(bridged[f])]
+            t = replace(t, state=states[f], bridged_dofs=names)
+        out.append(t)
+    return out

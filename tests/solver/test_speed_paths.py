@@ -54,3 +54,26 @@ def test_evaluation_after_start_reuses_its_pass(tracking_model, known, recovery_
     reused.part_scale = reused.part_scale.copy()  # anything the pass depends on changed: no reuse
     c = reused.evaluate(x)
     assert reused._fresh is None and c.cost == b.cost
+
+
+def test_term_tables_are_built_once_per_model_and_selection(tracking_model, known, recovery_data):
+    """Problems of one model and free selection share their Jacobian term tables (built once,
+    problem._terms); another selection or model gets its own, and the shared tables give the
+    normal equations a freshly built set gives."""
+    from metaball_mocap.solver import body
+    from metaball_mocap.solver.residuals import Terms, pack_terms
+
+    obs = make_observations(recovery_data)
+    a, b = Problem(tracking_model, obs, "pose"), Problem(tracking_model, obs, "pose")
+    assert a.terms is b.terms and a._idx is b._idx
+    assert Problem(tracking_model, obs, "fit").terms is not a.terms
+    assert Problem(body.from_dict(body.to_dict(tracking_model)), obs, "pose").terms is not a.terms
+    fresh = Terms(tracking_model, a.layout, a.free)
+    packed, idx = pack_terms(fresh, tracking_model.n_parts, tracking_model.n_primitives)
+    np.testing.assert_array_equal(a._terms, packed)
+    np.testing.assert_array_equal(a._idx, idx)
+    a.start(known)
+    cached = a.evaluate(known)
+    a.terms, a._terms, a._idx = fresh, packed, idx
+    a.start(known)
+    np.testing.assert_array_equal(a.evaluate(known).H, cached.H)

@@ -131,6 +131,37 @@ def test_joints_without_data_keep_their_last_value(model):
     assert "r_elbow.rz" not in results[-1].held
 
 
+def test_a_limb_hidden_between_two_sightings_is_interpolated(model):
+    """The left forearm and hand are hidden in frames 2-6 of a walk and seen before and
+    after: the tracker holds the elbow there, bridge_held moves it linearly from its frame-1
+    to its frame-7 value, which follows the bending elbow far better than holding it."""
+    layout = StateLayout(model)
+    elbow = layout.index("l_elbow.rz")
+    truth = walk(model, 9)
+    for f, x in enumerate(truth):  # the left elbow bends from 17 to 86 degrees
+        x[elbow] = -0.3 - 0.6 * (1 - np.cos(np.pi * f / 8))
+    rng = np.random.default_rng(6)
+    hidden = dict(_hidden_arm_frames(model, truth, rng, ()))
+    frames = [(i, hidden[i] if 2 <= i <= 6 else observations(model, x, rng)) for i, x in enumerate(truth)]
+    results = track.track(model, frames, truth[0])
+    assert [i for i, r in enumerate(results) if "l_elbow.rz" in r.held] == [2, 3, 4, 5, 6]
+    bridged = track.bridge_held(results, layout)
+    a, b = bridged[1].state[elbow], bridged[7].state[elbow]
+    assert a == results[1].state[elbow] and b == results[7].state[elbow]  # observed frames untouched
+    for i in range(2, 7):
+        assert bridged[i].state[elbow] == pytest.approx(a + (b - a) * (i - 1) / 6, abs=1e-12)
+        assert "l_elbow.rz" in bridged[i].bridged_dofs
+        other = np.setdiff1d(np.arange(layout.size), [layout.index(n) for n in bridged[i].bridged_dofs])
+        assert np.array_equal(bridged[i].state[other], results[i].state[other])
+    held_error = np.mean([abs(results[i].state[elbow] - truth[i][elbow]) for i in range(2, 7)])
+    bridged_error = np.mean([abs(bridged[i].state[elbow] - truth[i][elbow]) for i in range(2, 7)])
+    assert bridged_error < 0.3 * held_error, (np.degrees(bridged_error), np.degrees(held_error))
+    # a run reaching the end of the tracks has nothing to interpolate towards: kept
+    cut = track.bridge_held(results[:5], layout)
+    assert all(c.state[elbow] == r.state[elbow] and "l_elbow.rz" not in c.bridged_dofs
+               for c, r in zip(cut, results[:5], strict=True))
+
+
 def test_a_jump_beyond_the_prediction_is_followed_by_recentring(model):
     """The body leaps 0.35 m sideways and up between two frames (a jump at 3x speed): the
     constant-velocity prediction is far off, the data's centroid shift brings it back."""
