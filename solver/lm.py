@@ -383,8 +383,19 @@ def _solve_once(model, observations, state, free, options, progress):
         state = coarse.x
         iterations += coarse.iterations
         evaluations += coarse.evaluations
+    max_iterations = options.max_iterations
+    sub = min(options.subset_iterations, max_iterations - 1)
+    if sub > 0 and coarse_obs is not observations:
+        # the first iterations of the Eq. 15/16 stage on the subset (Options.subset_iterations)
+        p = Problem(model, coarse_obs, problem.free, options)
+        first = levenberg_marquardt(p, state, None, sub)
+        if first.status != Status.NO_OBSERVATIONS:
+            state = first.x
+            iterations += first.iterations
+            evaluations += first.evaluations
+            max_iterations -= first.iterations
     problem.mode, problem.reject = problem.fine_mode, options.reject_distance
-    result = levenberg_marquardt(problem, state, progress)
+    result = levenberg_marquardt(problem, state, progress, max(1, max_iterations))
     result.iterations += iterations
     result.evaluations += evaluations
     return result

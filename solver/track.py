@@ -13,6 +13,10 @@ Each frame gets a status:
 - ``lost``: nothing explained the data; the best state found is kept (never NaN).  A frame
   with no observations at all is *bridged* by the prediction (status ``lost``, `bridged`).
 
+Joint DoFs that no observation sees keep their last value (TrackOptions.min_support);
+once a whole sequence is tracked, `bridge_held` interpolates each such run between the
+frames that saw the DoF on either side.
+
 Lost frames do not enter the prediction history, so the next frame is predicted from the
 last good ones.  `Tracker` is step-wise (the Blender operator drives it frame by frame and
 can `reset` it to a pose the artist corrected, the paper's interactive correction);
@@ -43,9 +47,10 @@ class TrackOptions:
     # any other, and the few a hidden limb gets are other parts' (the walk's far arm takes
     # 10-170 torso, pelvis and near-thigh points per frame).  Fitted MPJPE over 4 capture
     # samples with / without them: walk 73.7 / 51.7, ring 40.6 / 30.2 (3 samples), ring with
-    # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results")
-    solver: object = field(default_factory=lambda: tracking_options(max_iterations=10, coarse_iterations=5,
-                                                                    part_weighting=False))
+    # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results").
+    # The first 5 Eq. 15 iterations on the 1,000-point subset (Options.subset_iterations)
+    solver: object = field(default_factory=lambda: tracking_options(
+        max_iterations=10, coarse_iterations=5, subset_iterations=5, part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # A frame is lost when its median inlier distance to the model exceeds both max_distance
@@ -330,8 +335,10 @@ def bridge_held(tracks, layout):
     side of the run, where it was observed; runs at either end of the tracks, or next to a
     lost frame, keep the held value.  Beyond the paper (§3.5 holds nothing): a limb hidden
     behind the body then moves from where it was last seen to where it is seen again,
-    instead of freezing and snapping back (the walk's far arm: fitted MPJPE 35.4 -> 30.5 mm,
-    README "Results").  The interpolated DoFs are listed in FrameTrack.bridged_dofs."""
+    instead of freezing and snapping back in the animation.  It is no more accurate on
+    average (the walk's far arm, fitted MPJPE over 8 capture samples: 58.3 held, 59.2
+    interpolated; 35.4 -> 30.3 on sample 0, 29.4 -> 36.4 on sample 5: where it is seen
+    again it is often wrong).  The interpolated DoFs are listed in FrameTrack.bridged_dofs."""
     n = len(tracks)
     if n < 3:
         return list(tracks)

@@ -77,3 +77,27 @@ def test_term_tables_are_built_once_per_model_and_selection(tracking_model, know
     a.terms, a._terms, a._idx = fresh, packed, idx
     a.start(known)
     np.testing.assert_array_equal(a.evaluate(known).H, cached.H)
+
+
+def test_subset_iterations_reach_the_same_minimum(tracking_model, known, recovery_data, perturbed):
+    """Options.subset_iterations: the first iterations of the Eq. 15 stage on the coarse
+    subset, the rest on every point, within the same iteration budget; run to convergence
+    the solve ends where the all-points solve ends (to a fraction of the 5 mm noise)."""
+    from metaball_mocap.solver import lm
+    from metaball_mocap.solver.kinematics import named_joint_positions
+    from metaball_mocap.solver.problem import tracking_options
+
+    x0 = perturbed(tracking_model, known, np.random.default_rng(11), 5.0, 0.03)
+    obs = make_observations(recovery_data)
+    plain = lm.solve(tracking_model, obs, x0, options=tracking_options(ftol=1e-9, max_iterations=60))
+    sub = lm.solve(tracking_model, obs, x0, options=tracking_options(ftol=1e-9, max_iterations=60,
+                                                                     subset_iterations=5))
+    assert plain.converged and sub.converged
+    assert sub.iterations <= 60 + tracking_options().coarse_iterations
+    gap = np.linalg.norm(named_joint_positions(tracking_model, sub.x)
+                         - named_joint_positions(tracking_model, plain.x), axis=1)
+    assert gap.max() < 1e-3, gap.max()
+    # (their costs differ in scale: Eq. 13's coefficients are fixed at each stage's start)
+    budget = lm.solve(tracking_model, obs, x0, options=tracking_options(max_iterations=8, subset_iterations=5,
+                                                                        coarse_iterations=3))
+    assert budget.iterations <= 8 + 3
