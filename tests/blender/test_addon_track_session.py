@@ -378,3 +378,32 @@ def test_a_lost_frame_becomes_a_timeline_marker(blender, sequence, monkeypatch):
     assert ("lost 1", build.scene_frame(1)) in markers and ("user marker", 3) in markers
     assert scene.mocap.track.frames_lost == 1
     assert _keys(arm)[1] == [1, 2, 3]                    # the lost frame is keyed (bridged), not a hole
+
+
+def test_the_session_tracks_like_the_command_line(blender, sequence):
+    """The operator's tracker is ./mocap track's (TrackOptions' own solver options: the
+    distance form, one coarse stage, 10 iterations, the subset first, no §3.7 weights), with
+    only the panel's two observation-type weights (lambda_type of Eq. 13) taken from the
+    scene; a frame it tracks is the frame the command line's tracker gives from the same
+    start."""
+    import dataclasses
+
+    from metaball_mocap import pipeline
+    from metaball_mocap.capture import observations
+    from metaball_mocap.operators.track import TrackSession
+    from metaball_mocap.solver import track
+
+    bpy = blender
+    _setup(bpy, sequence)
+    settings = bpy.context.scene.mocap.track
+    settings.stereo_weight, settings.silhouette_weight = 0.75, 0.5
+    session = TrackSession.start(bpy.context, 1, FRAMES)
+    want = dataclasses.replace(track.TrackOptions().solver, lambda_points=0.75, lambda_rays=0.5)
+    assert session.tracker.options.solver == want
+    start = session.tracker.state.copy()
+    got = session.step()
+    i = session.indices[0]
+    obs = pipeline.solver_observations(observations.frame_observations(session.seq, i), session.seq.rig)
+    reference = track.Tracker(session.tracking, start, dataclasses.replace(track.TrackOptions(), solver=want))
+    np.testing.assert_allclose(got.state, reference.step(i, obs).state, atol=1e-9)
+    session.cancel()
