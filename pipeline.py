@@ -506,7 +506,7 @@ def report(result):
                 # DoFs no observation saw (held by the tracker), and those of them interpolated
                 # between the frames that saw them (solver.track.bridge_held)
                 "held": list(t.held),
-                "interpolated": list(t.bridged_dofs),
+                "interpolated": list(t.interpolated),
                 "distance_m": round(t.distance, 5) if np.isfinite(t.distance) else None,
                 "inlier_ratio": round(t.inlier_ratio, 4),
                 "iterations": t.iterations,

@@ -194,7 +194,7 @@ def make_observations(points=None, ray_origins=None, ray_directions=None, point_
 def _terms(model, layout, free):
     """The Jacobian term tables (residuals.Terms, packed) of `model` for the free indices
     `free`, built once per model and selection: they depend only on the model's structure,
-    which no code changes after loading (0.55 ms a build; a tracker builds 4-6 problems a
+    which no code changes after loading (0.55 ms a build; a tracker builds 6-12 problems a
     frame)."""
     cache = model.__dict__.setdefault("_terms_cache", {})
     key = free.tobytes()

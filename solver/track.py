@@ -102,7 +102,7 @@ class FrameTrack:
     seconds: float = 0.0
     held: list = field(default_factory=list)   # DoF names held at the last value (no data)
     # DoF names whose value bridge_held interpolated (held here, seen before and after)
-    bridged_dofs: list = field(default_factory=list)
+    interpolated: list = field(default_factory=list)
 
 
 def dof_support(model):
@@ -338,7 +338,7 @@ def bridge_held(tracks, layout):
     instead of freezing and snapping back in the animation.  It is no more accurate on
     average (the walk's far arm, fitted MPJPE over 8 capture samples: 58.3 held, 59.2
     interpolated; 35.4 -> 30.3 on sample 0, 29.4 -> 36.4 on sample 5: where it is seen
-    again it is often wrong).  The interpolated DoFs are listed in FrameTrack.bridged_dofs."""
+    again it is often wrong).  The interpolated DoFs are listed in FrameTrack.interpolated."""
     n = len(tracks)
     if n < 3:
         return list(tracks)
@@ -368,6 +368,6 @@ def bridge_held(tracks, layout):
     for f, t in enumerate(tracks):
         if bridged[f].any():
             names = [layout.names[k] for k in np.flatnonzero(bridged[f])]
-            t = replace(t, state=states[f], bridged_dofs=names)
+            t = replace(t, state=states[f], interpolated=names)
         out.append(t)
     return out

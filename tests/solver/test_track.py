@@ -150,15 +150,15 @@ def test_a_limb_hidden_between_two_sightings_is_interpolated(model):
     assert a == results[1].state[elbow] and b == results[7].state[elbow]  # observed frames untouched
     for i in range(2, 7):
         assert bridged[i].state[elbow] == pytest.approx(a + (b - a) * (i - 1) / 6, abs=1e-12)
-        assert "l_elbow.rz" in bridged[i].bridged_dofs
-        other = np.setdiff1d(np.arange(layout.size), [layout.index(n) for n in bridged[i].bridged_dofs])
+        assert "l_elbow.rz" in bridged[i].interpolated
+        other = np.setdiff1d(np.arange(layout.size), [layout.index(n) for n in bridged[i].interpolated])
         assert np.array_equal(bridged[i].state[other], results[i].state[other])
     held_error = np.mean([abs(results[i].state[elbow] - truth[i][elbow]) for i in range(2, 7)])
     bridged_error = np.mean([abs(bridged[i].state[elbow] - truth[i][elbow]) for i in range(2, 7)])
     assert bridged_error < 0.3 * held_error, (np.degrees(bridged_error), np.degrees(held_error))
     # a run reaching the end of the tracks has nothing to interpolate towards: kept
     cut = track.bridge_held(results[:5], layout)
-    assert all(c.state[elbow] == r.state[elbow] and "l_elbow.rz" not in c.bridged_dofs
+    assert all(c.state[elbow] == r.state[elbow] and "l_elbow.rz" not in c.interpolated
                for c, r in zip(cut, results[:5], strict=True))
 
 
