@@ -33,7 +33,7 @@ from ..progress import call
 from . import lm
 from .kinematics import frames
 from .prediction import HISTORY, constant_velocity
-from .problem import tracking_options
+from .problem import Options, tracking_options
 from .state import StateLayout
 
 TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
@@ -63,6 +63,12 @@ class TrackOptions:
     # also solved from the prediction moved by the shift of the data's centroid since the
     # last good frame (a jump or a fast step outruns the constant-velocity prediction)
     recentre_ratio: float = 0.9
+    # ... both with the tracker's solver options and with the coarse stages of a far start
+    # (Options' own: Cauchy 20, 10, 3 cm, rejection 1, 0.5, 0.2 m, twists and distal joints
+    # held early), keeping the better: the limbs outrun the prediction as much as the root
+    # does.  Fast (its jump), fitted MPJPE over 8 capture samples: 67.4 -> 56.9 mm (7
+    # better); the walk and the ring unchanged (README, "Results").  None: only the first
+    recentre_coarse: tuple = field(default_factory=lambda: (Options.coarse_schedule, Options.coarse_hold))
     restarts: int = 6                     # recovery attempts of a lost frame
     restart_angle: float = 0.35           # rad: perturbation of the joint angles in a restart
     restart_translation: float = 0.05     # m: perturbation of the root position in a restart
@@ -209,8 +215,8 @@ class Tracker:
             return self.state.copy()
         return constant_velocity(self.history, o.history, self.layout.lower, self.layout.upper)
 
-    def _solve(self, observations, start, label, predicted):
-        result = lm.solve(self.model, observations, start, "pose", self.options.solver)
+    def _solve(self, observations, start, label, predicted, solver=None):
+        result = lm.solve(self.model, observations, start, "pose", solver or self.options.solver)
         held = self._unobserved(result, observations)
         if held.size:
             # unobserved joints keep their last value; the rest is re-fitted around them
@@ -272,9 +278,15 @@ class Tracker:
         if self.inlier_ratios and best["ratio"] < self.options.recentre_ratio * np.median(self.inlier_ratios):
             start = self._recentred(observations, predicted)
             if start is not None:
-                c = self._solve(observations, start, "recentred", predicted)
-                if c["score"] < best["score"]:
-                    best = c
+                solvers = [(self.options.solver, "recentred")]
+                if self.options.recentre_coarse is not None:
+                    schedule, hold = self.options.recentre_coarse
+                    solvers.append((replace(self.options.solver, coarse_schedule=schedule, coarse_hold=hold),
+                                    "recentred wide"))
+                for solver, label in solvers:
+                    c = self._solve(observations, start, label, predicted, solver)
+                    if c["score"] < best["score"]:
+                        best = c
         status = TRACKED
         if best["result"].status == lm.Status.NO_OBSERVATIONS:
             # every observation is far from the model: nothing to fit, bridge with the prediction

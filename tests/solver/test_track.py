@@ -180,6 +180,29 @@ def test_a_jump_beyond_the_prediction_is_followed_by_recentring(model):
     assert all(r.status == track.TRACKED for r in results)
 
 
+def test_limbs_that_outrun_the_prediction_too_are_found_by_the_recentred_solves(model):
+    """The same leap as a tuck jump: hips and knees flex 57 and 80 degrees and both arms
+    drop 70 degrees at once.  The recentred start puts the root back but not the limbs,
+    beyond the reach of the tracker's one narrow coarse stage; also solving it with a far
+    start's coarse stages (TrackOptions.recentre_coarse) and keeping the better finds them."""
+    layout = StateLayout(model)
+    truth = walk(model, 9, speed=0.5)
+    for x in truth[6:]:
+        for name, change in (("pelvis.tx", 0.3), ("pelvis.tz", 0.18), ("l_hip.rx", -1.0), ("r_hip.rx", -1.0),
+                             ("l_knee.rx", 1.4), ("r_knee.rx", 1.4), ("l_shoulder.ry", 1.2),
+                             ("r_shoulder.ry", -1.2)):
+            x[layout.index(name)] += change
+    truth = [np.clip(x, layout.lower, layout.upper) for x in truth]
+    frames = [(i, observations(model, x, np.random.default_rng(10 + i))) for i, x in enumerate(truth)]
+    narrow = track.track(model, frames, truth[0], track.TrackOptions(recentre_coarse=None))
+    both = track.track(model, frames, truth[0])
+    leap_narrow, leap_both = (limb_error(model, r[6].state, truth[6]) for r in (narrow, both))
+    assert leap_narrow > 0.06, leap_narrow
+    assert leap_both < 0.5 * leap_narrow, (leap_both, leap_narrow)
+    assert all(limb_error(model, r.state, t) < 0.01 for r, t in zip(both[7:], truth[7:], strict=True))
+    assert all(r.status == track.TRACKED for r in both)
+
+
 def test_an_initialisation_of_the_first_frame_leaves_the_history(model):
     """start_frame: the start state estimates frame 0 itself, so it must not make a velocity
     with frame 0's result (the prediction of frame 1 is frame 0's state, not an extrapolation)."""
