@@ -61,8 +61,11 @@ class TrackOptions:
     min_inlier_ratio: float = 0.6
     # a frame whose best inlier ratio falls below recentre_ratio times the typical one is
     # also solved from the prediction moved by the shift of the data's centroid since the
-    # last good frame (a jump or a fast step outruns the constant-velocity prediction)
-    recentre_ratio: float = 0.9
+    # last good frame (a jump or a fast step outruns the constant-velocity prediction).
+    # 0.95 (was 0.9) with the two recentred solves below: walk 69.2 -> 56.8 mm over 16
+    # capture samples (7 better, 2 worse), fast 56.9 -> 54.4 (8; 3 better, none worse), the
+    # ring 22.2 -> 22.2 (2)
+    recentre_ratio: float = 0.95
     # ... both with the tracker's solver options and with the coarse stages of a far start
     # (Options' own: Cauchy 20, 10, 3 cm, rejection 1, 0.5, 0.2 m, twists and distal joints
     # held early), keeping the better: the limbs outrun the prediction as much as the root
