@@ -64,7 +64,7 @@ class TrackOptions:
     # last good frame (a jump or a fast step outruns the constant-velocity prediction).
     # 0.95 (was 0.9) with the two recentred solves below: walk 69.2 -> 56.8 mm over 16
     # capture samples (7 better, 2 worse), fast 56.9 -> 54.4 (8; 3 better, none worse), the
-    # ring 22.2 -> 22.2 (2)
+    # ring with its masks 21.4 -> 22.2 (2), without them unchanged
     recentre_ratio: float = 0.95
     # ... both with the tracker's solver options and with the coarse stages of a far start
     # (Options' own: Cauchy 20, 10, 3 cm, rejection 1, 0.5, 0.2 m, twists and distal joints
