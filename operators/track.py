@@ -54,10 +54,9 @@ class TrackSession:
     tracked frame (viewport feedback of the modal run)."""
 
     def __init__(self, context, frame_start=-1, frame_end=-1, start_state=None, follow=False):
-        import dataclasses
-
         import numpy as np
 
+        from .. import pipeline
         from ..scene import build
         from ..solver import body, track
         from .common import open_sequence
@@ -89,11 +88,10 @@ class TrackSession:
             self.previous = {i: (np.array(x, float), c, d, r)
                              for i, x, c, d, r in zip(indices, S, status, distances, ratios, strict=True)}
         settings = scene.mocap.track
-        # the tracker of ./mocap track (TrackOptions' own solver options), with the panel's
-        # weights of the two observation types (lambda_type of Eq. 13)
-        options = track.TrackOptions()
-        options.solver = dataclasses.replace(options.solver, lambda_points=settings.stereo_weight,
-                                             lambda_rays=settings.silhouette_weight)
+        # the tracker of ./mocap track, with the panel's weights of the two observation types
+        # (lambda_type of Eq. 13)
+        options = pipeline.track_options({"lambda_points": settings.stereo_weight,
+                                          "lambda_rays": settings.silhouette_weight})
         # the earlier run's good frames before this range, in order: the prediction history
         # (§3.5) and the typical distance / inlier ratio the lost-frame test compares with, so
         # that a re-tracked sub-range continues exactly as the earlier run did

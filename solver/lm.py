@@ -386,8 +386,12 @@ def _solve_once(model, observations, state, free, options, progress):
     max_iterations = options.max_iterations
     sub = min(options.subset_iterations, max_iterations - 1)
     if sub > 0 and coarse_obs is not observations:
-        # the first iterations of the Eq. 15/16 stage on the subset (Options.subset_iterations)
-        p = Problem(model, coarse_obs, problem.free, options)
+        # the first iterations of the Eq. 15/16 stage on the subset (Options.subset_iterations),
+        # in the last coarse stage's problem when it frees the same parameters
+        last = stage_problems[-1] if stage_problems else None
+        p = last if last is not None and last.obs is coarse_obs and np.array_equal(last.free, problem.free) \
+            else Problem(model, coarse_obs, problem.free, options)
+        p.mode, p.reject = p.fine_mode, options.reject_distance
         first = levenberg_marquardt(p, state, None, sub)
         if first.status != Status.NO_OBSERVATIONS:
             state = first.x
