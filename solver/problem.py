@@ -113,16 +113,54 @@ class Options:
     max_step_angle: float = 0.25  # rad per iteration
     max_step_translation: float = 0.1  # m per iteration
     max_step_relative: float = 0.25  # skeleton / radii / shape: fraction per iteration
+    # priors (beyond the paper; its §5 "temporal smoothness"), each 0.5 w |.|^2 over the free
+    # rotations (root and joints, not the root position), w = the option times the median
+    # diagonal of J^T P J over the rotations the data see, at the start of each LM run (so
+    # unit-free, following each stage's residual).  pose_prior: towards the solve's start
+    # (the prediction, in tracking).  It removes the near-null spine / neck zig-zag modes
+    # (condition ~1e6) the LM crawls along for 10+ iterations, but measured in tracking it
+    # pulls fast limbs back (fast 54.4 -> 59.0 mm over 8 capture samples at 3e-3): unused.
+    pose_prior: float = 0.0
+    # neutral_prior: the DoFs of neutral_joints towards 0 (upright, the T-pose's).  The
+    # walk seen in profile turned the pelvis 25-100 deg (truth 69-81) with the spine's
+    # twists at their +-35 deg limits undoing it, and let the hidden far clavicle wander to
+    # its limits (shoulder 170-250 mm off): pelvis-against-chest twist is a near-null mode
+    # (curvature ~1e-4 of a typical DoF's even with the body seen all round).  The price:
+    # a real twist between pelvis and chest is recovered only in part (the pelvis turns
+    # instead; tests/solver/test_collision.py)
+    neutral_prior: float = 0.0
+    neutral_joints: tuple = ("spine1", "spine2", "l_clavicle", "r_clavicle")
+    # self-penetration (collision.py): a hinge row per arm primitive whose centre is less than
+    # collision_margin of its own skin radius outside the trunk's skin, weighted by
+    # lambda_collision times the same median diagonal per (0.1 m)^2.  The ground-truth poses
+    # of the walk and the arms never violate it at 0.5, the fast one's by at most 16 mm
+    # (a hand at the hip).  0: off
+    lambda_collision: float = 0.0
+    collision_margin: float = 0.5
 
 
 def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
-    one narrow coarse stage, looser cost tolerance, Eq. 15/16 in their distance form."""
+    one narrow coarse stage, looser cost tolerance, Eq. 15/16 in their distance form, the
+    neutral prior on the spine and clavicles and the self-penetration rows (README "Results":
+    walk 56.8 -> 28 mm fitted MPJPE over 16 capture samples, the ring 22 -> 14).  The global
+    fit (fit.FitOptions) keeps Options' defaults: with them there the fast got worse (54.2 ->
+    60.1 mm over 8 samples) and the walk no better."""
     kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2,
               restarts=0,  # the tracker has its own recovery (track.py)
-              field_residual="distance")
+              field_residual="distance", neutral_prior=0.03, lambda_collision=1.0)
     kw.update(overrides)
     return Options(**kw)
+
+
+def _collisions(model, layout, margin):
+    """collision.Collisions of `model` (built once per model and margin)."""
+    from .collision import Collisions
+
+    cache = model.__dict__.setdefault("_collisions_cache", {})
+    if margin not in cache:
+        cache[margin] = Collisions(model, frames(model, layout.default_state(), layout), margin)
+    return cache[margin]
 
 
 @dataclass
@@ -270,6 +308,19 @@ class Problem:
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
         self._fresh = None  # (x, stats) of the pass Problem.start ran, until the next pass
+        # Options.pose_prior: its centre (full state; None: the start state) and weight
+        self.prior_center = None
+        self._prior_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
+        self._prior_weight = 0.0
+        self._prior_q0 = None
+        names = [self.layout.names[k] for k in self.free]
+        self._neutral_cols = np.array([c for c, n in enumerate(names) if n.split(".")[0] in
+                                       self.options.neutral_joints], np.int64)
+        self._neutral_weight = 0.0
+        self._collision_weight = 0.0
+        self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
+            if self.options.lambda_collision > 0 else None
+        self._fr = None
 
     @property
     def fine_mode(self):
@@ -313,6 +364,7 @@ class Problem:
         self._fresh = None
         a = self.model.arrays
         fr, reach, radii, shape = self._geometry(x)
+        self._fr = fr
         n_parts = self.model.n_parts
         sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
         for buf in (self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf):
@@ -401,6 +453,17 @@ class Problem:
             self.coef_rays = weights.type_coefficient(o.lambda_rays, (Pr * sr[:, 2]).sum(), sr[:, 0].sum())
         else:
             self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
+        self._prior_weight = self._neutral_weight = self._collision_weight = 0.0
+        if max(o.pose_prior, o.neutral_prior, o.lambda_collision) > 0.0 and self._prior_cols.size:
+            center = x if self.prior_center is None else self.prior_center
+            self._prior_q0 = np.asarray(center, float)[self.free[self._prior_cols]]
+            H, _g, _c = self._normal_equations(sp, sr, True)
+            diag = np.diag(H)[self._prior_cols]
+            seen = diag[diag > 1e-9 * max(float(diag.max()), 1e-300)]  # the DoFs the data see
+            scale = float(np.median(seen)) if seen.size else 0.0
+            self._prior_weight = o.pose_prior * scale
+            self._neutral_weight = o.neutral_prior * scale
+            self._collision_weight = o.lambda_collision * scale / 0.01
 
     def _visibility(self, x):
         """Visibility weights of every point and ray at the start state (visibility.py)."""
@@ -423,19 +486,9 @@ class Problem:
         return (np.array(x, float, copy=True), self.mode, self.reject, self.part_scale, self._vis_p,
                 self._vis_r)
 
-    def _same_pass(self, key, x):
-        now = (self.part_scale, self._vis_p, self._vis_r)
-        return (np.array_equal(key[0], x) and key[1] == self.mode and key[2] == self.reject
-                and all(a is b for a, b in zip(key[3:], now, strict=True)))
-
-    def evaluate(self, x, want=True, segment=True):
-        """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights
-        recomputed here unless segment=False, which reuses the previous assignment)."""
-        fresh, self._fresh = self._fresh, None
-        if segment and want and fresh is not None and self._same_pass(fresh[0], x):
-            sp, sr = fresh[1], fresh[2]  # start(x) just ran this pass: its buffers hold it
-        else:
-            sp, sr = self._run(x, segment, want)
+    def _normal_equations(self, sp, sr, want):
+        """(H, g, cost) of the last pass (per-type stats sp, sr): the per-part blocks scaled by
+        the §3.7 and Eq. 13 weights and scattered to the free columns (want=False: cost only)."""
         scp, scr, _, _ = self._scales(sp, sr)
         sf = self._sf
         # free-space rows are field residuals like the points' (the rays' without points)
@@ -450,12 +503,50 @@ class Problem:
             if sf[:, 0].any():
                 weights.assemble(self._Hf, self._gf, t.part_cols, t.part_nact, scf, H, g)
         cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]) + float(scf @ sf[:, 1]))
+        return H, g, cost
+
+    def _same_pass(self, key, x):
+        now = (self.part_scale, self._vis_p, self._vis_r)
+        return (np.array_equal(key[0], x) and key[1] == self.mode and key[2] == self.reject
+                and all(a is b for a, b in zip(key[3:], now, strict=True)))
+
+    def evaluate(self, x, want=True, segment=True):
+        """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights
+        recomputed here unless segment=False, which reuses the previous assignment)."""
+        fresh, self._fresh = self._fresh, None
+        if segment and want and fresh is not None and self._same_pass(fresh[0], x):
+            sp, sr = fresh[1], fresh[2]  # start(x) just ran this pass: its buffers hold it
+        else:
+            sp, sr = self._run(x, segment, want)
+        H, g, cost = self._normal_equations(sp, sr, want)
+        if self._prior_weight > 0.0:  # Options.pose_prior
+            w, cols = self._prior_weight, self._prior_cols
+            d = x[self.free[cols]] - self._prior_q0
+            cost += 0.5 * w * float(d @ d)
+            if want:
+                g[cols] += w * d
+                H[cols, cols] += w
+        if self._collision_weight > 0.0:  # Options.lambda_collision (collision.py)
+            r, Jc = self._collisions.rows(self._fr, self.free)
+            if r.size:
+                w = self._collision_weight
+                cost += 0.5 * w * float(r @ r)
+                if want:
+                    g += w * (Jc.T @ r)
+                    H += w * (Jc.T @ Jc)
+        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # Options.neutral_prior
+            w, cols = self._neutral_weight, self._neutral_cols
+            q = x[self.free[cols]]
+            cost += 0.5 * w * float(q @ q)
+            if want:
+                g[cols] += w * q
+                H[cols, cols] += w
         U, O = self.obs.ray_directions, self.obs.ray_origins
         return Evaluation(
             cost=cost, H=H, g=g, point_part=self._pt["assign"].copy(), ray_part=self._ry["assign"].copy(),
             point_residual=self._pt["resid"].copy(), ray_residual=self._ry["resid"].copy(),
             ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(),
-            ray_counts=sr[:, 0].copy(), free_space_counts=sf[:, 0].copy(),
+            ray_counts=sr[:, 0].copy(), free_space_counts=self._sf[:, 0].copy(),
             stats={"point_weight": self._pt["weight"].copy(), "ray_weight": self._ry["weight"].copy(),
                    "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy(),
                    "point_skin_distance": self._pt["geo"].copy(),

@@ -175,7 +175,7 @@ def test_a_jump_beyond_the_prediction_is_followed_by_recentring(model):
     results = track.track(model, frames, truth[0])
     errors = [limb_error(model, r.state, t) for r, t in zip(results, truth, strict=True)]
     print("limb errors (mm):", [round(1e3 * e, 1) for e in errors], [r.start for r in results])
-    assert results[6].start == "recentred"
+    assert results[6].start.startswith("recentred")  # either recentred solve (TrackOptions.recentre_coarse)
     assert max(errors) < 0.02
     assert all(r.status == track.TRACKED for r in results)
 

@@ -1,0 +1,144 @@
+"""Self-penetration (beyond the paper): a limb may not sink into the trunk.
+
+A limb that no camera sees -- the walk's far arm, hidden behind the torso from a stereo
+pair -- is free, for the data, to settle inside the torso, where it claims the torso's own
+points and so stays there (tracked walk: the far elbow and wrist 130-200 mm off, towards
+the cameras, i.e. through the body).  Bodies do not interpenetrate: the centre of every
+limb primitive (arms and hands) must lie at least its own skin radius outside the trunk
+(pelvis, torso, head).  One hinge row per limb primitive i:
+
+    r_i = max(0, m_i - D(c_i)),   m_i = margin * sqrt(d_T) * min(L_i),
+    D(X) = length * (sqrt(-ln f_B(X) / 2) - sqrt(d_T)),
+
+f_B = the trunk's own field (Eq. 7 over its primitives): D is the field's distance form
+(residuals.field_distance), exactly the radial distance to a lone primitive's skin when
+`length` is its radius, and it follows the blended skin where primitives merge (the
+nearest lone primitive's skin lies well inside it).  d f_B / d theta_k = sum_j (a_ik - a_jk)
+grad_X exp(-2 d_j) . (w_k x (c_i - p_k)) for a rotation (w_k for a translation), a_ik = 1
+if DoF k moves primitive i: only DoFs that move one primitive and not the other count; the
+root moves both and drops out.  Only pose columns get derivatives (skeleton, radii and shape are
+held by the caller: tracking).  Primitives that overlap the trunk where the limb joins it
+(the deltoid) are not limb primitives here: those whose centre lies within `root_zone` of
+their limb's root joint in the rest pose.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .field import D_SKIN
+
+LIMB_PARTS = ("l_upper_arm", "l_lower_arm", "l_hand", "r_upper_arm", "r_lower_arm", "r_hand")
+TRUNK_PARTS = ("pelvis", "torso", "head")
+SQRT_D_T = math.sqrt(D_SKIN)
+
+
+class Collisions:
+    """The limb / trunk primitive pairs of a model and what their rows need."""
+
+    def __init__(self, model, fr_rest, margin=1.0, root_zone=0.1):
+        a = model.arrays
+        parts = model.part_names
+        limb_ids = [parts.index(p) for p in LIMB_PARTS if p in parts]
+        trunk_ids = [parts.index(p) for p in TRUNK_PARTS if p in parts]
+        n = model.n_dof
+        # anc[k, b]: DoF k moves the frame of DoF b (k is b or one of its ancestors)
+        anc = np.zeros((n, n), np.bool_)
+        for b in range(n):
+            k = b
+            while k >= 0:
+                anc[k, b] = True
+                k = a.dof_parent[k]
+        self.ancestors = anc
+        self.kind = a.dof_kind.copy()
+        limb = []
+        for i in np.flatnonzero(np.isin(a.prim_part, limb_ids)):
+            # the limb's root joint: the first DoF of the chain that the trunk does not carry
+            b = a.prim_bone[i]
+            chain = [k for k in range(n) if anc[k, b]]
+            trunk_bones = set(a.prim_bone[np.isin(a.prim_part, trunk_ids)].tolist())
+            root = next((k for k in chain if not any(anc[k, t] for t in trunk_bones)), b)
+            if np.linalg.norm(fr_rest.prim_c[i] - fr_rest.p[root]) >= root_zone:
+                limb.append(i)
+        self.limb = np.array(limb, np.int64)
+        self.trunk = np.flatnonzero(np.isin(a.prim_part, trunk_ids)).astype(np.int64)
+        self.margin = float(margin)
+        self.bone = a.prim_bone
+        # length of the field's distance (a lone primitive's radial distance when it equals
+        # its radius): the trunk primitives' median mean radius at rest
+        self.length = float(np.median(fr_rest.prim_l[self.trunk].mean(axis=1))) if self.trunk.size else 0.0
+
+    def rows(self, fr, free):
+        """(r [m], J [m, n_free]) of the violated hinges at the state of kinematics.Frames
+        `fr`; free: state indices of the columns (non-pose columns get zero derivatives)."""
+        n = self.limb.size
+        r, J = np.empty(n), np.zeros((n, free.size))
+        dofs = np.where(free < self.kind.shape[0], free, -1).astype(np.int64)
+        m = hinge_rows(fr.prim_R, fr.prim_c, fr.prim_l, self.limb, self.trunk, self.bone, self.ancestors,
+                       self.kind, fr.w, fr.p, self.length, self.margin, dofs, r, J)
+        return r[:m], J[:m]
+
+
+@njit(cache=True, nogil=True)
+def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, dofs, r, J):
+    """The hinge rows (module docstring) into r[:m], J[:m] (J zeroed by the caller); dofs[c]
+    is column c's DoF or -1.  Returns m, the number of violated hinges."""
+    m = 0
+    E = np.empty(trunk.shape[0])
+    Y = np.empty((trunk.shape[0], 3))
+    for a in range(limb.shape[0]):
+        i = limb[a]
+        f = 0.0
+        for t in range(trunk.shape[0]):
+            j = trunk[t]
+            d = 0.0
+            for c in range(3):
+                y = (Rw[j, 0, c] * (cw[i, 0] - cw[j, 0]) + Rw[j, 1, c] * (cw[i, 1] - cw[j, 1])
+                     + Rw[j, 2, c] * (cw[i, 2] - cw[j, 2]))
+                Y[t, c] = y
+                d += y * y / (lw[j, c] * lw[j, c])
+            E[t] = math.exp(-2.0 * d)  # Eq. 7 term
+            f += E[t]
+        f = max(f, 1e-300)
+        if f >= 0.5:  # inside: -ln(2f), value and slope continuous with the outside form
+            dist = -length * math.log(2.0 * f) / (4.0 * SQRT_D_T)
+            slope = length / (4.0 * f * SQRT_D_T)
+        else:
+            depth = math.sqrt(-0.5 * math.log(f))
+            dist = length * (depth - SQRT_D_T)
+            slope = length / (4.0 * f * depth)
+        need = margin * SQRT_D_T * min(lw[i, 0], min(lw[i, 1], lw[i, 2]))
+        if dist >= need:
+            continue
+        r[m] = need - dist
+        for c in range(dofs.shape[0]):
+            k = dofs[c]
+            if k < 0:
+                continue
+            a_i = 1.0 if anc[k, bone[i]] else 0.0
+            # move = w_k x (c_i - p_k) for a rotation, w_k for a translation
+            if kind[k] == 0:
+                q0, q1, q2 = cw[i, 0] - p[k, 0], cw[i, 1] - p[k, 1], cw[i, 2] - p[k, 2]
+                m0 = w[k, 1] * q2 - w[k, 2] * q1
+                m1 = w[k, 2] * q0 - w[k, 0] * q2
+                m2 = w[k, 0] * q1 - w[k, 1] * q0
+            else:
+                m0, m1, m2 = w[k, 0], w[k, 1], w[k, 2]
+            df = 0.0
+            for t in range(trunk.shape[0]):
+                j = trunk[t]
+                sign = a_i - (1.0 if anc[k, bone[j]] else 0.0)
+                if sign == 0.0:
+                    continue
+                # grad_X exp(-2 d_j) = -4 e_j R_j (y / l^2)
+                g0 = g1 = g2 = 0.0
+                for cc in range(3):
+                    v = Y[t, cc] / (lw[j, cc] * lw[j, cc])
+                    g0 += Rw[j, 0, cc] * v
+                    g1 += Rw[j, 1, cc] * v
+                    g2 += Rw[j, 2, cc] * v
+                df += sign * -4.0 * E[t] * (g0 * m0 + g1 * m1 + g2 * m2)
+            J[m, c] = slope * df  # r = need - dist, d dist / df = -slope
+        m += 1
+    return m

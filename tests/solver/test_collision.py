@@ -1,0 +1,119 @@
+"""Self-penetration rows (collision.py) and the neutral-pose prior (Options.neutral_prior)."""
+
+import numpy as np
+import pytest
+
+from metaball_mocap.bench.track_bench import walk
+from metaball_mocap.solver import lm, synthetic
+from metaball_mocap.solver.collision import Collisions
+from metaball_mocap.solver.kinematics import frames, named_joint_positions
+from metaball_mocap.solver.problem import Options, Problem, make_observations, tracking_options
+from metaball_mocap.solver.state import StateLayout
+
+ARM_IN_TORSO = {"l_shoulder.ry": 1.5, "l_shoulder.rz": -1.4, "l_elbow.rz": -1.6}  # forearm through the chest
+LEFT_ARM = ("l_upper_arm", "l_lower_arm", "l_hand")
+
+
+def _with(model, x, values):
+    layout = StateLayout(model)
+    y = x.copy()
+    for name, v in values.items():
+        y[layout.index(name)] = v
+    return np.clip(y, layout.lower, layout.upper)
+
+
+def _collisions(model, margin=0.5):
+    layout = StateLayout(model)
+    return Collisions(model, frames(model, layout.default_state(), layout), margin), layout
+
+
+def test_collision_jacobian_matches_finite_differences(tracking_model):
+    model = tracking_model
+    coll, layout = _collisions(model)
+    rng = np.random.default_rng(2)
+    x = layout.default_state()
+    x[3:model.n_dof] += rng.uniform(-0.2, 0.2, model.n_dof - 3)
+    x = _with(model, x, ARM_IN_TORSO)
+    free = layout.select("pose")
+    r, J = coll.rows(frames(model, x, layout), free)
+    assert r.size >= 3 and np.all(r > 0)
+    h = 1e-6
+    for c, k in enumerate(free):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += h
+        xm[k] -= h
+        rp, _ = coll.rows(frames(model, xp, layout), free)
+        rm, _ = coll.rows(frames(model, xm, layout), free)
+        assert rp.size == rm.size == r.size
+        np.testing.assert_allclose(J[:, c], (rp - rm) / (2 * h), atol=1e-6 * max(1.0, np.abs(J).max()))
+    # the root moves limb and trunk alike: no derivative
+    assert np.all(J[:, :6] == 0.0)
+
+
+def test_natural_poses_do_not_collide(tracking_model, known):
+    """A walk's swinging arms and the solver tests' known pose are free of penetration."""
+    model = tracking_model
+    coll, layout = _collisions(model)
+    free = layout.select("pose")
+    for x in walk(model, 25) + [known, layout.default_state()]:
+        r, _ = coll.rows(frames(model, x, layout), free)
+        assert r.size == 0
+
+
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_a_hidden_arm_is_pushed_out_of_the_torso(tracking_model, known, weight):
+    """No observation sees the left arm, which starts through the chest: only the collision
+    rows move it out (without them it stays where it started)."""
+    model = tracking_model
+    layout = StateLayout(model)
+    coll, _ = _collisions(model)
+    rng = np.random.default_rng(3)
+    parts = [p for p in model.part_names if p not in LEFT_ARM]
+    pts = synthetic.surface_points(model, known, 3000, rng, noise=0.003, parts=parts)
+    start = _with(model, known, ARM_IN_TORSO)
+    r0, _ = coll.rows(frames(model, start, layout), layout.select("pose"))
+    res = lm.solve(model, make_observations(pts), start, options=tracking_options(lambda_collision=weight))
+    r, _ = coll.rows(frames(model, res.x, layout), layout.select("pose"))
+    depth = r.max() if r.size else 0.0
+    if weight == 0.0:
+        assert depth > 0.5 * r0.max()
+    else:
+        assert depth < 0.005  # m: out of the torso
+    # the observed body is where it was
+    names = model.named_joint_names
+    err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
+    for name in ("head", "r_elbow", "r_wrist", "l_knee", "r_ankle"):
+        assert err[names.index(name)] < 0.015
+
+
+def test_neutral_prior_straightens_an_unobserved_spine(tracking_model, known):
+    """Seen only from below the waist, the spine keeps a start twist unless the neutral
+    prior pulls it to 0.  Its price: a real twist between pelvis and chest, seen all round,
+    is recovered only in part (the pelvis turns instead; the data barely tell them apart:
+    that mode's curvature is ~1e-4 of a typical DoF's)."""
+    model = tracking_model
+    layout = StateLayout(model)
+    rng = np.random.default_rng(4)
+    legs = ["pelvis", "l_thigh", "l_shin", "l_foot", "r_thigh", "r_shin", "r_foot"]
+    start = _with(model, known, {"spine1.rz": 0.3, "spine2.rz": -0.3})
+    k = [layout.index("spine1.rz"), layout.index("spine2.rz")]
+    low = make_observations(synthetic.surface_points(model, known, 2000, rng, noise=0.003, parts=legs))
+    off = lm.solve(model, low, start, options=tracking_options(neutral_prior=0.0))
+    on = lm.solve(model, low, start, options=tracking_options(neutral_prior=0.03))
+    assert np.abs(off.x[k]).min() > 0.15
+    assert np.abs(on.x[k]).max() < 0.1
+    truth = _with(model, known, {"spine1.rz": 0.2, "spine2.rz": 0.2})
+    full = make_observations(synthetic.surface_points(model, truth, 3000, rng, noise=0.003))
+    names = model.named_joint_names
+    for weight, twist, mm in ((0.0, (0.39, 0.41), 5.0), (0.03, (0.0, 0.2), 35.0)):
+        res = lm.solve(model, full, known, options=tracking_options(neutral_prior=weight))
+        assert twist[0] < res.x[k].sum() < twist[1]
+        err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, truth),
+                             axis=1)
+        assert err.max() < mm / 1000, names[err.argmax()]
+
+
+def test_priors_and_collisions_are_off_by_default(tracking_model, known, recovery_data):
+    problem = Problem(tracking_model, make_observations(recovery_data), "pose", Options())
+    problem.start(known)
+    assert problem._prior_weight == problem._neutral_weight == problem._collision_weight == 0.0
