@@ -132,11 +132,14 @@ class Options:
     neutral_joints: tuple = ("spine1", "spine2", "l_clavicle", "r_clavicle")
     # self-penetration (collision.py): a hinge row per arm primitive whose centre is less than
     # collision_margin of its own skin radius outside the trunk's skin, weighted by
-    # lambda_collision times the same median diagonal per (0.1 m)^2.  The ground-truth poses
-    # of the walk and the arms never violate it at 0.5, the fast one's by at most 16 mm
-    # (a hand at the hip).  0: off
+    # lambda_collision times the same median diagonal per (0.1 m)^2.  Margin 1 (the skins
+    # may touch, not overlap) against 0.5, fitted MPJPE over capture samples: walk 29.9 ->
+    # 26.2 mm (16), fast 54.2 -> 52.5 (8), the ring and the arms the same; half a radius of
+    # overlap lets the arm claim the trunk's points.  The ground-truth poses of the walk and
+    # the arms never violate it; the fast one's do by up to 31 mm (a hand at the hip, which
+    # the tracking model's proportions put into the pelvis).  0: off
     lambda_collision: float = 0.0
-    collision_margin: float = 0.5
+    collision_margin: float = 1.0
 
 
 def tracking_options(**overrides):

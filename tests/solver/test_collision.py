@@ -22,7 +22,7 @@ def _with(model, x, values):
     return np.clip(y, layout.lower, layout.upper)
 
 
-def _collisions(model, margin=0.5):
+def _collisions(model, margin=Options.collision_margin):
     layout = StateLayout(model)
     return Collisions(model, frames(model, layout.default_state(), layout), margin), layout
 
