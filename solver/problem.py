@@ -311,7 +311,8 @@ class Problem:
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
         self._fresh = None  # (x, stats) of the pass Problem.start ran, until the next pass
-        # Options.pose_prior: its centre (full state; None: the start state) and weight
+        # Options.pose_prior / neutral_prior / lambda_collision: the pose prior's centre (full
+        # state; None: the start state), the rotation columns, the weights (set by start)
         self.prior_center = None
         self._prior_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
         self._prior_weight = 0.0
@@ -508,6 +509,33 @@ class Problem:
         cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]) + float(scf @ sf[:, 1]))
         return H, g, cost
 
+    def _regularisers(self, x, want, H, g, cost):
+        """`cost` plus that at `x` of the pose and neutral priors and the collision rows
+        (Options.pose_prior, neutral_prior, lambda_collision; weights fixed by start); with
+        `want`, their gradient and Gauss-Newton curvature are added to g and H."""
+        terms = []
+        if self._prior_weight > 0.0:  # towards the solve's start
+            cols = self._prior_cols
+            terms.append((self._prior_weight, cols, x[self.free[cols]] - self._prior_q0, None))
+        if self._collision_weight > 0.0:  # collision.py hinge rows
+            r, J = self._collisions.rows(self._fr, self.free)
+            if r.size:
+                terms.append((self._collision_weight, None, r, J))
+        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0
+            cols = self._neutral_cols
+            terms.append((self._neutral_weight, cols, x[self.free[cols]], None))
+        for w, cols, r, J in terms:
+            cost += 0.5 * w * float(r @ r)
+            if not want:
+                continue
+            if J is None:  # identity rows on `cols`
+                g[cols] += w * r
+                H[cols, cols] += w
+            else:
+                g += w * (J.T @ r)
+                H += w * (J.T @ J)
+        return cost
+
     def _same_pass(self, key, x):
         now = (self.part_scale, self._vis_p, self._vis_r)
         return (np.array_equal(key[0], x) and key[1] == self.mode and key[2] == self.reject
@@ -522,28 +550,7 @@ class Problem:
         else:
             sp, sr = self._run(x, segment, want)
         H, g, cost = self._normal_equations(sp, sr, want)
-        if self._prior_weight > 0.0:  # Options.pose_prior
-            w, cols = self._prior_weight, self._prior_cols
-            d = x[self.free[cols]] - self._prior_q0
-            cost += 0.5 * w * float(d @ d)
-            if want:
-                g[cols] += w * d
-                H[cols, cols] += w
-        if self._collision_weight > 0.0:  # Options.lambda_collision (collision.py)
-            r, Jc = self._collisions.rows(self._fr, self.free)
-            if r.size:
-                w = self._collision_weight
-                cost += 0.5 * w * float(r @ r)
-                if want:
-                    g += w * (Jc.T @ r)
-                    H += w * (Jc.T @ Jc)
-        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # Options.neutral_prior
-            w, cols = self._neutral_weight, self._neutral_cols
-            q = x[self.free[cols]]
-            cost += 0.5 * w * float(q @ q)
-            if want:
-                g[cols] += w * q
-                H[cols, cols] += w
+        cost = self._regularisers(x, want, H, g, cost)
         U, O = self.obs.ray_directions, self.obs.ray_origins
         return Evaluation(
             cost=cost, H=H, g=g, point_part=self._pt["assign"].copy(), ray_part=self._ry["assign"].copy(),
