@@ -146,7 +146,7 @@ def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
     one narrow coarse stage, looser cost tolerance, Eq. 15/16 in their distance form, the
     neutral prior on the spine and clavicles and the self-penetration rows (README "Results":
-    walk 56.8 -> 28 mm fitted MPJPE over 16 capture samples, the ring 22 -> 14).  The global
+    walk 56.8 -> 26.2 mm fitted MPJPE over 16 capture samples, the ring 22 -> 15).  The global
     fit (fit.FitOptions) keeps Options' defaults: with them there the fast got worse (54.2 ->
     60.1 mm over 8 samples) and the walk no better."""
     kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2,
