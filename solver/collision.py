@@ -27,11 +27,11 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import D_SKIN
+from .field import SQRT_D_SKIN as SQRT_D_T
+from .kinematics import dof_ancestors
 
 LIMB_PARTS = ("l_upper_arm", "l_lower_arm", "l_hand", "r_upper_arm", "r_lower_arm", "r_hand")
 TRUNK_PARTS = ("pelvis", "torso", "head")
-SQRT_D_T = math.sqrt(D_SKIN)
 
 
 class Collisions:
@@ -42,23 +42,18 @@ class Collisions:
         parts = model.part_names
         limb_ids = [parts.index(p) for p in LIMB_PARTS if p in parts]
         trunk_ids = [parts.index(p) for p in TRUNK_PARTS if p in parts]
-        n = model.n_dof
         # anc[k, b]: DoF k moves the frame of DoF b (k is b or one of its ancestors)
-        anc = np.zeros((n, n), np.bool_)
-        for b in range(n):
-            k = b
-            while k >= 0:
-                anc[k, b] = True
-                k = a.dof_parent[k]
+        anc = np.ascontiguousarray(dof_ancestors(model).T)
         self.ancestors = anc
         self.kind = a.dof_kind.copy()
+        trunk_bones = np.unique(a.prim_bone[np.isin(a.prim_part, trunk_ids)])
+        carries_trunk = anc[:, trunk_bones].any(axis=1)  # DoF k moves some trunk primitive
         limb = []
         for i in np.flatnonzero(np.isin(a.prim_part, limb_ids)):
-            # the limb's root joint: the first DoF of the chain that the trunk does not carry
+            # the limb's root joint: the first DoF of its chain that carries no trunk primitive
             b = a.prim_bone[i]
-            chain = [k for k in range(n) if anc[k, b]]
-            trunk_bones = set(a.prim_bone[np.isin(a.prim_part, trunk_ids)].tolist())
-            root = next((k for k in chain if not any(anc[k, t] for t in trunk_bones)), b)
+            chain = np.flatnonzero(anc[:, b] & ~carries_trunk)
+            root = chain[0] if chain.size else b
             if np.linalg.norm(fr_rest.prim_c[i] - fr_rest.p[root]) >= root_zone:
                 limb.append(i)
         self.limb = np.array(limb, np.int64)
@@ -101,6 +96,8 @@ def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, d
             E[t] = math.exp(-2.0 * d)  # Eq. 7 term
             f += E[t]
         f = max(f, 1e-300)
+        # residuals.field_distance times -length / (2 s_T), written out: the tracked fast moves
+        # by millimetres with its rounding (README "Results")
         if f >= 0.5:  # inside: -ln(2f), value and slope continuous with the outside form
             dist = -length * math.log(2.0 * f) / (4.0 * SQRT_D_T)
             slope = length / (4.0 * f * SQRT_D_T)

@@ -122,6 +122,19 @@ def frames(model, x, layout=None):
     return f
 
 
+def dof_ancestors(model):
+    """below[b, k]: DoF k is b or one of its ancestors, i.e. DoF k moves the frame of DoF b
+    (the chain of Eq. 2)."""
+    a = model.arrays
+    n = model.n_dof
+    below = np.zeros((n, n), bool)
+    for b in range(n):  # parents precede children
+        if a.dof_parent[b] >= 0:
+            below[b] = below[a.dof_parent[b]]
+        below[b, b] = True
+    return below
+
+
 def named_joint_positions(model, x, layout=None, fr=None):
     """World positions [n_named, 3] of the named joints (order `model.named_joint_names`)."""
     layout = layout or StateLayout(model)

@@ -324,7 +324,7 @@ def solve(model, observations, state, free="pose", options=None, progress=None):
         start = best.x.copy() if from_best else np.array(state, float, copy=True)
         spread = options.restart_degrees
         start[3:n_dof] += np.deg2rad(rng.uniform(-spread, spread, n_dof - 3))
-        again = _solve_once(model, observations, start, free, options, None, center=state)
+        again = _solve_once(model, observations, start, free, options, None)
         if again.status == Status.NO_OBSERVATIONS:
             continue
         q = restart_quality(again, observations.points, options)
@@ -355,14 +355,11 @@ def coarse_observations(observations, n):
     return observations.point_subset(np.arange(0, P.shape[0], -(-P.shape[0] // n)))
 
 
-def _solve_once(model, observations, state, free, options, progress, center=None):
-    """Coarse stages then the Eq. 15/16 stage from `state`; every stage's pose prior
-    (Options.pose_prior) pulls towards `center` (default `state`)."""
+def _solve_once(model, observations, state, free, options, progress):
+    """Coarse stages then the Eq. 15/16 stage from `state`."""
     if not isinstance(observations, Observations):
         observations = make_observations(points=observations)
-    center = np.array(state if center is None else center, float, copy=True)
     problem = Problem(model, observations, free, options)
-    problem.prior_center = center
     iterations = evaluations = 0
     schedule = options.coarse_schedule if options.coarse_iterations > 0 else ()
     coarse_obs = coarse_observations(observations, options.coarse_points)
@@ -373,7 +370,6 @@ def _solve_once(model, observations, state, free, options, progress, center=None
         keep = np.setdiff1d(problem.free, held)
         stage_problems.append(problem if keep.size == problem.free.size and coarse_obs is observations
                               else Problem(model, coarse_obs, keep, options))
-        stage_problems[-1].prior_center = center
     for stage, (sigma, reject) in enumerate(schedule):
         # coarse stages: metric residuals (distance to the closest primitive) with a wide,
         # then narrower robust scale reach limbs that start too far from their points for
@@ -395,7 +391,6 @@ def _solve_once(model, observations, state, free, options, progress, center=None
         last = stage_problems[-1] if stage_problems else None
         p = last if last is not None and last.obs is coarse_obs and np.array_equal(last.free, problem.free) \
             else Problem(model, coarse_obs, problem.free, options)
-        p.prior_center = center
         p.mode, p.reject = p.fine_mode, options.reject_distance
         first = levenberg_marquardt(p, state, None, sub)
         if first.status != Status.NO_OBSERVATIONS:

@@ -113,15 +113,10 @@ class Options:
     max_step_angle: float = 0.25  # rad per iteration
     max_step_translation: float = 0.1  # m per iteration
     max_step_relative: float = 0.25  # skeleton / radii / shape: fraction per iteration
-    # priors (beyond the paper; its §5 "temporal smoothness"), each 0.5 w |.|^2 over the free
-    # rotations (root and joints, not the root position), w = the option times the median
-    # diagonal of J^T P J over the rotations the data see, at the start of each LM run (so
-    # unit-free, following each stage's residual).  pose_prior: towards the solve's start
-    # (the prediction, in tracking).  It removes the near-null spine / neck zig-zag modes
-    # (condition ~1e6) the LM crawls along for 10+ iterations, but measured in tracking it
-    # pulls fast limbs back (fast 54.4 -> 59.0 mm over 8 capture samples at 3e-3): unused.
-    pose_prior: float = 0.0
-    # neutral_prior: the DoFs of neutral_joints towards 0 (upright, the T-pose's).  The
+    # neutral_prior (beyond the paper): 0.5 w |q|^2 over the free rotations q of
+    # neutral_joints, towards 0 (upright, the T-pose's); w = the option times the median
+    # diagonal of J^T P J over the free rotations (root and joints) the data see, at the
+    # start of each LM run (unit-free, following each stage's residual).  The
     # walk seen in profile turned the pelvis 25-100 deg (truth 69-81) with the spine's
     # twists at their +-35 deg limits undoing it, and let the hidden far clavicle wander to
     # its limits (shoulder 170-250 mm off): pelvis-against-chest twist is a near-null mode
@@ -311,12 +306,9 @@ class Problem:
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
         self._fresh = None  # (x, stats) of the pass Problem.start ran, until the next pass
-        # Options.pose_prior / neutral_prior / lambda_collision: the pose prior's centre (full
-        # state; None: the start state), the rotation columns, the weights (set by start)
-        self.prior_center = None
-        self._prior_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
-        self._prior_weight = 0.0
-        self._prior_q0 = None
+        # Options.neutral_prior / lambda_collision: the free rotation columns (their weights'
+        # scale) and the weights (set by start)
+        self._rotation_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
         names = [self.layout.names[k] for k in self.free]
         self._neutral_cols = np.array([c for c, n in enumerate(names) if n.split(".")[0] in
                                        self.options.neutral_joints], np.int64)
@@ -457,15 +449,12 @@ class Problem:
             self.coef_rays = weights.type_coefficient(o.lambda_rays, (Pr * sr[:, 2]).sum(), sr[:, 0].sum())
         else:
             self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
-        self._prior_weight = self._neutral_weight = self._collision_weight = 0.0
-        if max(o.pose_prior, o.neutral_prior, o.lambda_collision) > 0.0 and self._prior_cols.size:
-            center = x if self.prior_center is None else self.prior_center
-            self._prior_q0 = np.asarray(center, float)[self.free[self._prior_cols]]
+        self._neutral_weight = self._collision_weight = 0.0
+        if max(o.neutral_prior, o.lambda_collision) > 0.0 and self._rotation_cols.size:
             H, _g, _c = self._normal_equations(sp, sr, True)
-            diag = np.diag(H)[self._prior_cols]
+            diag = np.diag(H)[self._rotation_cols]
             seen = diag[diag > 1e-9 * max(float(diag.max()), 1e-300)]  # the DoFs the data see
             scale = float(np.median(seen)) if seen.size else 0.0
-            self._prior_weight = o.pose_prior * scale
             self._neutral_weight = o.neutral_prior * scale
             self._collision_weight = o.lambda_collision * scale / 0.01
 
@@ -510,13 +499,10 @@ class Problem:
         return H, g, cost
 
     def _regularisers(self, x, want, H, g, cost):
-        """`cost` plus that at `x` of the pose and neutral priors and the collision rows
-        (Options.pose_prior, neutral_prior, lambda_collision; weights fixed by start); with
-        `want`, their gradient and Gauss-Newton curvature are added to g and H."""
+        """`cost` plus that at `x` of the collision rows and the neutral prior
+        (Options.lambda_collision, neutral_prior; weights fixed by start); with `want`, their
+        gradient and Gauss-Newton curvature are added to g and H."""
         terms = []
-        if self._prior_weight > 0.0:  # towards the solve's start
-            cols = self._prior_cols
-            terms.append((self._prior_weight, cols, x[self.free[cols]] - self._prior_q0, None))
         if self._collision_weight > 0.0:  # collision.py hinge rows
             r, J = self._collisions.rows(self._fr, self.free)
             if r.size:

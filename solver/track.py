@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import Cancelled
 from ..progress import call
 from . import lm
-from .kinematics import frames
+from .kinematics import dof_ancestors, frames
 from .prediction import HISTORY, constant_velocity
 from .problem import Options, tracking_options
 from .state import StateLayout
@@ -117,13 +117,8 @@ class FrameTrack:
 def dof_support(model):
     """support[k, p]: pose DoF k moves body part p (a primitive of p hangs below DoF k)."""
     a = model.arrays
-    n = model.n_dof
-    below = np.zeros((n, n), bool)              # below[b, k]: DoF k is b or an ancestor of b
-    for b in range(n):
-        if a.dof_parent[b] >= 0:
-            below[b] = below[a.dof_parent[b]]
-        below[b, b] = True
-    support = np.zeros((n, model.n_parts))
+    below = dof_ancestors(model)
+    support = np.zeros((model.n_dof, model.n_parts))
     for i in range(model.n_primitives):
         support[below[a.prim_bone[i]], a.prim_part[i]] = 1.0
     return support

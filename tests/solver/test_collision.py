@@ -116,4 +116,4 @@ def test_neutral_prior_straightens_an_unobserved_spine(tracking_model, known):
 def test_priors_and_collisions_are_off_by_default(tracking_model, known, recovery_data):
     problem = Problem(tracking_model, make_observations(recovery_data), "pose", Options())
     problem.start(known)
-    assert problem._prior_weight == problem._neutral_weight == problem._collision_weight == 0.0
+    assert problem._neutral_weight == problem._collision_weight == 0.0
