@@ -154,6 +154,7 @@ class Terms:
 #   dofg[k] = axis w_k (3) | origin p_k (3) | tdir_k (3) | w_k x p_k (3)                  (world)
 #   terms[t] = kind, slot, a, b, c  (see Terms)
 #   idx = part_ptr (n_parts+1) | term_ptr (n_parts+1) | part_prims | prim_slot | part_nact | part_nslots
+#         | part_twist (1: the part's rows are taken in twist form, see twist_parts)
 #   work = e (maxp) | G (3 maxp) | Y (3 maxp) | Wslot (3 MAX_SLOTS) | J (max_act) | y (3)
 
 
@@ -192,16 +193,32 @@ def pack_terms(t, n_parts, n_prims):
         nslots[bp] = t.prim_slot[prims].max() + 1
     terms = np.ascontiguousarray(np.stack([t.term_kind, t.term_slot, t.term_a, t.term_b, t.term_c], axis=1)
                                  .reshape(-1, 5))
-    idx = np.concatenate([t.part_ptr, t.term_ptr, t.part_prims, t.prim_slot, t.part_nact, nslots])
+    idx = np.concatenate([t.part_ptr, t.term_ptr, t.part_prims, t.prim_slot, t.part_nact, nslots,
+                          twist_parts(t, nslots)])
     idx = idx.astype(np.int64)
     return terms, idx
+
+
+def twist_parts(t, nslots):
+    """1 for the parts whose normal equations are accumulated in twist form (observation_row,
+    want_row 2): every column a DoF (pose only), all primitives on one bone, and more than 6
+    columns.  Then every revolute column is 2 (w . (X x W) - (w x p) . W) = xi_k . Phi with
+    xi_k = (w_k, -(w_k x p_k)) (a prismatic one: xi_k = (0, w_k)) and Phi = 2 (X x W, W), so
+    sum wh J J^T = Xi^T (sum wh Phi Phi^T) Xi: a 6 x 6 sum per observation instead of
+    nact x nact (the articulated-ICP form, e.g. Ganapathi et al. 2012)."""
+    out = np.zeros(nslots.size, np.int64)
+    for bp in range(nslots.size):
+        kinds = t.term_kind[t.term_ptr[bp]:t.term_ptr[bp + 1]]
+        out[bp] = int(nslots[bp] == 1 and t.part_nact[bp] > 6 and bool(np.all(kinds <= PRISMATIC)))
+    return out
 
 
 @njit(cache=True, nogil=True)
 def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
                     want_row, mode):
-    """Residual r (Eq. 15/16) and |grad_X r| at X for part bp; with want_row the compact
-    row J (work[J0:J0 + nact]).
+    """Residual r (Eq. 15/16) and |grad_X r| at X for part bp; with want_row 1 the compact
+    row J (work[J0:J0 + nact]); with want_row 2 the same, except for the parts taken in twist
+    form (twist_parts), whose work[J0:J0 + 6] receives Phi (J = Xi^T Phi).
 
     mode 1 (coarse stage, see lm.solve) replaces Eq. 15 by the radial distance to the part's
     closest primitive, a metric residual with a long reach; mode 2 is Eq. 15 in its distance
@@ -255,7 +272,16 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
         W1 += work[oW + 3 * s + 1]
         W2 += work[oW + 3 * s + 2]
     gradnorm = 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W| (dr/df)
-    if not want_row:
+    if want_row == 0:
+        return resid, gradnorm
+    if want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1:  # twist form: Phi = 2 kf (X x W, W)
+        k2 = 2.0 * kf
+        work[oJ] = k2 * (X1 * W2 - X2 * W1)
+        work[oJ + 1] = k2 * (X2 * W0 - X0 * W2)
+        work[oJ + 2] = k2 * (X0 * W1 - X1 * W0)
+        work[oJ + 3] = k2 * W0
+        work[oJ + 4] = k2 * W1
+        work[oJ + 5] = k2 * W2
         return resid, gradnorm
     for c in range(nact):
         work[oJ + c] = 0.0
@@ -446,14 +472,19 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     y = np.empty(3)
     o_prims = 2 * (n_parts + 1)
     o_nact = o_prims + 2 * n_prims
+    o_twist = o_nact + 2 * n_parts
     part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == X.shape[0]
     use_visible = visible.shape[0] == X.shape[0]
     need_row = want or store
+    # rows in twist form where the part allows (twist_parts) when only H and g are wanted
+    row_kind = 1 if store else (2 if want else 0)
     # a trial evaluation (no segmentation, no normal equations, no rows) needs the cost only:
     # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
     cost_only = not segment and not need_row
     count = np.zeros(n_parts, np.int64)
+    M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
+    g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
     bufJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
     bufWJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
     for o in range(X.shape[0]):
@@ -494,13 +525,15 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             continue
         assign[o] = bp
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
-                                maxp, need_row, mode)
+                                maxp, row_kind, mode)
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
         # H, g: rows buffered per part and added BLOCK at a time (_flush_rows)
         wh = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H, g,
                      stats, rows, vis)
-        if want:
+        if row_kind == 2 and idx[o_twist + bp] == 1:
+            _twist_add(M, g6, bp, work, oJ, wh, weight[o], r)
+        elif want:
             wt = weight[o]  # robust gradient weight times vis (_finish)
             k = count[bp]
             s = 0.0
@@ -519,9 +552,81 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         for bp in range(n_parts):
             if count[bp] > 0:
                 _flush_rows(H, bufJ, bufWJ, bp, idx[o_nact + bp], count[bp])
+    if row_kind == 2:
+        _twist_finish(H, g, stats, M, g6, terms, idx, dofg, n_parts, n_prims)
 
 
 BLOCK = 8  # points_pass: rows per part added to H at a time
+
+
+@njit(cache=True, nogil=True)
+def _twist_add(M, g6, bp, work, oJ, wh, wt, r):
+    """Add one twist-form row Phi (work[oJ:oJ + 6], twist_parts) of part bp: M[bp, 0] +=
+    wh Phi Phi^T (curvature), M[bp, 1] += wt Phi Phi^T (for stats' sum wt |J|^2), g6 +=
+    wt r Phi (upper triangles)."""
+    for a in range(6):
+        pa = work[oJ + a]
+        g6[bp, a] += wt * r * pa
+        ha = wh * pa
+        ta = wt * pa
+        for b in range(a, 6):
+            pb = work[oJ + b]
+            M[bp, 0, a, b] += ha * pb
+            M[bp, 1, a, b] += ta * pb
+
+
+@njit(cache=True, nogil=True)
+def _twist_finish(H, g, stats, M, g6, terms, idx, dofg, n_parts, n_prims):
+    """Per-part H, g and stats[bp, 2] of the rows taken in twist form: H = Xi^T M Xi,
+    g = Xi^T g6, sum wt |J|^2 = trace(Xi^T M_t Xi); Xi's column for DoF k is (w_k, -(w_k x
+    p_k)) (revolute) or (0, w_k) (prismatic), twice as in observation_row."""
+    xi = np.zeros((H.shape[1], 6))
+    Mf = np.empty((2, 6, 6))
+    T = np.empty((6, H.shape[1]))
+    o_nact = 2 * (n_parts + 1) + 2 * n_prims
+    for bp in range(n_parts):
+        if idx[o_nact + 2 * n_parts + bp] != 1:
+            continue
+        nact = idx[o_nact + bp]
+        for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
+            k = terms[t, 2]
+            c = terms[t, 1]
+            if terms[t, 0] == REVOLUTE:
+                for j in range(3):
+                    xi[c, j] = dofg[k, j]
+                    xi[c, 3 + j] = -dofg[k, 9 + j]
+            else:
+                for j in range(3):
+                    xi[c, j] = 0.0
+                    xi[c, 3 + j] = dofg[k, j]
+        for m in range(2):
+            for a in range(6):
+                for b in range(a, 6):
+                    Mf[m, a, b] = M[bp, m, a, b]
+                    Mf[m, b, a] = M[bp, m, a, b]
+        for a in range(6):
+            for c in range(nact):
+                s = 0.0
+                for b in range(6):
+                    s += Mf[0, a, b] * xi[c, b]
+                T[a, c] = s
+        trace = 0.0
+        for c in range(nact):
+            s = 0.0
+            for a in range(6):
+                s += xi[c, a] * g6[bp, a]
+            g[bp, c] += s
+            for c2 in range(c, nact):
+                s = 0.0
+                for a in range(6):
+                    s += xi[c, a] * T[a, c2]
+                H[bp, c, c2] += s
+            for a in range(6):
+                s = 0.0
+                for b in range(6):
+                    s += Mf[1, a, b] * xi[c, b]
+                trace += xi[c, a] * s
+        stats[bp, 2] += trace
 
 
 @njit(cache=True, nogil=True)
@@ -551,9 +656,12 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
     o_prims = 2 * (n_parts + 1)
     o_nact = o_prims + 2 * n_prims
     part_prims = idx[o_prims:o_prims + n_prims]
+    o_twist = o_nact + 2 * n_parts
     store = rows.shape[0] == O.shape[0]
     use_visible = visible.shape[0] == O.shape[0]
-    need_row = want or store
+    row_kind = 1 if store else (2 if want else 0)  # as points_pass
+    M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
+    g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
     for o in range(O.shape[0]):
         if segment:
             bp, dd, t0 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o])
@@ -578,9 +686,14 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         tray[o] = t
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
-                                maxp, need_row, mode)
-        _finish(o, bp, r, gn, part_scale, want, store, work, oJ, idx[o_nact + bp], resid, weight, geo_dist,
-                H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
+                                maxp, row_kind, mode)
+        twist = row_kind == 2 and idx[o_twist + bp] == 1
+        wh = _finish(o, bp, r, gn, part_scale, want and not twist, store, work, oJ, idx[o_nact + bp], resid,
+                     weight, geo_dist, H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
+        if twist:
+            _twist_add(M, g6, bp, work, oJ, wh, weight[o], r)
+    if row_kind == 2:
+        _twist_finish(H, g, stats, M, g6, terms, idx, dofg, n_parts, n_prims)
 
 
 @njit(cache=True, nogil=True)
@@ -715,7 +828,7 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
         if kind[o] == 1:
             X0, X1, X2 = O[o, 0] + best_t * U[o, 0], O[o, 1] + best_t * U[o, 1], O[o, 2] + best_t * U[o, 2]
             r, gn = observation_row(X0, X1, X2, best_bp, geo, dofg, terms, idx, n_parts, n_prims, radii,
-                                    shape, work, maxp, want, 0)
+                                    shape, work, maxp, 1 if want else 0, 0)
             if mode == 1:
                 r /= k_bp
                 if want:
@@ -732,7 +845,7 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
                                 coef)
         X0, X1, X2 = O[o, 0] + te * U[o, 0], O[o, 1] + te * U[o, 1], O[o, 2] + te * U[o, 2]
         _, gn = observation_row(X0, X1, X2, best_bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
-                                work, maxp, want, 0)
+                                work, maxp, 1 if want else 0, 0)
         # grad_X f = -2 W (observation_row); its component along the ray at the entry
         W0 = 0.0
         W1 = 0.0

@@ -44,7 +44,7 @@ def test_evaluation_after_start_reuses_its_pass(tracking_model, known, recovery_
     fresh.start(x)
     fresh._fresh = None  # force the pass
     b = fresh.evaluate(x)
-    assert a.cost == b.cost
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)  # the coefficients differ in rounding
     np.testing.assert_array_equal(a.H, b.H)
     np.testing.assert_array_equal(a.g, b.g)
     np.testing.assert_array_equal(a.point_part, b.point_part)
@@ -101,3 +101,31 @@ def test_subset_iterations_reach_the_same_minimum(tracking_model, known, recover
     budget = lm.solve(tracking_model, obs, x0, options=tracking_options(max_iterations=8, subset_iterations=5,
                                                                         coarse_iterations=3))
     assert budget.iterations <= 8 + 3
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2])
+def test_twist_form_normal_equations_equal_the_rows(tracking_model, known, recovery_data, perturbed, mode):
+    """Pose-only parts on one bone accumulate their normal equations in twist form
+    (residuals.twist_parts: 6 x 6 per observation, H = Xi^T M Xi); H, g, the cost and the
+    Eq. 13 coefficients (from sum w |J|^2) equal those of the compact rows, with the Cauchy
+    loss (curvature and gradient weights differ), for points and rays, in every mode."""
+    model = tracking_model
+    O, U = synthetic.silhouette_rays(model, known, "l_lower_arm", [0.5, -3.0, 0.5], 40, spread=0.6)
+    obs = make_observations(recovery_data, O, U)
+    x = perturbed(model, known, np.random.default_rng(7), 3.0, 0.01)
+    out = []
+    for twist in (True, False):
+        problem = Problem(model, obs, "pose", Options(robust_sigma=0.01))
+        problem.mode = mode
+        if not twist:
+            problem._idx = problem._idx.copy()
+            problem._idx[-model.n_parts:] = 0
+        assert problem._idx[-model.n_parts:].sum() == (13 if twist else 0)  # all but pelvis and torso
+        problem.start(x)
+        out.append((problem.evaluate(x), problem.coef_points, problem.coef_rays))
+    (a, ca, ra), (b, cb, rb) = out
+    assert (a.ray_part >= 0).sum() > 20 and np.isin(a.point_part, [4, 7, 10]).any()
+    np.testing.assert_allclose(a.H, b.H, rtol=1e-11, atol=1e-11 * np.abs(b.H).max())
+    np.testing.assert_allclose(a.g, b.g, rtol=1e-11, atol=1e-11 * np.abs(b.g).max())
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)  # the coefficients differ in rounding
+    assert ca == pytest.approx(cb, rel=1e-12) and ra == pytest.approx(rb, rel=1e-12)
