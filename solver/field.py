@@ -126,23 +126,66 @@ def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U, visible=None):
         if tb <= 0.0 or line2 >= tb * tb:
             continue
         # y(t) = y0 + t v in the primitive's scaled frame; d(t) = |y0 + t v|^2
-        a = 0.0
-        b = 0.0
-        c = 0.0
-        for k in range(3):
-            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
-            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
-            a += v * v
-            b += y0 * v
-            c += y0 * y0
-        t = -b / a
-        d = max(c - b * b / a, 1e-300)
-        px, py, pz = ox + t * U[0], oy + t * U[1], oz + t * U[2]
-        dist = math.sqrt(px * px + py * py + pz * pz) * (1.0 - SQRT_D_SKIN / math.sqrt(d))
+        dist, t = _ray_primitive(Rw, cw, lw, i, O, U)
         if dist < best:
             best = dist
             part = prim_part[i]
             tbest = t
+    return part, best, tbest
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ray_primitive(Rw, cw, lw, i, O, U):
+    """(radial distance, t) of primitive i to the ray O + t U at the ray's smallest d_i."""
+    ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+    a = 0.0
+    b = 0.0
+    c = 0.0
+    for k in range(3):
+        y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
+        v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
+        a += v * v
+        b += y0 * v
+        c += y0 * y0
+    t = -b / a
+    d = max(c - b * b / a, 1e-300)
+    px, py, pz = ox + t * U[0], oy + t * U[1], oz + t * U[2]
+    return math.sqrt(px * px + py * py + pz * pz) * (1.0 - SQRT_D_SKIN / math.sqrt(d)), t
+
+
+@njit(cache=True, nogil=True)
+def ray_closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, O, U):
+    """ray_closest_part visiting parts (first the part `first`, e.g. the previous
+    assignment) and skipping a whole part when the line passes its bounding sphere
+    (sphere[bp] = centre, radius) farther out than the best distance so far: the same
+    minimum (a primitive's radial distance is at least the line's distance to its centre
+    minus its reach, and the sphere holds every centre plus reach)."""
+    best = np.inf
+    part = -1
+    tbest = 0.0
+    n_parts = sphere.shape[0]
+    for k in range(-1, n_parts):
+        bp = first if k < 0 else k
+        if bp < 0 or (k >= 0 and bp == first):
+            continue
+        ox, oy, oz = O[0] - sphere[bp, 0], O[1] - sphere[bp, 1], O[2] - sphere[bp, 2]
+        along = ox * U[0] + oy * U[1] + oz * U[2]
+        tb = best + sphere[bp, 3]
+        if tb <= 0.0 or ox * ox + oy * oy + oz * oz - along * along >= tb * tb:
+            continue
+        for q in range(part_ptr[bp], part_ptr[bp + 1]):
+            i = part_prims[q]
+            ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+            along = ox * U[0] + oy * U[1] + oz * U[2]
+            line2 = ox * ox + oy * oy + oz * oz - along * along  # squared distance centre-line
+            tb = best + prim_reach[i]
+            if tb <= 0.0 or line2 >= tb * tb:
+                continue
+            dist, t = _ray_primitive(Rw, cw, lw, i, O, U)
+            if dist < best:
+                best = dist
+                part = bp
+                tbest = t
     return part, best, tbest
 
 

@@ -33,6 +33,7 @@ from .field import (
     closest_part_grouped,
     line_field,
     ray_closest_part,
+    ray_closest_part_grouped,
     ray_field_maximum,
     ray_quadratics,
 )
@@ -660,11 +661,13 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
     store = rows.shape[0] == O.shape[0]
     use_visible = visible.shape[0] == O.shape[0]
     row_kind = 1 if store else (2 if want else 0)  # as points_pass
+    cost_only = not segment and row_kind == 0
     M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
     g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
     for o in range(O.shape[0]):
         if segment:
-            bp, dd, t0 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o])
+            bp, dd, t0 = ray_closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
+                                                  O[o], U[o])
             if use_visible and bp >= 0 and visible[o, bp] < 1.0:  # prefer a part visible there
                 b2, d2, t2 = ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O[o], U[o], visible[o])
                 if b2 >= 0 and d2 <= reject:
@@ -685,6 +688,16 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
         tray[o] = t
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
+        if cost_only:  # as points_pass: the residual alone, bit for bit observation_row's
+            r = cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode)
+            rho, wt, _wh = robust(r, part_scale[bp])
+            vis = visible[o, bp] if use_visible else 1.0
+            resid[o] = r
+            weight[o] = wt * vis
+            geo_dist[o] = np.nan
+            stats[bp, 0] += 1.0
+            stats[bp, 1] += rho * vis
+            continue
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, row_kind, mode)
         twist = row_kind == 2 and idx[o_twist + bp] == 1

@@ -10,8 +10,9 @@ from metaball_mocap.solver.state import StateLayout
 
 @pytest.mark.parametrize("mode", [0, 1])
 def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, perturbed, mode):
-    """A trial evaluation (no segmentation, no normal equations) takes the cost-only path of
-    points_pass; its cost, residuals and weights are bit for bit those of the full path."""
+    """A trial evaluation (no segmentation, no normal equations) takes the cost-only paths of
+    points_pass and rays_pass; its cost, residuals and weights are bit for bit those of the
+    full path."""
     model = tracking_model
     O, U = synthetic.silhouette_rays(model, known, "l_thigh", [0.5, -3.0, 0.5], 10, spread=0.6)
     obs = make_observations(recovery_data, O, U)
@@ -24,6 +25,10 @@ def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, pertu
     trial = problem.evaluate(x, want=False, segment=False)
     assert trial.cost == full.cost == ev_seg.cost
     np.testing.assert_array_equal(trial.point_residual, full.point_residual)
+    # a ray's X* is re-estimated from its last t by every pass (Newton to 1e-13): equal to rounding
+    np.testing.assert_allclose(trial.ray_residual, full.ray_residual, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(trial.stats["ray_weight"], full.stats["ray_weight"], rtol=1e-12)
+    assert (full.ray_part >= 0).sum() > 5
     np.testing.assert_array_equal(trial.stats["point_weight"], full.stats["point_weight"])
     np.testing.assert_array_equal(trial.point_part, full.point_part)
     y = x.copy()
@@ -129,3 +134,33 @@ def test_twist_form_normal_equations_equal_the_rows(tracking_model, known, recov
     np.testing.assert_allclose(a.g, b.g, rtol=1e-11, atol=1e-11 * np.abs(b.g).max())
     assert a.cost == pytest.approx(b.cost, rel=1e-12)  # the coefficients differ in rounding
     assert ca == pytest.approx(cb, rel=1e-12) and ra == pytest.approx(rb, rel=1e-12)
+
+
+def test_grouped_ray_segmentation_equals_the_full_search(tracking_model, known):
+    """rays_pass segments with ray_closest_part_grouped (the previous part first, whole parts
+    skipped by their bounding spheres): the same part, distance and t as visiting every
+    primitive, for rays near the body and far from it, whatever part is tried first."""
+    from metaball_mocap.solver.field import part_spheres, ray_closest_part, ray_closest_part_grouped
+    from metaball_mocap.solver.kinematics import frames
+    from metaball_mocap.solver.residuals import SQRT_D_T
+
+    model = tracking_model
+    fr = frames(model, known, StateLayout(model))
+    reach = fr.prim_l.max(axis=1) * SQRT_D_T
+    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
+    part_ptr, part_prims = problem.terms.part_ptr, problem.terms.part_prims
+    sphere = part_spheres(fr.prim_c, reach, part_ptr, part_prims)
+    rng = np.random.default_rng(3)
+    centre = fr.prim_c.mean(axis=0)
+    n_same_part = 0
+    for k in range(600):
+        O = centre + np.array([rng.uniform(-1, 1), -3.5, rng.uniform(-0.5, 0.5)])
+        target = fr.prim_c[rng.integers(model.n_primitives)] + rng.normal(0, 0.05 if k % 2 else 0.4, 3)
+        U = (target - O) / np.linalg.norm(target - O)
+        full = ray_closest_part(fr.prim_R, fr.prim_c, fr.prim_l, model.arrays.prim_part, reach, O, U)
+        first = int(rng.integers(-1, model.n_parts))
+        grouped = ray_closest_part_grouped(fr.prim_R, fr.prim_c, fr.prim_l, reach, part_ptr, part_prims,
+                                           sphere, first, O, U)
+        assert grouped == full
+        n_same_part += first == full[0]
+    assert n_same_part > 10
