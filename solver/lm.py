@@ -223,9 +223,9 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
         xt = x.copy()
         xt[free] = xf + dx
         # trial cost with this iteration's segmentation and §3.7 weights (a consistent model)
-        evt = problem.evaluate(xt, want=False, segment=False)
+        cost_t = problem.trial_cost(xt)
         nev += 1
-        actual = ev.cost - evt.cost
+        actual = ev.cost - cost_t
         rho = gain_ratio(actual, pred)
         if DEBUG:
             print(it, f"{ev.cost:.4f} pred {pred:.3g} act {actual:.3g} rho {rho:.3f} mu {mu:.3g} "

@@ -548,6 +548,13 @@ class Problem:
                    "point_skin_distance": self._pt["geo"].copy(),
                    "ray_skin_distance": self._ry["geo"].copy()})
 
+    def trial_cost(self, x):
+        """evaluate(x, want=False, segment=False).cost (the previous segmentation and §3.7
+        weights; what an LM trial step is judged by) without building an Evaluation."""
+        sp, sr = self._run(x, False, False)
+        _, _, cost = self._normal_equations(sp, sr, False)
+        return self._regularisers(x, False, None, None, cost)
+
     def rows(self, x, segment=True):
         """Unweighted residuals and dense Jacobian rows over the free parameters, points
         then rays: (r [n_obs], J [n_obs, n_free], parts [n_obs]); rejected rows are zero."""

@@ -720,6 +720,21 @@ def _segment_hits_sphere(O, U, length, sphere, bp):
 
 
 @njit(cache=True, nogil=True)
+def _segment_field_bound(cw, lw, part_prims, lo, hi, O, U, length):
+    """An upper bound of a part's field anywhere on the segment O + t U, t in [0, length]:
+    d_i >= (distance of the segment from c_i / largest radius)^2 for every primitive (Eq. 6)."""
+    f = 0.0
+    for q in range(lo, hi):
+        i = part_prims[q]
+        cx, cy, cz = cw[i, 0] - O[0], cw[i, 1] - O[1], cw[i, 2] - O[2]
+        t = min(max(cx * U[0] + cy * U[1] + cz * U[2], 0.0), length)
+        px, py, pz = cx - t * U[0], cy - t * U[1], cz - t * U[2]
+        l = max(lw[i, 0], lw[i, 1], lw[i, 2])
+        f += math.exp(-2.0 * (px * px + py * py + pz * pz) / (l * l))
+    return f
+
+
+@njit(cache=True, nogil=True)
 def _part_field(Rw, cw, lw, part_prims, lo, hi, X0, X1, X2, y):
     f = 0.0
     for q in range(lo, hi):
@@ -819,8 +834,9 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
                 continue
             if segment:
                 hit, t0 = _segment_hits_sphere(O[o], U[o], L, sphere, bp)
-                if not hit:
-                    continue
+                if not hit or _segment_field_bound(cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o],
+                                                   L) <= best_f:
+                    continue  # its field cannot peak above the skin, nor above the best part's
             else:
                 t0 = tray[o]
             t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)

@@ -24,6 +24,7 @@ def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, pertu
     full = problem.evaluate(x, want=True, segment=False)
     trial = problem.evaluate(x, want=False, segment=False)
     assert trial.cost == full.cost == ev_seg.cost
+    assert problem.trial_cost(x) == trial.cost  # what the LM calls: no Evaluation built
     np.testing.assert_array_equal(trial.point_residual, full.point_residual)
     # a ray's X* is re-estimated from its last t by every pass (Newton to 1e-13): equal to rounding
     np.testing.assert_allclose(trial.ray_residual, full.ray_residual, rtol=0, atol=1e-12)
@@ -164,3 +165,32 @@ def test_grouped_ray_segmentation_equals_the_full_search(tracking_model, known):
         assert grouped == full
         n_same_part += first == full[0]
     assert n_same_part > 10
+
+
+def test_free_space_skips_only_parts_that_cannot_reach_the_skin(tracking_model, known):
+    """free_space_pass skips a part when _segment_field_bound says its field stays below the
+    skin (or below the best part's peak) on the whole segment: the bound is never below the
+    field sampled densely along the segment, on segments grazing, crossing, ending in front
+    of and missing the body."""
+    from metaball_mocap.solver.field import part_fields
+    from metaball_mocap.solver.kinematics import frames
+    from metaball_mocap.solver.residuals import _segment_field_bound
+
+    model = tracking_model
+    fr = frames(model, known, StateLayout(model))
+    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
+    ptr, prims = problem.terms.part_ptr, problem.terms.part_prims
+    rng = np.random.default_rng(4)
+    n_pruned = 0
+    for k in range(60):
+        O = fr.prim_c.mean(axis=0) + np.array([rng.uniform(-1, 1), -3.5, rng.uniform(-0.5, 0.5)])
+        target = fr.prim_c[rng.integers(model.n_primitives)] + rng.normal(0, 0.15, 3)
+        U = (target - O) / np.linalg.norm(target - O)
+        length = np.linalg.norm(target - O) * (1.0 if k % 2 else 2.0)
+        t = np.linspace(0.0, length, 6001)
+        peak = part_fields(model, known, O + t[:, None] * U).max(axis=0)
+        for bp in range(model.n_parts):
+            bound = _segment_field_bound(fr.prim_c, fr.prim_l, prims, ptr[bp], ptr[bp + 1], O, U, length)
+            assert bound >= peak[bp] * (1 - 1e-9)
+            n_pruned += bound <= 0.5
+    assert n_pruned > 60 * model.n_parts // 2  # it does prune most parts
