@@ -204,7 +204,9 @@ def twist_parts(t, nslots):
     """1 for the parts whose normal equations are accumulated in twist form (observation_row,
     want_row 2): every column a DoF (pose only), all primitives on one bone, and more than 6
     columns.  Then every revolute column is 2 (w . (X x W) - (w x p) . W) = xi_k . Phi with
-    xi_k = (w_k, -(w_k x p_k)) (a prismatic one: xi_k = (0, w_k)) and Phi = 2 (X x W, W), so
+    xi_k = (w_k, -(w_k x (p_k - c))) (a prismatic one: xi_k = (0, w_k)) and Phi =
+    2 ((X - c) x W, W) for any c (c = the part's first primitive centre, so that nothing
+    cancels), so
     sum wh J J^T = Xi^T (sum wh Phi Phi^T) Xi: a 6 x 6 sum per observation instead of
     nact x nact (the articulated-ICP form, e.g. Ganapathi et al. 2012)."""
     out = np.zeros(nslots.size, np.int64)
@@ -275,11 +277,15 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     gradnorm = 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W| (dr/df)
     if want_row == 0:
         return resid, gradnorm
-    if want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1:  # twist form: Phi = 2 kf (X x W, W)
+    if want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1:  # twist form: Phi = 2 kf (X' x W, W)
+        # X' = X - c_0 (the part's first primitive centre, twist_reference): the identity holds
+        # for any origin, and one on the part keeps X' x W from cancelling in H = Xi^T M Xi
+        i0 = idx[o_prims + lo]
+        R0, R1, R2 = X0 - geo[i0, 9], X1 - geo[i0, 10], X2 - geo[i0, 11]
         k2 = 2.0 * kf
-        work[oJ] = k2 * (X1 * W2 - X2 * W1)
-        work[oJ + 1] = k2 * (X2 * W0 - X0 * W2)
-        work[oJ + 2] = k2 * (X0 * W1 - X1 * W0)
+        work[oJ] = k2 * (R1 * W2 - R2 * W1)
+        work[oJ + 1] = k2 * (R2 * W0 - R0 * W2)
+        work[oJ + 2] = k2 * (R0 * W1 - R1 * W0)
         work[oJ + 3] = k2 * W0
         work[oJ + 4] = k2 * W1
         work[oJ + 5] = k2 * W2
@@ -554,7 +560,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             if count[bp] > 0:
                 _flush_rows(H, bufJ, bufWJ, bp, idx[o_nact + bp], count[bp])
     if row_kind == 2:
-        _twist_finish(H, g, stats, M, g6, terms, idx, dofg, n_parts, n_prims)
+        _twist_finish(H, g, stats, M, g6, terms, idx, geo, dofg, n_parts, n_prims)
 
 
 BLOCK = 8  # points_pass: rows per part added to H at a time
@@ -577,25 +583,29 @@ def _twist_add(M, g6, bp, work, oJ, wh, wt, r):
 
 
 @njit(cache=True, nogil=True)
-def _twist_finish(H, g, stats, M, g6, terms, idx, dofg, n_parts, n_prims):
+def _twist_finish(H, g, stats, M, g6, terms, idx, geo, dofg, n_parts, n_prims):
     """Per-part H, g and stats[bp, 2] of the rows taken in twist form: H = Xi^T M Xi,
     g = Xi^T g6, sum wt |J|^2 = trace(Xi^T M_t Xi); Xi's column for DoF k is (w_k, -(w_k x
-    p_k)) (revolute) or (0, w_k) (prismatic), twice as in observation_row."""
+    (p_k - c_0))) (revolute; c_0 the origin of Phi, observation_row) or (0, w_k) (prismatic)."""
     xi = np.zeros((H.shape[1], 6))
     Mf = np.empty((2, 6, 6))
     T = np.empty((6, H.shape[1]))
-    o_nact = 2 * (n_parts + 1) + 2 * n_prims
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * n_prims
     for bp in range(n_parts):
         if idx[o_nact + 2 * n_parts + bp] != 1:
             continue
         nact = idx[o_nact + bp]
+        i0 = idx[o_prims + idx[bp]]
         for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
             k = terms[t, 2]
             c = terms[t, 1]
             if terms[t, 0] == REVOLUTE:
-                for j in range(3):
-                    xi[c, j] = dofg[k, j]
-                    xi[c, 3 + j] = -dofg[k, 9 + j]
+                q0, q1, q2 = dofg[k, 3] - geo[i0, 9], dofg[k, 4] - geo[i0, 10], dofg[k, 5] - geo[i0, 11]
+                xi[c, 0], xi[c, 1], xi[c, 2] = dofg[k, 0], dofg[k, 1], dofg[k, 2]
+                xi[c, 3] = -(dofg[k, 1] * q2 - dofg[k, 2] * q1)
+                xi[c, 4] = -(dofg[k, 2] * q0 - dofg[k, 0] * q2)
+                xi[c, 5] = -(dofg[k, 0] * q1 - dofg[k, 1] * q0)
             else:
                 for j in range(3):
                     xi[c, j] = 0.0
@@ -706,7 +716,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         if twist:
             _twist_add(M, g6, bp, work, oJ, wh, weight[o], r)
     if row_kind == 2:
-        _twist_finish(H, g, stats, M, g6, terms, idx, dofg, n_parts, n_prims)
+        _twist_finish(H, g, stats, M, g6, terms, idx, geo, dofg, n_parts, n_prims)
 
 
 @njit(cache=True, nogil=True)

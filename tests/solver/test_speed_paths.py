@@ -131,8 +131,8 @@ def test_twist_form_normal_equations_equal_the_rows(tracking_model, known, recov
         out.append((problem.evaluate(x), problem.coef_points, problem.coef_rays))
     (a, ca, ra), (b, cb, rb) = out
     assert (a.ray_part >= 0).sum() > 20 and np.isin(a.point_part, [4, 7, 10]).any()
-    np.testing.assert_allclose(a.H, b.H, rtol=1e-11, atol=1e-11 * np.abs(b.H).max())
-    np.testing.assert_allclose(a.g, b.g, rtol=1e-11, atol=1e-11 * np.abs(b.g).max())
+    np.testing.assert_allclose(a.H, b.H, rtol=1e-13, atol=1e-13 * np.abs(b.H).max())
+    np.testing.assert_allclose(a.g, b.g, rtol=1e-13, atol=1e-13 * np.abs(b.g).max())
     assert a.cost == pytest.approx(b.cost, rel=1e-12)  # the coefficients differ in rounding
     assert ca == pytest.approx(cb, rel=1e-12) and ra == pytest.approx(rb, rel=1e-12)
 
