@@ -135,8 +135,8 @@ def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U, visible=None):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _ray_primitive(Rw, cw, lw, i, O, U):
-    """(radial distance, t) of primitive i to the ray O + t U at the ray's smallest d_i."""
+def _ray_quadratic(Rw, cw, lw, i, O, U):
+    """(a, b, c) of d_i(O + t U) = a t^2 + 2 b t + c (Eq. 6 along a ray)."""
     ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
     a = 0.0
     b = 0.0
@@ -147,6 +147,14 @@ def _ray_primitive(Rw, cw, lw, i, O, U):
         a += v * v
         b += y0 * v
         c += y0 * y0
+    return a, b, c
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ray_primitive(Rw, cw, lw, i, O, U):
+    """(radial distance, t) of primitive i to the ray O + t U at the ray's smallest d_i."""
+    ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+    a, b, c = _ray_quadratic(Rw, cw, lw, i, O, U)
     t = -b / a
     d = max(c - b * b / a, 1e-300)
     px, py, pz = ox + t * U[0], oy + t * U[1], oz + t * U[2]
@@ -194,17 +202,7 @@ def ray_quadratics(Rw, cw, lw, part_prims, lo, hi, O, U, coef):
     """coef[q] = (a, b, c) of d_i(O + t U) = a t^2 + 2 b t + c (Eq. 6 along a ray) for the
     primitives i = part_prims[lo + q] of a part."""
     for q in range(hi - lo):
-        i = part_prims[lo + q]
-        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
-        a = 0.0
-        b = 0.0
-        c = 0.0
-        for k in range(3):
-            y0 = (Rw[i, 0, k] * ox + Rw[i, 1, k] * oy + Rw[i, 2, k] * oz) / lw[i, k]
-            v = (Rw[i, 0, k] * U[0] + Rw[i, 1, k] * U[1] + Rw[i, 2, k] * U[2]) / lw[i, k]
-            a += v * v
-            b += y0 * v
-            c += y0 * y0
+        a, b, c = _ray_quadratic(Rw, cw, lw, part_prims[lo + q], O, U)
         coef[q, 0] = a
         coef[q, 1] = b
         coef[q, 2] = c

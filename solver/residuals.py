@@ -278,7 +278,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     if want_row == 0:
         return resid, gradnorm
     if want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1:  # twist form: Phi = 2 kf (X' x W, W)
-        # X' = X - c_0 (the part's first primitive centre, twist_reference): the identity holds
+        # X' = X - c_0 (the part's first primitive centre; twist_parts): the identity holds
         # for any origin, and one on the part keeps X' x W from cancelling in H = Xi^T M Xi
         i0 = idx[o_prims + lo]
         R0, R1, R2 = X0 - geo[i0, 9], X1 - geo[i0, 10], X2 - geo[i0, 11]
@@ -462,6 +462,18 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
 
 
 @njit(cache=True, nogil=True)
+def _finish_cost(o, bp, r, part_scale, visible, resid, weight, geo_dist, stats):
+    """_finish for a trial evaluation (cost only): robust weight and stats of residual r;
+    its distance to the skin is not computed (NaN)."""
+    rho, wt, _wh = robust(r, part_scale[bp])
+    resid[o] = r
+    weight[o] = wt * visible
+    geo_dist[o] = np.nan
+    stats[bp, 0] += 1.0
+    stats[bp, 1] += rho * visible
+
+
+@njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
                 rows, visible):
@@ -503,14 +515,8 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
                 weight[o] = 0.0
                 geo_dist[o] = np.inf
                 continue
-            r = cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode)
-            rho, wt, _wh = robust(r, part_scale[bp])
-            vis = visible[o, bp] if use_visible else 1.0
-            resid[o] = r
-            weight[o] = wt * vis
-            geo_dist[o] = np.nan
-            stats[bp, 0] += 1.0
-            stats[bp, 1] += rho * vis
+            _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode), part_scale,
+                         visible[o, bp] if use_visible else 1.0, resid, weight, geo_dist, stats)
             continue
         if segment:
             bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
@@ -699,14 +705,8 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         tray[o] = t
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
         if cost_only:  # as points_pass: the residual alone, bit for bit observation_row's
-            r = cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode)
-            rho, wt, _wh = robust(r, part_scale[bp])
-            vis = visible[o, bp] if use_visible else 1.0
-            resid[o] = r
-            weight[o] = wt * vis
-            geo_dist[o] = np.nan
-            stats[bp, 0] += 1.0
-            stats[bp, 1] += rho * vis
+            _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode), part_scale,
+                         visible[o, bp] if use_visible else 1.0, resid, weight, geo_dist, stats)
             continue
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, row_kind, mode)
