@@ -119,14 +119,7 @@ def ray_closest_part(Rw, cw, lw, prim_part, prim_reach, O, U, visible=None):
     for i in range(cw.shape[0]):
         if visible is not None and visible[prim_part[i]] < 1.0:
             continue
-        ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
-        along = ox * U[0] + oy * U[1] + oz * U[2]
-        line2 = ox * ox + oy * oy + oz * oz - along * along  # squared distance centre-line
-        tb = best + prim_reach[i]
-        if tb <= 0.0 or line2 >= tb * tb:
-            continue
-        # y(t) = y0 + t v in the primitive's scaled frame; d(t) = |y0 + t v|^2
-        dist, t = _ray_primitive(Rw, cw, lw, i, O, U)
+        dist, t = _ray_primitive(Rw, cw, lw, prim_reach, i, O, U, best)
         if dist < best:
             best = dist
             part = prim_part[i]
@@ -151,9 +144,17 @@ def _ray_quadratic(Rw, cw, lw, i, O, U):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _ray_primitive(Rw, cw, lw, i, O, U):
-    """(radial distance, t) of primitive i to the ray O + t U at the ray's smallest d_i."""
+def _ray_primitive(Rw, cw, lw, prim_reach, i, O, U, best):
+    """(radial distance, t) of primitive i to the ray O + t U at the ray's smallest d_i, or
+    (inf, 0) when it cannot beat `best`: the distance is at least the line's distance from
+    the centre minus prim_reach[i]."""
     ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
+    along = ox * U[0] + oy * U[1] + oz * U[2]
+    line2 = ox * ox + oy * oy + oz * oz - along * along  # squared distance centre-line
+    tb = best + prim_reach[i]
+    if tb <= 0.0 or line2 >= tb * tb:
+        return np.inf, 0.0
+    # y(t) = y0 + t v in the primitive's scaled frame; d(t) = |y0 + t v|^2
     a, b, c = _ray_quadratic(Rw, cw, lw, i, O, U)
     t = -b / a
     d = max(c - b * b / a, 1e-300)
@@ -183,13 +184,7 @@ def ray_closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, spher
             continue
         for q in range(part_ptr[bp], part_ptr[bp + 1]):
             i = part_prims[q]
-            ox, oy, oz = O[0] - cw[i, 0], O[1] - cw[i, 1], O[2] - cw[i, 2]
-            along = ox * U[0] + oy * U[1] + oz * U[2]
-            line2 = ox * ox + oy * oy + oz * oz - along * along  # squared distance centre-line
-            tb = best + prim_reach[i]
-            if tb <= 0.0 or line2 >= tb * tb:
-                continue
-            dist, t = _ray_primitive(Rw, cw, lw, i, O, U)
+            dist, t = _ray_primitive(Rw, cw, lw, prim_reach, i, O, U, best)
             if dist < best:
                 best = dist
                 part = bp
