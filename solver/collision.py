@@ -82,6 +82,7 @@ def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, d
     m = 0
     E = np.empty(trunk.shape[0])
     Y = np.empty((trunk.shape[0], 3))
+    G = np.empty((trunk.shape[0], 3))
     for a in range(limb.shape[0]):
         i = limb[a]
         f = 0.0
@@ -109,6 +110,14 @@ def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, d
         if dist >= need:
             continue
         r[m] = need - dist
+        for t in range(trunk.shape[0]):  # grad_X exp(-2 d_j) = -4 e_j R_j (y / l^2): R_j (y / l^2)
+            j = trunk[t]
+            G[t, 0] = G[t, 1] = G[t, 2] = 0.0
+            for cc in range(3):
+                v = Y[t, cc] / (lw[j, cc] * lw[j, cc])
+                G[t, 0] += Rw[j, 0, cc] * v
+                G[t, 1] += Rw[j, 1, cc] * v
+                G[t, 2] += Rw[j, 2, cc] * v
         for c in range(dofs.shape[0]):
             k = dofs[c]
             if k < 0:
@@ -128,14 +137,7 @@ def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, d
                 sign = a_i - (1.0 if anc[k, bone[j]] else 0.0)
                 if sign == 0.0:
                     continue
-                # grad_X exp(-2 d_j) = -4 e_j R_j (y / l^2)
-                g0 = g1 = g2 = 0.0
-                for cc in range(3):
-                    v = Y[t, cc] / (lw[j, cc] * lw[j, cc])
-                    g0 += Rw[j, 0, cc] * v
-                    g1 += Rw[j, 1, cc] * v
-                    g2 += Rw[j, 2, cc] * v
-                df += sign * -4.0 * E[t] * (g0 * m0 + g1 * m1 + g2 * m2)
+                df += sign * -4.0 * E[t] * (G[t, 0] * m0 + G[t, 1] * m1 + G[t, 2] * m2)
             J[m, c] = slope * df  # r = need - dist, d dist / df = -slope
         m += 1
     return m

@@ -151,14 +151,21 @@ def tracking_options(**overrides):
     return Options(**kw)
 
 
+def _per_model(model, table, key, build):
+    """build(), once per model and key: kept on the model (tables that depend only on its
+    structure, which no code changes after loading)."""
+    cache = model.__dict__.setdefault(table, {})
+    if key not in cache:
+        cache[key] = build()
+    return cache[key]
+
+
 def _collisions(model, layout, margin):
     """collision.Collisions of `model` (built once per model and margin)."""
     from .collision import Collisions
 
-    cache = model.__dict__.setdefault("_collisions_cache", {})
-    if margin not in cache:
-        cache[margin] = Collisions(model, frames(model, layout.default_state(), layout), margin)
-    return cache[margin]
+    return _per_model(model, "_collisions_cache", margin,
+                      lambda: Collisions(model, frames(model, layout.default_state(), layout), margin))
 
 
 @dataclass
@@ -232,12 +239,11 @@ def _terms(model, layout, free):
     `free`, built once per model and selection: they depend only on the model's structure,
     which no code changes after loading (0.55 ms a build; a tracker builds 6-12 problems a
     frame)."""
-    cache = model.__dict__.setdefault("_terms_cache", {})
-    key = free.tobytes()
-    if key not in cache:
+    def build():
         terms = Terms(model, layout, free)
-        cache[key] = (terms, *pack_terms(terms, model.n_parts, model.n_primitives))
-    return cache[key]
+        return (terms, *pack_terms(terms, model.n_parts, model.n_primitives))
+
+    return _per_model(model, "_terms_cache", free.tobytes(), build)
 
 
 @dataclass
@@ -305,7 +311,8 @@ class Problem:
         self._no_rows = np.zeros((0, k))
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
-        self._fresh = None  # (x, stats) of the pass Problem.start ran, until the next pass
+        # (key, stats, normal equations or None) of the pass Problem.start ran, until the next pass
+        self._fresh = None
         # Options.neutral_prior / lambda_collision: the free rotation columns (their weights'
         # scale) and the weights (set by start)
         self._rotation_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
@@ -440,8 +447,6 @@ class Problem:
         else:
             self.part_scale = np.zeros(self.model.n_parts)
         sp, sr = self._run(x, True, True)
-        # what evaluate(x) would compute again right after (lm.levenberg_marquardt): kept
-        self._fresh = (self._pass_key(x), sp, sr)
         _, _, Pp, Pr = self._scales(sp, sr)
         if o.type_normalisation:
             self.coef_points = weights.type_coefficient(o.lambda_points, (Pp * sp[:, 2]).sum(),
@@ -450,13 +455,16 @@ class Problem:
         else:
             self.coef_points, self.coef_rays = float(o.lambda_points), float(o.lambda_rays)
         self._neutral_weight = self._collision_weight = 0.0
+        normal = None
         if max(o.neutral_prior, o.lambda_collision) > 0.0 and self._rotation_cols.size:
-            H, _g, _c = self._normal_equations(sp, sr, True)
-            diag = np.diag(H)[self._rotation_cols]
+            normal = self._normal_equations(sp, sr, True)
+            diag = np.diag(normal[0])[self._rotation_cols]
             seen = diag[diag > 1e-9 * max(float(diag.max()), 1e-300)]  # the DoFs the data see
             scale = float(np.median(seen)) if seen.size else 0.0
             self._neutral_weight = o.neutral_prior * scale
             self._collision_weight = o.lambda_collision * scale / 0.01
+        # what evaluate(x) would compute again right after (lm.levenberg_marquardt): kept
+        self._fresh = (self._pass_key(x), sp, sr, normal)
 
     def _visibility(self, x):
         """Visibility weights of every point and ray at the start state (visibility.py)."""
@@ -531,11 +539,12 @@ class Problem:
         """Cost, H = J^T P J and g = J^T P r at full state `x` (segmentation and §3.7 weights
         recomputed here unless segment=False, which reuses the previous assignment)."""
         fresh, self._fresh = self._fresh, None
+        normal = None
         if segment and want and fresh is not None and self._same_pass(fresh[0], x):
-            sp, sr = fresh[1], fresh[2]  # start(x) just ran this pass: its buffers hold it
+            sp, sr, normal = fresh[1:]  # start(x) just ran this pass: its buffers hold it
         else:
             sp, sr = self._run(x, segment, want)
-        H, g, cost = self._normal_equations(sp, sr, want)
+        H, g, cost = normal if normal is not None else self._normal_equations(sp, sr, want)
         cost = self._regularisers(x, want, H, g, cost)
         U, O = self.obs.ray_directions, self.obs.ray_origins
         return Evaluation(

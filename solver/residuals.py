@@ -495,12 +495,11 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == X.shape[0]
     use_visible = visible.shape[0] == X.shape[0]
-    need_row = want or store
     # rows in twist form where the part allows (twist_parts) when only H and g are wanted
     row_kind = 1 if store else (2 if want else 0)
     # a trial evaluation (no segmentation, no normal equations, no rows) needs the cost only:
     # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
-    cost_only = not segment and not need_row
+    cost_only = not segment and row_kind == 0
     count = np.zeros(n_parts, np.int64)
     M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
     g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
