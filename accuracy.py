@@ -1,4 +1,5 @@
-"""Accuracy against ground truth: MPJPE, PA-MPJPE, worst frame over the 12 limb joints."""
+"""Accuracy against ground truth: MPJPE, PA-MPJPE, worst frame over the 12 limb joints, and
+MPJPE over the joints a camera sees and over the hidden ones."""
 
 import json
 
@@ -23,11 +24,15 @@ LIMB_JOINTS = (
 
 
 def _load(path):
+    """({frame index: [n, 3] joints}, joint names, {frame index: [n] visibility} or {})."""
     try:
         with open(path, encoding="utf-8") as f:
             data = json.load(f)
         names = data["joint_names"]
-        return {int(fr["index"]): np.asarray(fr["joints"], float) for fr in data["frames"]}, names
+        joints = {int(fr["index"]): np.asarray(fr["joints"], float) for fr in data["frames"]}
+        visible = {int(fr["index"]): np.asarray(fr["visible"], float)
+                   for fr in data["frames"] if "visible" in fr}
+        return joints, names, visible
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise InputError(f"{path}: not a joints3d.json file ({err})", path=str(path)) from None
 
@@ -45,24 +50,41 @@ def procrustes_aligned(P, T):
     return scale * A @ R + mt
 
 
-def compare_joints(predicted_path, truth_path, joints=LIMB_JOINTS):
-    """Scores (metres) of a joints3d.json against the ground truth's, on the frames both have."""
-    pred, names_p = _load(predicted_path)
-    truth, names_t = _load(truth_path)
+def compare_joints(predicted_path, truth_path, joints=LIMB_JOINTS, seen=None):
+    """Scores (metres) of a joints3d.json against the ground truth's, on the frames both have.
+    With visibility -- `seen` ({frame index: bool per joint of `joints`}, e.g. from the true
+    poses) or else the predicted file's own "visible" -- also the error over the joints a
+    camera sees (mpjpe_seen) and over the others (mpjpe_unseen), and seen_fraction."""
+    pred, names_p, visible = _load(predicted_path)
+    truth, names_t, _ = _load(truth_path)
     ip = [names_p.index(j) for j in joints]
     it = [names_t.index(j) for j in joints]
     common = sorted(set(pred) & set(truth))
     if not common:
         raise InputError(f"{predicted_path} and {truth_path} share no frame")
-    per_frame, pa = [], []
+    if seen is None and visible:
+        from .solver.visibility import SEEN
+
+        seen = {i: v[ip] >= SEEN for i, v in visible.items()}
+    per_frame, pa, errors, flags = [], [], [], []
     for i in common:
         P, T = pred[i][ip], truth[i][it]
-        per_frame.append(np.linalg.norm(P - T, axis=1).mean())
+        e = np.linalg.norm(P - T, axis=1)
+        per_frame.append(e.mean())
         pa.append(np.linalg.norm(procrustes_aligned(P, T) - T, axis=1).mean())
-    return {
+        if seen is not None and i in seen:
+            errors.append(e)
+            flags.append(np.asarray(seen[i], bool))
+    scores = {
         "frames": len(common),
         "mpjpe": float(np.mean(per_frame)),
         "pa_mpjpe": float(np.mean(pa)),
         "worst_frame": float(np.max(per_frame)),
         "worst_frame_index": int(common[int(np.argmax(per_frame))]),
     }
+    if errors:
+        e, f = np.concatenate(errors), np.concatenate(flags)
+        scores["seen_fraction"] = float(f.mean())
+        scores["mpjpe_seen"] = float(e[f].mean()) if f.any() else None
+        scores["mpjpe_unseen"] = float(e[~f].mean()) if (~f).any() else None
+    return scores

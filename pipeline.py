@@ -458,23 +458,51 @@ def _stages(progress, weights):
 # ----------------------------------------------------------------------------- outputs
 
 
+def in_view(rig):
+    """in_view(c, X) -> bool[n]: world points X in front of camera c of `rig` and inside its
+    image (solver.visibility.part_visible_fractions)."""
+    cameras = list(rig)
+
+    def test(c, X):
+        camera = cameras[c]
+        front = camera.to_camera(X)[:, 2] > 1e-6
+        uv = camera.project(X)
+        w, h = camera.size
+        return front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+
+    return test
+
+
+def joint_visibility(result):
+    """[n_frames, n_named]: how much of the parts meeting at each named joint a camera of the
+    rig sees at each frame's result (solver.visibility.joint_visibility), or None without a
+    rig.  Below solver.visibility.SEEN the joint is the model's guess: a limb hidden behind
+    the body (the walk's far arm from a stereo pair on one side) or out of view."""
+    from .solver.visibility import joint_visibility as visibility
+
+    if result.rig is None or not len(result.rig):
+        return None
+    centres = [camera.center for camera in result.rig]
+    test = in_view(result.rig)
+    return np.array([visibility(result.model, x, centres, test) for x in result.states]).reshape(
+        len(result.states), len(result.model.named_joint_names))
+
+
 def joints3d(result):
-    """The joints3d.json document: every frame's named joints in the calibration's world frame."""
+    """The joints3d.json document: every frame's named joints in the calibration's world frame,
+    with, given the rig, the visibility of each joint (joint_visibility)."""
     from .solver.kinematics import named_joint_positions
 
-    return {
-        "units": "m",
-        "frame_rate": result.fps,
-        "joint_names": list(result.model.named_joint_names),
-        "frames": [
-            {
-                "index": int(i),
-                "status": t.status,
-                "joints": np.round(named_joint_positions(result.model, x), 5).tolist(),
-            }
-            for i, t, x in zip(result.frames, result.tracks, result.states, strict=True)
-        ],
-    }
+    seen = joint_visibility(result)
+    frames = []
+    for k, (i, t, x) in enumerate(zip(result.frames, result.tracks, result.states, strict=True)):
+        frame = {"index": int(i), "status": t.status,
+                 "joints": np.round(named_joint_positions(result.model, x), 5).tolist()}
+        if seen is not None:
+            frame["visible"] = np.round(seen[k], 2).tolist()
+        frames.append(frame)
+    return {"units": "m", "frame_rate": result.fps, "joint_names": list(result.model.named_joint_names),
+            "frames": frames}
 
 
 def report(result):

@@ -142,6 +142,27 @@ def bone_errors(result, truth_body):
     return {b: abs(x[layout.index(f"skeleton.{b}")] / truth[b] - 1) for b in BONES if b in truth}
 
 
+def _mm(value):
+    return None if value is None else 1000 * value
+
+
+def truth_seen(folder, rig):
+    """{frame index: bool per accuracy.LIMB_JOINTS}: which limb joints a camera of `rig` sees
+    at the true pose (ground_truth/body.json and motion.npz; solver.visibility), or None."""
+    from ..solver.body import load_body
+    from ..solver.visibility import SEEN, joint_visibility
+
+    motion = os.path.join(folder, "ground_truth", "motion.npz")
+    if rig is None or not os.path.exists(motion):
+        return None
+    model = load_body(os.path.join(folder, "ground_truth", "body.json"))
+    data = np.load(motion)
+    idx = [model.named_joint_names.index(j) for j in accuracy.LIMB_JOINTS]
+    centres, test = [camera.center for camera in rig], pipeline.in_view(rig)
+    return {int(i): joint_visibility(model, x, centres, test)[idx] >= SEEN
+            for i, x in zip(data["frames"], data["states"], strict=True)}
+
+
 def truth_joints(folder):
     """{frame index: [16, 3]} and the joint names of a sequence's ground truth."""
     with open(os.path.join(folder, "ground_truth", "joints3d.json"), encoding="utf-8") as f:
@@ -228,18 +249,26 @@ def evaluate(folder, options=None, capture=None):
         fitted, model=fitted.tracking_model, states=[t.state for t in fitted.tracks], fit=None
     )
     out = {}
+    seen = truth_seen(folder, fitted.rig)
     for stage, result in (("tracking", tracked), ("fitted", fitted)):
         with tempfile.TemporaryDirectory() as tmp:
             paths = pipeline.write(result, tmp, overlays=False)
-            scores = accuracy.compare_joints(
-                paths["joints3d.json"], os.path.join(folder, "ground_truth", "joints3d.json")
-            )
+            truth = os.path.join(folder, "ground_truth", "joints3d.json")
+            scores = accuracy.compare_joints(paths["joints3d.json"], truth, seen=seen)
+            flagged = accuracy.compare_joints(paths["joints3d.json"], truth)  # by the result's own flags
         bones = bone_errors(result, os.path.join(folder, "ground_truth", "body.json"))
         out[stage] = {
             "mpjpe_mm": 1000 * scores["mpjpe"],
             "pa_mpjpe_mm": 1000 * scores["pa_mpjpe"],
             "worst_frame_mm": 1000 * scores["worst_frame"],
             "worst_frame": scores["worst_frame_index"],
+            # over the joints the true pose shows to a camera, and the hidden ones
+            "seen_mpjpe_mm": _mm(scores.get("mpjpe_seen")),
+            "unseen_mpjpe_mm": _mm(scores.get("mpjpe_unseen")),
+            "seen_fraction": scores.get("seen_fraction"),
+            # the same split by the result's own "visible" flags (what a user gets)
+            "flagged_seen_mpjpe_mm": _mm(flagged.get("mpjpe_seen")),
+            "flagged_seen_fraction": flagged.get("seen_fraction"),
             "bone_length_error_max": max(bones.values()),
             "bone_length_errors": bones,
             "lost_frames": sum(t.status == "lost" for t in result.tracks),

@@ -147,3 +147,79 @@ def ray_lines(origins, directions, length):
     """Lines of sight of silhouette rays: the rays themselves, `length` long."""
     return origins, directions, np.full(origins.shape[0], float(length))
 
+
+
+# ------------------------------------------------------------- what the cameras see of a pose
+
+SEEN = 0.1  # a joint counts as seen where at least this fraction of a part meeting at it is visible
+
+
+def joint_parts(model, level=0.3):
+    """[n_named, n_parts] bool: the body parts that meet at each named joint, i.e. whose field
+    (Eq. 5, the part's primitives alone) reaches `level` at the joint in the model's default
+    pose (elbow: upper and lower arm; shoulder: torso and upper arm)."""
+    from .field import part_fields
+    from .kinematics import named_joint_positions
+    from .state import StateLayout
+
+    x = StateLayout(model).default_state()
+    F = part_fields(model, x, named_joint_positions(model, x))
+    near = F >= level
+    near[np.arange(F.shape[0]), np.argmax(F, axis=1)] = True  # at least the part it lies in
+    return near
+
+
+def _skin_samples(fr, prim_part, n_parts, centre, samples, rng):
+    """Up to `samples` points per body part on its primitives' own skins (a lone primitive's
+    f = 1/2 ellipsoid, Eq. 6, area-weighted), facing the camera at `centre`: (X, part)."""
+    l = fr.prim_l
+    area = l[:, 0] * l[:, 1] + l[:, 1] * l[:, 2] + l[:, 0] * l[:, 2]
+    X, part = [], []
+    for bp in range(n_parts):
+        prims = np.flatnonzero(prim_part == bp)
+        if prims.size == 0:
+            continue
+        i = prims[rng.choice(prims.size, 2 * samples, p=area[prims] / area[prims].sum())]
+        y = rng.normal(size=(i.size, 3))
+        y *= SQRT_D_SKIN / np.linalg.norm(y, axis=1, keepdims=True)
+        P = fr.prim_c[i] + np.einsum("nij,nj->ni", fr.prim_R[i], l[i] * y)
+        normal = np.einsum("nij,nj->ni", fr.prim_R[i], y / l[i])
+        facing = np.flatnonzero(np.einsum("ni,ni->n", normal, P - centre) < 0.0)[:samples]
+        X.append(P[facing])
+        part.append(np.full(facing.size, bp, np.int64))
+    return np.concatenate(X), np.concatenate(part)
+
+
+def part_visible_fractions(model, x, centres, in_view=None, samples=48, margin=0.03, seed=0):
+    """[n_cameras, n_parts]: the fraction of each body part's skin facing each camera (centre
+    `centres[c]`) that the camera sees at full state `x`: up to `samples` points per part on
+    its primitives' skins, facing the camera (_skin_samples), whose line of sight no other
+    part crosses first (visibility_kernel, floor 0) and, with `in_view(c, X) -> bool[n]`,
+    that fall inside camera c's image."""
+    centres = np.asarray(centres, float).reshape(-1, 3)
+    out = np.zeros((centres.shape[0], model.n_parts))
+    fr = frames(model, x)
+    prim_part = model.arrays.prim_part
+    rng = np.random.default_rng(seed)
+    for c, C in enumerate(centres):
+        X, part = _skin_samples(fr, prim_part, model.n_parts, C, samples, rng)
+        if X.shape[0] == 0:
+            continue
+        D = X - C
+        L = np.linalg.norm(D, axis=1)
+        weight = visibility(model, x, np.broadcast_to(C, X.shape), D / L[:, None], L + margin, margin, 0.0)
+        seen = weight[np.arange(X.shape[0]), part] > 0.0
+        if in_view is not None:
+            seen &= np.asarray(in_view(c, X), bool)
+        out[c] = np.bincount(part, weights=seen, minlength=model.n_parts) / np.maximum(
+            np.bincount(part, minlength=model.n_parts), 1)
+    return out
+
+
+def joint_visibility(model, x, centres, in_view=None, samples=48):
+    """[n_named] in [0, 1]: for each named joint, the largest fraction of a part meeting at it
+    (joint_parts) that one camera sees at state `x` (part_visible_fractions).  Below SEEN the
+    joint is where the model put it, not where a camera saw it (a limb hidden behind the body,
+    or out of view)."""
+    seen = part_visible_fractions(model, x, centres, in_view, samples).max(axis=0, initial=0.0)
+    return np.where(joint_parts(model), seen[None, :], 0.0).max(axis=1)

@@ -32,6 +32,8 @@ def test_outputs_are_complete_and_consistent(demo_result):
     for frame in joints["frames"]:
         assert frame["status"] in ("tracked", "recovered", "lost")
         assert np.all(np.isfinite(frame["joints"])) and np.shape(frame["joints"]) == (16, 3)
+        visible = np.asarray(frame["visible"])  # per joint: how much of it a camera sees
+        assert visible.shape == (16,) and np.all((visible >= 0) & (visible <= 1))
     fitted = body.load_body(paths["body.json"])
     assert fitted.n_primitives > 200                     # the detailed model after the fit
     with np.load(paths["motion.npz"]) as motion:
@@ -51,6 +53,11 @@ def test_demo_is_tracked_against_its_ground_truth(demo_result):
     scores = accuracy.compare_joints(paths["joints3d.json"], DEMO / "ground_truth" / "joints3d.json")
     assert scores["frames"] == 5
     assert scores["mpjpe"] < 0.08, scores
+    # split by the result's own "visible" flags: the two parts average to the whole
+    f = scores["seen_fraction"]
+    assert 0.5 < f <= 1.0
+    unseen = scores["mpjpe_unseen"] if f < 1.0 else 0.0
+    assert abs(f * scores["mpjpe_seen"] + (1 - f) * unseen - scores["mpjpe"]) < 1e-9
 
 
 def test_frames_outside_the_sequence_are_an_error():

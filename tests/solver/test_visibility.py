@@ -104,3 +104,29 @@ def test_visible_parts_preferred_and_hidden_rows_scaled_by_the_floor(tracking_mo
     ev = plain.evaluate(t_pose)
     np.testing.assert_allclose(ev.stats["point_weight"], w_off, rtol=1e-12)
     assert np.array_equal(ev.point_part, part_off)
+
+
+def test_joint_visibility_says_which_joints_a_camera_sees(tracking_model, t_pose):
+    """solver.visibility.joint_visibility (joints3d.json's "visible"): from the subject's left
+    the right elbow, wrist and knee are behind the body and below SEEN while the left ones are
+    mostly seen; a camera on the right swaps them, both cameras see all; a camera whose image
+    holds none of the body (in_view) sees nothing."""
+    names = tracking_model.named_joint_names
+    right = SIDE * np.array([-1.0, 1.0, 1.0])
+
+    def seen(centres, in_view=None):
+        v = visibility.joint_visibility(tracking_model, t_pose, centres, in_view)
+        assert v.shape == (len(names),) and np.all((v >= 0.0) & (v <= 1.0))
+        return dict(zip(names, v, strict=True))
+
+    from_left, from_right, both = seen([SIDE]), seen([right]), seen([SIDE, right])
+    for joint in ("elbow", "wrist", "knee"):
+        assert from_left[f"r_{joint}"] < visibility.SEEN and from_left[f"l_{joint}"] > 0.5, joint
+        assert from_right[f"l_{joint}"] < visibility.SEEN and from_right[f"r_{joint}"] > 0.5, joint
+        assert min(both[f"l_{joint}"], both[f"r_{joint}"]) > 0.5, joint
+    assert from_left["head"] > 0.5 and from_left["pelvis"] > 0.5
+    blind = seen([SIDE], in_view=lambda c, X: np.zeros(len(X), bool))
+    assert max(blind.values()) == 0.0
+    # the parts meeting at a joint: the elbow's are the upper and the lower arm
+    parts = visibility.joint_parts(tracking_model)[names.index("l_elbow")]
+    assert {tracking_model.part_names[p] for p in np.flatnonzero(parts)} == {"l_upper_arm", "l_lower_arm"}
