@@ -10,6 +10,7 @@ from .progress import call
 
 OUTLINE = (60, 220, 255)  # BGR
 SKELETON = (255, 120, 40)
+HIDDEN = (255, 0, 255)  # joints no camera sees (pipeline.joint_visibility)
 STATUS_COLOURS = {"tracked": (80, 200, 80), "recovered": (0, 200, 255), "lost": (40, 40, 230)}
 
 
@@ -43,10 +44,13 @@ def model_mask(model, state, camera):
     return cv2.erode(cv2.morphologyEx(cv2.dilate(mask, kernel), cv2.MORPH_CLOSE, kernel), kernel)
 
 
-def draw(image, model, state, camera, status, label):
-    """The image with the model's outline, its skeleton and a status line."""
+def draw(image, model, state, camera, status, label, seen=None):
+    """The image with the model's outline, its skeleton and a status line; with `seen` (per
+    named joint, pipeline.joint_visibility), joints no camera sees are drawn as rings in
+    HIDDEN: there the skeleton is the model's guess."""
     from .pipeline import BONES
     from .solver.kinematics import named_joint_positions
+    from .solver.visibility import SEEN
 
     out = image.copy()
     contours, _ = cv2.findContours(
@@ -67,9 +71,13 @@ def draw(image, model, state, camera, status, label):
                 2,
                 cv2.LINE_AA,
             )
-    for p in uv:
+    for j, p in enumerate(uv):
         if np.all(np.isfinite(p)) and np.all(np.abs(p) < 1e5):
-            cv2.circle(out, tuple(np.round(p).astype(int)), 3, (255, 255, 255), -1, cv2.LINE_AA)
+            centre = tuple(np.round(p).astype(int))
+            if seen is not None and seen[j] < SEEN:
+                cv2.circle(out, centre, 5, HIDDEN, 2, cv2.LINE_AA)
+            else:
+                cv2.circle(out, centre, 3, (255, 255, 255), -1, cv2.LINE_AA)
     cv2.rectangle(out, (0, 0), (out.shape[1], 22), (0, 0, 0), -1)
     cv2.putText(
         out,
@@ -132,9 +140,10 @@ def contact_sheet(images, columns=6, thumb_width=240):
     return sheet
 
 
-def write_overlays(result, out_dir, progress=None, sheet_frames=24):
+def write_overlays(result, out_dir, progress=None, sheet_frames=24, seen=None):
     """OUT/overlay/<cam>/NNNNNN.png for every frame and camera, OUT/overlay/contact_sheet.png
-    (evenly spaced frames of the first camera) and OUT/overlay/residual.png."""
+    (evenly spaced frames of the first camera) and OUT/overlay/residual.png; `seen`
+    ([n_frames, n_named], pipeline.joint_visibility) marks the joints no camera sees."""
     from .capture import sequence
 
     seq = sequence.open(result.sequence)
@@ -153,7 +162,8 @@ def write_overlays(result, out_dir, progress=None, sheet_frames=24):
             if not seq.has_frame(cam, i):  # a short video or an offset camera: missing in this frame
                 continue
             label = f"{cam}  frame {i}  {t.status}" + ("  (bridged)" if t.bridged else "")
-            img = draw(seq.image(cam, i), result.model, x, camera, t.status, label)
+            img = draw(seq.image(cam, i), result.model, x, camera, t.status, label,
+                       None if seen is None else seen[k])
             cv2.imwrite(os.path.join(folder, cam, f"{i:06d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
             if cam == first and k in sheet_at:
                 sheet.append(img)

@@ -488,12 +488,12 @@ def joint_visibility(result):
         len(result.states), len(result.model.named_joint_names))
 
 
-def joints3d(result):
+def joints3d(result, seen=None):
     """The joints3d.json document: every frame's named joints in the calibration's world frame,
-    with, given the rig, the visibility of each joint (joint_visibility)."""
+    with, given the rig, the visibility of each joint (`seen`, else joint_visibility)."""
     from .solver.kinematics import named_joint_positions
 
-    seen = joint_visibility(result)
+    seen = joint_visibility(result) if seen is None else seen
     frames = []
     for k, (i, t, x) in enumerate(zip(result.frames, result.tracks, result.states, strict=True)):
         frame = {"index": int(i), "status": t.status,
@@ -572,7 +572,8 @@ def write(result, out_dir, progress=None, overlays=True):
         os.replace(tmp, path)
         paths[name] = path
 
-    dump("joints3d.json", joints3d(result))
+    seen = joint_visibility(result)
+    dump("joints3d.json", joints3d(result, seen))
     paths["body.json"] = str(
         body.save_body(result.model, os.path.join(out_dir, "body.json"), result.states[0])
     )
@@ -591,7 +592,7 @@ def write(result, out_dir, progress=None, overlays=True):
     if overlays and result.rig is not None:
         from . import overlay
 
-        paths.update(overlay.write_overlays(result, out_dir, progress=progress))
+        paths.update(overlay.write_overlays(result, out_dir, progress=progress, seen=seen))
     dump("report.json", report(result))
     return paths
 
