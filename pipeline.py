@@ -505,8 +505,11 @@ def joints3d(result, seen=None):
             "frames": frames}
 
 
-def report(result):
+def report(result, seen=None):
+    """The report.json document; `seen` (joint_visibility) lists per frame the joints no camera
+    sees."""
     from . import __name__ as package
+    from .solver.visibility import SEEN
 
     versions = {"python": platform.python_version(), "numpy": np.__version__}
     try:
@@ -535,6 +538,9 @@ def report(result):
                 # between the frames that saw them (solver.track.bridge_held)
                 "held": list(t.held),
                 "interpolated": list(t.interpolated),
+                # named joints no camera sees at the result (joints3d.json "visible" < SEEN)
+                "hidden": [] if seen is None else [
+                    n for n, v in zip(result.model.named_joint_names, seen[k], strict=True) if v < SEEN],
                 "distance_m": round(t.distance, 5) if np.isfinite(t.distance) else None,
                 "inlier_ratio": round(t.inlier_ratio, 4),
                 "iterations": t.iterations,
@@ -542,7 +548,7 @@ def report(result):
                 "rays": t.n_rays,
                 "ms": round(1000 * t.seconds, 2),
             }
-            for t in result.tracks
+            for k, t in enumerate(result.tracks)
         ],
     }
     if result.fit is not None:
@@ -573,6 +579,8 @@ def write(result, out_dir, progress=None, overlays=True):
         paths[name] = path
 
     seen = joint_visibility(result)
+    if seen is not None:  # as joints3d.json has it, so that its flags and report.json's agree
+        seen = np.round(seen, 2)
     dump("joints3d.json", joints3d(result, seen))
     paths["body.json"] = str(
         body.save_body(result.model, os.path.join(out_dir, "body.json"), result.states[0])
@@ -593,7 +601,7 @@ def write(result, out_dir, progress=None, overlays=True):
         from . import overlay
 
         paths.update(overlay.write_overlays(result, out_dir, progress=progress, seen=seen))
-    dump("report.json", report(result))
+    dump("report.json", report(result, seen))
     return paths
 
 

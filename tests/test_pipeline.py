@@ -40,6 +40,9 @@ def test_outputs_are_complete_and_consistent(demo_result):
         assert motion["pose"].shape[0] == 5 and list(motion["frames"]) == [0, 1, 2, 3, 4]
     report = json.loads(Path(paths["report.json"]).read_text())
     assert report["frames"] == 5 and len(report["per_frame"]) == 5
+    for frame, row in zip(joints["frames"], report["per_frame"], strict=True):  # the same visibility
+        assert row["hidden"] == [n for n, v in zip(joints["joint_names"], frame["visible"], strict=True)
+                                 if v < 0.1]
     assert {"capture_ms_per_frame", "tracking_ms_per_frame", "fitting_s"} <= set(report["timings"])
     for cam in result.rig.names:
         assert len(list((out / "overlay" / cam).glob("*.png"))) == 5
