@@ -14,8 +14,9 @@ Each frame gets a status:
   with no observations at all is *bridged* by the prediction (status ``lost``, `bridged`).
 
 Joint DoFs that no observation sees keep their last value (TrackOptions.min_support);
-once a whole sequence is tracked, `bridge_held` interpolates each such run between the
-frames that saw the DoF on either side.
+once a whole sequence is tracked, `bridge_held` fills each such run between the frames
+that saw the DoF on either side, from the principal components of the rest of the motion
+(PCA gap filling; linear interpolation where they predict nothing).
 
 Lost frames do not enter the prediction history, so the next frame is predicted from the
 last good ones.  `Tracker` is step-wise (the Blender operator drives it frame by frame and
@@ -338,17 +339,84 @@ def track(model, frames, start_state, options=None, progress=None, start_frame=F
     return results
 
 
-def bridge_held(tracks, layout):
+def _runs(mask):
+    """(start, stop) of each run of True in a 1-D bool array."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2], strict=True))
+
+
+def motion_basis(train):
+    """(mean, scale, singular values, right singular vectors) of the standardised rows
+    `train` (frames x DoFs): the principal components of a motion."""
+    mu = train.mean(axis=0)
+    sd = train.std(axis=0) + 1e-3  # rad: a DoF that barely moves is not divided into noise
+    _, sv, Vt = np.linalg.svd((train - mu) / sd, full_matrices=False)
+    return mu, sd, sv, Vt
+
+
+def pca_predict(basis, X, missing, k, ridge=1e-3):
+    """The entries `missing` (bool per column) of the rows of X from their other entries, by
+    the k leading principal components of a motion (motion_basis): the component scores are
+    fitted to the observed entries (ridge-damped least squares) and the missing ones read
+    off the reconstruction (Federolf 2013, "A novel approach to solve the missing marker
+    problem in marker-based motion analysis that exploits the segment coordination patterns
+    in multi-limb motion data").  k = 0: the mean."""
+    mu, sd, sv, Vt = basis
+    k = min(k, sv.size)
+    if k == 0:
+        return np.broadcast_to(mu[missing], (X.shape[0], int(missing.sum()))).copy()
+    V = Vt[:k].T
+    A = V[~missing]
+    Z = (X[:, ~missing] - mu[~missing]) / sd[~missing]
+    damping = ridge * float(sv[:k] @ sv[:k]) / max(1, Vt.shape[1])
+    scores = np.linalg.solve(A.T @ A + damping * np.eye(k), A.T @ Z.T).T
+    return scores @ V[missing].T * sd[missing] + mu[missing]
+
+
+def fill_run(basis, X, missing, k, before, after):
+    """Missing entries of the run X (rows = its frames) by pca_predict, its error at the
+    observed frames `before` and `after` the run interpolated linearly across it and removed,
+    so the fill meets both (k = 0: linear interpolation between them)."""
+    P = pca_predict(basis, np.vstack([before, X, after]), missing, k)
+    w = (np.arange(1, X.shape[0] + 1) / (X.shape[0] + 1))[:, None]
+    return P[1:-1] + (1 - w) * (before[missing] - P[0]) + w * (after[missing] - P[-1])
+
+
+def fill_rank(frames, rows, missing, max_rank, block=2, tests=40):
+    """The number of principal components (0..max_rank) that best predicts the `missing`
+    columns of `rows` (states of the frame numbers `frames`) from their other columns, each
+    of up to `tests` frames left out together with the frames within `block` of it
+    (neighbouring frames are near copies); 0 (linear interpolation) when too few remain."""
+    errors = np.zeros(max_rank + 1)
+    counted = 0
+    for t in np.unique(np.linspace(0, len(frames) - 1, min(tests, len(frames))).astype(int)):
+        keep = np.abs(frames - frames[t]) > block
+        if keep.sum() < max_rank + 3:
+            continue
+        basis, row = motion_basis(rows[keep]), rows[t:t + 1]
+        counted += 1
+        for k in range(max_rank + 1):
+            e = pca_predict(basis, row, missing, k) - row[:, missing]
+            errors[k] += float(np.mean(e * e))
+    return int(np.argmin(errors)) if counted else 0
+
+
+def bridge_held(tracks, layout, max_rank=6, window=120):
     """`tracks` (in frame order) with every DoF that was held over a run of frames
     (FrameTrack.held: no observation saw the parts it moves, so the tracker kept its last
-    value) interpolated linearly in frame number between its values at the frames on either
-    side of the run, where it was observed; runs at either end of the tracks, or next to a
-    lost frame, keep the held value.  Beyond the paper (§3.5 holds nothing): a limb hidden
-    behind the body then moves from where it was last seen to where it is seen again,
-    instead of freezing and snapping back in the animation.  It is no more accurate on
-    average (the walk's far arm, fitted MPJPE over 8 capture samples: 58.3 held, 59.2
-    interpolated; 35.4 -> 30.3 on sample 0, 29.4 -> 36.4 on sample 5: where it is seen
-    again it is often wrong).  The interpolated DoFs are listed in FrameTrack.interpolated."""
+    value) filled in between the frames on either side of the run, where it was observed.
+    Beyond the paper (§3.5 holds nothing), as mocap software fills a marker's gaps from the
+    other markers (Federolf 2013): over the up to `window` frames nearest the run where the
+    held DoFs (those of a limb, held over the same frames) were observed (not lost), the
+    principal components of the joint angles they and the DoFs observed throughout the run
+    take; the held DoFs are predicted from the others with the number of components
+    (0..max_rank) that predicts them best on those frames (fill_rank), and the
+    prediction is shifted to meet the observed values on both sides (fill_run).  With no
+    component chosen this is linear interpolation in frame number.  A hidden limb then
+    moves as the rest of the body said it moved while it was seen (the walk's far arm swings
+    with the near one), instead of freezing and snapping back.  Runs at either end of the
+    tracks, or next to a lost frame, keep the held value.  The filled DoFs are listed in
+    FrameTrack.interpolated; the result is clipped to the joint limits."""
     n = len(tracks)
     if n < 3:
         return list(tracks)
@@ -357,27 +425,32 @@ def bridge_held(tracks, layout):
         for name in t.held:
             held[f, layout.index(name)] = True
     states = np.array([t.state for t in tracks], float)
-    index = np.array([t.index for t in tracks], float)
+    filled = states.copy()
+    lost = np.array([t.status == LOST for t in tracks])
+    joints = np.arange(6, layout.n_pose)  # joint angles (the root says nothing of a limb)
     bridged = np.zeros_like(held)
+    groups = {}  # DoFs held over the same run and seen in the same frames (a limb) go together
     for k in np.flatnonzero(held.any(axis=0)):
-        f = 0
-        while f < n:
-            if not held[f, k]:
-                f += 1
-                continue
-            g = f
-            while g < n and held[g, k]:
-                g += 1
-            a, b = f - 1, g  # the observed frames around the run f..g-1
-            if a >= 0 and b < n and LOST not in (tracks[a].status, tracks[b].status):
-                w = (index[f:g] - index[a]) / (index[b] - index[a])
-                states[f:g, k] = states[a, k] + w * (states[b, k] - states[a, k])
-                bridged[f:g, k] = True
-            f = g
+        for f, g in _runs(held[:, k]):
+            groups.setdefault((f, g, held[:, k].tobytes()), []).append(k)
+    for (f, g, _), dofs in groups.items():
+        a, b = f - 1, g  # the observed frames around the run f..g-1
+        if a < 0 or b >= n or lost[a] or lost[b]:
+            continue
+        seen = np.flatnonzero(~held[:, dofs[0]] & ~lost)
+        columns = joints[~held[f:g][:, joints].any(axis=0) | np.isin(joints, dofs)]
+        missing = np.isin(columns, dofs)
+        train = np.sort(seen[np.argsort(np.abs(seen - 0.5 * (a + b)), kind="stable")[:window]])
+        rows = states[np.ix_(train, columns)]
+        rank = fill_rank(train, rows, missing, min(max_rank, max(0, train.size - 4)))
+        filled[f:g, columns[missing]] = fill_run(motion_basis(rows), states[f:g][:, columns], missing, rank,
+                                                 states[a, columns], states[b, columns])
+        bridged[f:g, columns[missing]] = True
+    filled = np.where(bridged, np.clip(filled, layout.lower, layout.upper), states)
     out = []
     for f, t in enumerate(tracks):
         if bridged[f].any():
             names = [layout.names[k] for k in np.flatnonzero(bridged[f])]
-            t = replace(t, state=states[f], interpolated=names)
+            t = replace(t, state=filled[f], interpolated=names)
         out.append(t)
     return out

@@ -246,3 +246,50 @@ def test_view_supported_rays_counts_rays_from_views_apart():
     apart = near.copy()
     apart[1] = [3.5, 0.0, 0.0]  # 90 degrees from the first camera, as seen from the origin
     assert track.view_supported_rays(parts, apart, X, 3, 20.0).tolist() == [2.0, 0.0, 0.0]
+
+
+def test_a_long_hidden_run_is_filled_from_the_rest_of_the_motion(model):
+    """bridge_held beyond linear interpolation (Federolf's PCA gap filling): 60 frames of a
+    walk with 1 deg of tracking noise, the left arm held over frames 20-34 while it swings
+    forward and back (linear interpolation between frames 19 and 35 misses the swing by
+    11 deg).  Its principal components with the other limbs, over the frames where it was
+    seen, bring the shoulder within a third of the linear fill's error; the observed frames and DoFs are
+    untouched.  A DoF moving independently of the rest (a random wander) gets no worse than
+    the linear fill."""
+    layout = StateLayout(model)
+    truth = np.array(walk(model, 60))
+    rng = np.random.default_rng(0)
+    tracked = truth + np.where(np.arange(layout.size) < layout.n_pose, np.radians(1.0), 0.0) * rng.normal(
+        size=truth.shape)
+    arm = [layout.index(n) for n in ("l_shoulder.rx", "l_elbow.rz")]
+    wander = layout.index("head.rz")  # independent of the gait
+    tracked[:, wander] = truth[:, wander] = 0.3 * np.sin(np.linspace(0, 7, 60) ** 1.3)
+    held = range(20, 35)
+    results = []
+    for f in range(60):
+        x = tracked[f].copy()
+        names = []
+        if f in held:
+            x[arm] = tracked[19, arm]
+            x[wander] = tracked[19, wander]
+            names = [layout.names[k] for k in (*arm, wander)]
+        results.append(track.FrameTrack(index=f, state=x, status=track.TRACKED, held=names))
+    bridged = track.bridge_held(results, layout)
+    filled = np.array([b.state for b in bridged])
+    hidden = list(held)
+    for k in arm:
+        linear = tracked[19, k] + (tracked[35, k] - tracked[19, k]) * (np.arange(20, 35) - 19) / 16
+        pca_error = np.abs(filled[hidden, k] - truth[hidden, k]).mean()
+        linear_error = np.abs(linear - truth[hidden, k]).mean()
+        if layout.names[k] == "l_shoulder.rx":  # the swing: 11 deg off linearly
+            assert linear_error > np.radians(5) and pca_error < 0.35 * linear_error
+        else:  # the elbow bends little over the run: linear is good already
+            assert pca_error < linear_error + np.radians(0.5)
+    linear = tracked[19, wander] + (tracked[35, wander] - tracked[19, wander]) * (np.arange(20, 35) - 19) / 16
+    assert np.abs(filled[hidden, wander] - truth[hidden, wander]).mean() <= 1.05 * np.abs(
+        linear - truth[hidden, wander]).mean()
+    seen = np.setdiff1d(np.arange(60), hidden)
+    assert np.array_equal(filled[seen], tracked[seen])
+    others = np.setdiff1d(np.arange(layout.size), [*arm, wander])
+    assert np.array_equal(filled[np.ix_(hidden, others)], tracked[np.ix_(hidden, others)])
+    assert all(set(bridged[f].interpolated) == {layout.names[k] for k in (*arm, wander)} for f in held)
