@@ -312,6 +312,9 @@ def run(quick=False):
         name: {
             "mpjpe_mm_fitted": r["fitted"]["mpjpe_mm"],
             "mpjpe_mm_tracking": r["tracking"]["mpjpe_mm"],
+            # over the joint-frames a camera sees at the true pose, and their share
+            "seen_mpjpe_mm_fitted": r["fitted"]["seen_mpjpe_mm"],
+            "seen_fraction": r["fitted"]["seen_fraction"],
             "lost_frames": r["fitted"]["lost_frames"],
         }
         for name, r in results.items()
