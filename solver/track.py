@@ -373,24 +373,25 @@ def pca_predict(basis, X, missing, k, ridge=1e-3):
     return scores @ V[missing].T * sd[missing] + mu[missing]
 
 
-def fill_run(basis, X, missing, k, before, after):
+def fill_run(basis, X, missing, k, before, after, w):
     """Missing entries of the run X (rows = its frames) by pca_predict, its error at the
-    observed frames `before` and `after` the run interpolated linearly across it and removed,
-    so the fill meets both (k = 0: linear interpolation between them)."""
+    observed frames `before` and `after` the run interpolated linearly across it (at the
+    fractions `w` of the way from one to the other) and removed, so the fill meets both
+    (k = 0: linear interpolation between them)."""
     P = pca_predict(basis, np.vstack([before, X, after]), missing, k)
-    w = (np.arange(1, X.shape[0] + 1) / (X.shape[0] + 1))[:, None]
+    w = np.asarray(w, float)[:, None]
     return P[1:-1] + (1 - w) * (before[missing] - P[0]) + w * (after[missing] - P[-1])
 
 
-def fill_rank(frames, rows, missing, max_rank, block=2, tests=40):
+def fill_rank(positions, rows, missing, max_rank, block=2, tests=40):
     """The number of principal components (0..max_rank) that best predicts the `missing`
-    columns of `rows` (states of the frame numbers `frames`) from their other columns, each
-    of up to `tests` frames left out together with the frames within `block` of it
-    (neighbouring frames are near copies); 0 (linear interpolation) when too few remain."""
+    columns of `rows` (the states at track `positions`) from their other columns, each of up
+    to `tests` of them left out together with the frames within `block` of it (neighbouring
+    frames are near copies); 0 (linear interpolation) when too few remain."""
     errors = np.zeros(max_rank + 1)
     counted = 0
-    for t in np.unique(np.linspace(0, len(frames) - 1, min(tests, len(frames))).astype(int)):
-        keep = np.abs(frames - frames[t]) > block
+    for t in np.unique(np.linspace(0, len(positions) - 1, min(tests, len(positions))).astype(int)):
+        keep = np.abs(positions - positions[t]) > block
         if keep.sum() < max_rank + 3:
             continue
         basis, row = motion_basis(rows[keep]), rows[t:t + 1]
@@ -412,7 +413,7 @@ def bridge_held(tracks, layout, max_rank=6, window=120):
     take; the held DoFs are predicted from the others with the number of components
     (0..max_rank) that predicts them best on those frames (fill_rank), and the
     prediction is shifted to meet the observed values on both sides (fill_run).  With no
-    component chosen this is linear interpolation in frame number.  A hidden limb then
+    component chosen this is linear interpolation in frame number (FrameTrack.index).  A hidden limb then
     moves as the rest of the body said it moved while it was seen (the walk's far arm swings
     with the near one), instead of freezing and snapping back.  Runs at either end of the
     tracks, or next to a lost frame, keep the held value.  The filled DoFs are listed in
@@ -425,6 +426,7 @@ def bridge_held(tracks, layout, max_rank=6, window=120):
         for name in t.held:
             held[f, layout.index(name)] = True
     states = np.array([t.state for t in tracks], float)
+    index = np.array([t.index for t in tracks], float)
     filled = states.copy()
     lost = np.array([t.status == LOST for t in tracks])
     joints = np.arange(6, layout.n_pose)  # joint angles (the root says nothing of a limb)
@@ -443,8 +445,9 @@ def bridge_held(tracks, layout, max_rank=6, window=120):
         train = np.sort(seen[np.argsort(np.abs(seen - 0.5 * (a + b)), kind="stable")[:window]])
         rows = states[np.ix_(train, columns)]
         rank = fill_rank(train, rows, missing, min(max_rank, max(0, train.size - 4)))
+        w = (index[f:g] - index[a]) / (index[b] - index[a])  # in frame number
         filled[f:g, columns[missing]] = fill_run(motion_basis(rows), states[f:g][:, columns], missing, rank,
-                                                 states[a, columns], states[b, columns])
+                                                 states[a, columns], states[b, columns], w)
         bridged[f:g, columns[missing]] = True
     filled = np.where(bridged, np.clip(filled, layout.lower, layout.upper), states)
     out = []

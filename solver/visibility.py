@@ -148,7 +148,6 @@ def ray_lines(origins, directions, length):
     return origins, directions, np.full(origins.shape[0], float(length))
 
 
-
 # ------------------------------------------------------------- what the cameras see of a pose
 
 SEEN = 0.1  # a joint counts as seen where at least this fraction of a part meeting at it is visible
@@ -160,13 +159,17 @@ def joint_parts(model, level=0.3):
     pose (elbow: upper and lower arm; shoulder: torso and upper arm)."""
     from .field import part_fields
     from .kinematics import named_joint_positions
+    from .problem import _per_model
     from .state import StateLayout
 
-    x = StateLayout(model).default_state()
-    F = part_fields(model, x, named_joint_positions(model, x))
-    near = F >= level
-    near[np.arange(F.shape[0]), np.argmax(F, axis=1)] = True  # at least the part it lies in
-    return near
+    def build():
+        x = StateLayout(model).default_state()
+        F = part_fields(model, x, named_joint_positions(model, x))
+        near = F >= level
+        near[np.arange(F.shape[0]), np.argmax(F, axis=1)] = True  # at least the part it lies in
+        return near
+
+    return _per_model(model, "_joint_parts_cache", level, build)
 
 
 def _skin_samples(fr, prim_part, n_parts, centre, samples, rng):
