@@ -50,11 +50,22 @@ def procrustes_aligned(P, T):
     return scale * A @ R + mt
 
 
+def _split(errors, flags):
+    """MPJPE over the joint-frames flagged seen and over the others, and the seen share
+    (per-frame arrays of joint errors and of bool flags)."""
+    e, f = np.concatenate(errors), np.concatenate(flags)
+    return {"seen_fraction": float(f.mean()),
+            "mpjpe_seen": float(e[f].mean()) if f.any() else None,
+            "mpjpe_unseen": float(e[~f].mean()) if (~f).any() else None}
+
+
 def compare_joints(predicted_path, truth_path, joints=LIMB_JOINTS, seen=None):
     """Scores (metres) of a joints3d.json against the ground truth's, on the frames both have.
     With visibility -- `seen` ({frame index: bool per joint of `joints`}, e.g. from the true
     poses) or else the predicted file's own "visible" -- also the error over the joints a
-    camera sees (mpjpe_seen) and over the others (mpjpe_unseen), and seen_fraction."""
+    camera sees (mpjpe_seen) and over the others (mpjpe_unseen), and seen_fraction; the split
+    by the file's own flags is always also given as flagged_mpjpe_seen, flagged_mpjpe_unseen
+    and flagged_seen_fraction."""
     pred, names_p, visible = _load(predicted_path)
     truth, names_t, _ = _load(truth_path)
     ip = [names_p.index(j) for j in joints]
@@ -62,19 +73,21 @@ def compare_joints(predicted_path, truth_path, joints=LIMB_JOINTS, seen=None):
     common = sorted(set(pred) & set(truth))
     if not common:
         raise InputError(f"{predicted_path} and {truth_path} share no frame")
-    if seen is None and visible:
-        from .solver.visibility import SEEN
+    from .solver.visibility import SEEN
 
-        seen = {i: v[ip] >= SEEN for i, v in visible.items()}
-    per_frame, pa, errors, flags = [], [], [], []
+    own = {i: v[ip] >= SEEN for i, v in visible.items()}
+    splits = {"": own if seen is None else seen, "flagged_": own}
+    per_frame, pa = [], []
+    errors = {prefix: ([], []) for prefix in splits}
     for i in common:
         P, T = pred[i][ip], truth[i][it]
         e = np.linalg.norm(P - T, axis=1)
         per_frame.append(e.mean())
         pa.append(np.linalg.norm(procrustes_aligned(P, T) - T, axis=1).mean())
-        if seen is not None and i in seen:
-            errors.append(e)
-            flags.append(np.asarray(seen[i], bool))
+        for prefix, flags in splits.items():
+            if i in flags:
+                errors[prefix][0].append(e)
+                errors[prefix][1].append(np.asarray(flags[i], bool))
     scores = {
         "frames": len(common),
         "mpjpe": float(np.mean(per_frame)),
@@ -82,9 +95,7 @@ def compare_joints(predicted_path, truth_path, joints=LIMB_JOINTS, seen=None):
         "worst_frame": float(np.max(per_frame)),
         "worst_frame_index": int(common[int(np.argmax(per_frame))]),
     }
-    if errors:
-        e, f = np.concatenate(errors), np.concatenate(flags)
-        scores["seen_fraction"] = float(f.mean())
-        scores["mpjpe_seen"] = float(e[f].mean()) if f.any() else None
-        scores["mpjpe_unseen"] = float(e[~f].mean()) if (~f).any() else None
+    for prefix, (e, f) in errors.items():
+        if e:
+            scores.update({prefix + k: v for k, v in _split(e, f).items()})
     return scores

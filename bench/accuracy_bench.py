@@ -255,7 +255,6 @@ def evaluate(folder, options=None, capture=None):
             paths = pipeline.write(result, tmp, overlays=False)
             truth = os.path.join(folder, "ground_truth", "joints3d.json")
             scores = accuracy.compare_joints(paths["joints3d.json"], truth, seen=seen)
-            flagged = accuracy.compare_joints(paths["joints3d.json"], truth)  # by the result's own flags
         bones = bone_errors(result, os.path.join(folder, "ground_truth", "body.json"))
         out[stage] = {
             "mpjpe_mm": 1000 * scores["mpjpe"],
@@ -267,8 +266,8 @@ def evaluate(folder, options=None, capture=None):
             "unseen_mpjpe_mm": _mm(scores.get("mpjpe_unseen")),
             "seen_fraction": scores.get("seen_fraction"),
             # the same split by the result's own "visible" flags (what a user gets)
-            "flagged_seen_mpjpe_mm": _mm(flagged.get("mpjpe_seen")),
-            "flagged_seen_fraction": flagged.get("seen_fraction"),
+            "flagged_seen_mpjpe_mm": _mm(scores.get("flagged_mpjpe_seen")),
+            "flagged_seen_fraction": scores.get("flagged_seen_fraction"),
             "bone_length_error_max": max(bones.values()),
             "bone_length_errors": bones,
             "lost_frames": sum(t.status == "lost" for t in result.tracks),

@@ -200,23 +200,27 @@ def part_visible_fractions(model, x, centres, in_view=None, samples=48, margin=0
     part crosses first (visibility_kernel, floor 0) and, with `in_view(c, X) -> bool[n]`,
     that fall inside camera c's image."""
     centres = np.asarray(centres, float).reshape(-1, 3)
-    out = np.zeros((centres.shape[0], model.n_parts))
+    n_cams, n_parts = centres.shape[0], model.n_parts
     fr = frames(model, x)
-    prim_part = model.arrays.prim_part
     rng = np.random.default_rng(seed)
-    for c, C in enumerate(centres):
-        X, part = _skin_samples(fr, prim_part, model.n_parts, C, samples, rng)
-        if X.shape[0] == 0:
-            continue
-        D = X - C
-        L = np.linalg.norm(D, axis=1)
-        weight = visibility(model, x, np.broadcast_to(C, X.shape), D / L[:, None], L + margin, margin, 0.0)
-        seen = weight[np.arange(X.shape[0]), part] > 0.0
-        if in_view is not None:
-            seen &= np.asarray(in_view(c, X), bool)
-        out[c] = np.bincount(part, weights=seen, minlength=model.n_parts) / np.maximum(
-            np.bincount(part, minlength=model.n_parts), 1)
-    return out
+    drawn = [_skin_samples(fr, model.arrays.prim_part, n_parts, C, samples, rng) for C in centres]
+    if not drawn or not sum(d[0].shape[0] for d in drawn):
+        return np.zeros((n_cams, n_parts))
+    X = np.concatenate([d[0] for d in drawn])
+    part = np.concatenate([d[1] for d in drawn])
+    cam = np.repeat(np.arange(n_cams), [d[0].shape[0] for d in drawn])
+    D = X - centres[cam]
+    L = np.linalg.norm(D, axis=1)
+    weight = visibility(model, x, centres[cam], D / L[:, None], L + margin, margin, 0.0)  # one pass
+    seen = weight[np.arange(X.shape[0]), part] > 0.0
+    if in_view is not None:
+        for c in range(n_cams):
+            at = cam == c
+            seen[at] &= np.asarray(in_view(c, X[at]), bool)
+    slot = cam * n_parts + part
+    counts = np.bincount(slot, minlength=n_cams * n_parts)
+    return (np.bincount(slot, weights=seen, minlength=n_cams * n_parts) / np.maximum(counts, 1)).reshape(
+        n_cams, n_parts)
 
 
 def joint_visibility(model, x, centres, in_view=None, samples=48):
