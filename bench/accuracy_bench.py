@@ -35,6 +35,7 @@ import time
 import numpy as np
 
 from .. import accuracy, pipeline
+from ..solver import body
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.join(ROOT, ".cache", "bench_sequences")
@@ -93,6 +94,9 @@ def sequence_folder(name, quick):
         params["resolution"] = tuple(v // 2 for v in params["resolution"])
         params["frames"] = (params["frames"][0], params["frames"][0] + 8)
     keyed = dict(params)
+    # the subject is made from the bundled body model: a changed model renders them again
+    with open(body.DATA_DIR / body.LEVELS[params["level"]], "rb") as f:
+        keyed["body_sha1"] = hashlib.sha1(f.read()).hexdigest()
     if params["motion"] in MOTION_VERSION:
         keyed["motion_version"] = MOTION_VERSION[params["motion"]]
     key = hashlib.sha1(json.dumps(keyed, sort_keys=True).encode()).hexdigest()[:12]

@@ -12,6 +12,7 @@ would measure) and converted to the radii L of Eq. 6: a lone primitive's skin
 exp(-2 d) = 0.5 lies at d = ln(2)/2, i.e. at SURFACE * L with SURFACE = sqrt(ln 2 / 2).
 """
 
+import functools
 import json
 import math
 import sys
@@ -208,21 +209,74 @@ def _tracking_primitives():
     return P.items
 
 
-def _split(prim, k, shrink=0.62):
-    """Shape level of detail: `k` smaller primitives along the primitive's longest axis."""
+SPLIT_SPREAD = 1.6  # split centres span +-0.8 (k-1)/k of a lone primitive's skin half-length
+
+
+def _axial_field(u, k, w):
+    """Sum over the k split primitives of exp(-2 ((u - c_i) / w)^2) along the long axis (u in
+    units of the original radius), centres c_i spaced evenly over SPLIT_SPREAD * SURFACE."""
+    return sum(math.exp(-2.0 * ((u - SPLIT_SPREAD * SURFACE * (i - (k - 1) / 2) / k) / w) ** 2)
+               for i in range(k))
+
+
+def _skin_radius(g, c):
+    """Radius of the skin f = 0.5 across the axis where the axial field is g, for cross radii
+    scaled by c (the field is separable: f = g exp(-2 (r / c)^2), Eq. 6)."""
+    return c * math.sqrt(max(math.log(2.0 * g), 0.0) / 2.0)
+
+
+@functools.lru_cache(maxsize=None)
+def split_radii(k):
+    """(long, cross) radius factors of a primitive split in k along its long axis, chosen so
+    that the k primitives' summed field (Eq. 5) has the original's skin: the cross factor
+    puts the skin at the original's radius at the centre, the long factor is the one whose
+    skin profile along the axis is closest (least squares, 200 stations up to the tip) to the
+    original ellipsoid's.  Without this the overlapping fields add up and the detailed model's
+    skin lies 1.2-1.6x further out than the tracking model's."""
+    if k == 1:
+        return 1.0, 1.0
+    stations = [SURFACE * j / 200 for j in range(200)]
+    target = [_skin_radius(math.exp(-2.0 * u * u), 1.0) for u in stations]
+
+    def cross(w):
+        return math.sqrt(math.log(2.0) / math.log(2.0 * _axial_field(0.0, k, w)))
+
+    def mismatch(w):
+        c = cross(w)
+        return sum((_skin_radius(_axial_field(u, k, w), c) - t) ** 2
+                   for u, t in zip(stations, target, strict=True))
+
+    lo, hi = 0.2, 1.0  # golden-section search on the long factor
+    r = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b = hi - r * (hi - lo), lo + r * (hi - lo)
+    fa, fb = mismatch(a), mismatch(b)
+    for _ in range(60):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - r * (hi - lo)
+            fa = mismatch(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + r * (hi - lo)
+            fb = mismatch(b)
+    w = (lo + hi) / 2.0
+    return w, cross(w)
+
+
+def _split(prim, k):
+    """Shape level of detail: `k` smaller primitives along the primitive's longest axis, with
+    the original's skin (split_radii)."""
     radii = prim["radii"]
     a = max(range(3), key=lambda i: radii[i])
+    long, cross = split_radii(k)
     out = []
     for i in range(k):
         t = (i - (k - 1) / 2) / k  # -0.5..0.5 (exclusive) of the length
         q = json.loads(json.dumps(prim))
         q["name"] = f"{prim['name']}_{i}"
-        r = list(radii)
-        r[a] = round(radii[a] * (shrink if k > 1 else 1.0), 6)
-        r = [round(v * (0.97 if j != a else 1.0), 6) if k > 1 else v for j, v in enumerate(r)]
-        q["radii"] = r
+        q["radii"] = [round(v * (long if j == a else cross), 6) for j, v in enumerate(radii)]
         c = list(prim["center"])
-        c[a] += round(1.6 * t * radii[a] * SURFACE, 6)
+        c[a] += round(SPLIT_SPREAD * t * radii[a] * SURFACE, 6)
         q["center"] = c
         out.append(q)
     return out
@@ -241,7 +295,40 @@ def _shape_primitives(tracking):
     return out
 
 
+def _match_skin(shape_data, tracking_data, n_points=20000):
+    """The detailed model with the tracking model's skin: its 14 shape parameters (Table of
+    SHAPE) fitted by least squares (Eq. 14-15, points only) to points on the tracking skin at
+    the rest state, then baked into the primitives' radii so the defaults stay 1.  The split
+    keeps each lone primitive's skin (split_radii) but not the tails of its field, which
+    neighbouring primitives add up differently; this fit closes that gap (to a few mm)."""
+    import numpy as np
+
+    from . import lm, synthetic
+    from .body import from_dict
+    from .problem import Options, make_observations
+    from .state import StateLayout
+
+    tracking, shape = from_dict(tracking_data), from_dict(shape_data)
+    points = synthetic.surface_points(tracking, StateLayout(tracking).default_state(), n_points,
+                                      np.random.default_rng(0))
+    layout = StateLayout(shape)
+    options = Options(coarse_iterations=0, restarts=0, max_iterations=100, reject_distance=0.2,
+                      robust_sigma=0.0, part_weighting=False, lambda_free_space=0.0)
+    result = lm.solve(shape, make_observations(points=points), layout.default_state(), free="shape",
+                      options=options)
+    scale = dict(zip(shape.shape_names, result.x[layout.slices["shape"]].tolist(), strict=True))
+    for prim in shape_data["primitives"]:
+        prim["radii"] = [round(v * (scale[g] if g else 1.0), 6)
+                         for v, g in zip(prim["radii"], prim["shape"], strict=True)]
+    return shape_data
+
+
 def build(level):
+    data = _build(level)
+    return _match_skin(data, _build("tracking")) if level == "shape" else data
+
+
+def _build(level):
     tracking = _tracking_primitives()
     prims = tracking if level == "tracking" else _shape_primitives(tracking)
     parts = ["pelvis", "torso", "head"]

@@ -53,3 +53,55 @@ def test_pose_transforms_for_blender(tracking_model, known):
         assert f[tracking_model.part_names.index(prim["part"])] > 0.5
     elbow = out["joints"]["l_elbow"][:3, 3]
     np.testing.assert_allclose(elbow, out["named_joints"]["l_elbow"])
+
+
+def test_a_split_primitive_keeps_its_skin():
+    """The detailed level's split (default_model.split_radii): k primitives along the long
+    axis whose summed field (Eq. 5) has the lone primitive's skin across its centre and,
+    within 1.5 %, at its tip (the old fixed shrink put it 1.2-1.6x further out)."""
+    from metaball_mocap.solver import default_model
+
+    radii = np.array([0.2, 0.05, 0.06])
+    t = np.linspace(0.0, 0.4, 40001)
+    for k in (2, 3, 4, 5):
+        split = default_model._split({"name": "p", "center": [0.0, 0.0, 0.0], "radii": radii.tolist()}, k)
+        assert len(split) == k
+        for axis in range(3):
+            X = np.zeros((len(t), 3))
+            X[:, axis] = t
+            f = sum(np.exp(-2.0 * np.sum(((X - p["center"]) / p["radii"]) ** 2, axis=1)) for p in split)
+            skin = t[np.argmax(f < 0.5)] / (radii[axis] * default_model.SURFACE)
+            assert abs(skin - 1.0) < (0.015 if axis == 0 else 1e-3), (k, axis, skin)
+
+
+def _skin_radii(model, x, rays):
+    t = np.linspace(0.0, 0.3, 3001)
+    return np.array([t[np.argmax(field.field(model, x, o + t[:, None] * d) < 0.5)] for o, d in rays])
+
+
+def test_both_levels_of_detail_have_the_same_skin(tracking_model, shape_model):
+    """The 227-primitive model is the 54-primitive body in more detail, not a fatter one:
+    around every limb and the trunk, at the rest state and at a posed one, its skin lies
+    where the tracking body's does (median 2.3 mm apart; the old split put it 21 mm out)."""
+    from .conftest import known_state
+
+    for pose in ("rest", "known"):
+        if pose == "rest":
+            xt, xs = StateLayout(tracking_model).default_state(), StateLayout(shape_model).default_state()
+        else:
+            xt, xs = known_state(tracking_model), known_state(shape_model)
+        J = dict(zip(tracking_model.named_joint_names, kinematics.named_joint_positions(tracking_model, xt),
+                     strict=True))
+        rays = []
+        for a, b in (("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"), ("r_shoulder", "r_elbow"),
+                     ("r_elbow", "r_wrist"), ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("r_hip", "r_knee"),
+                     ("r_knee", "r_ankle"), ("pelvis", "neck")):
+            axis = (J[b] - J[a]) / np.linalg.norm(J[b] - J[a])
+            u = np.cross(axis, [0.3, 0.5, 0.8])
+            u /= np.linalg.norm(u)
+            v = np.cross(axis, u)
+            for frac in (0.3, 0.5, 0.7):
+                for angle in np.arange(8) * np.pi / 4:
+                    rays.append((J[a] + frac * (J[b] - J[a]), np.cos(angle) * u + np.sin(angle) * v))
+        apart = np.abs(_skin_radii(shape_model, xs, rays) - _skin_radii(tracking_model, xt, rays))
+        assert np.median(apart) < 0.004 and np.percentile(apart, 90) < 0.008, (pose, np.median(apart))
