@@ -46,13 +46,13 @@ from ..errors import SolverError
 from ..progress import call
 from .joint_fit import named_joint_jacobian, single_blas_thread
 from .lm import Status, step_limits, update_damping
-from .problem import Options, Problem
+from .problem import Options, Problem, fitting_options
 from .state import StateLayout
 
 
 @dataclass
 class FitOptions:
-    solver: Options = field(default_factory=Options)  # data terms: Eq. 13 / §3.7 weights, robust loss
+    solver: Options = field(default_factory=fitting_options)  # data terms (problem.fitting_options)
     max_iterations: int = 25
     ftol: float = 1e-5                      # relative decrease of the total cost
     shared: tuple = ("skeleton", "shape")   # shared slices; add "radii" to free every primitive radius

@@ -137,16 +137,31 @@ class Options:
     collision_margin: float = 1.0
 
 
+# Eq. 15/16 in their distance form, the neutral prior on the spine and clavicles and the
+# self-penetration rows: the data terms of both tracking and the global fit
+SEQUENCE_TERMS = dict(field_residual="distance", neutral_prior=0.03, lambda_collision=1.0)
+
+
 def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
-    one narrow coarse stage, looser cost tolerance, Eq. 15/16 in their distance form, the
-    neutral prior on the spine and clavicles and the self-penetration rows (README "Results":
-    walk 56.8 -> 26.2 mm fitted MPJPE over 16 capture samples, the ring 22 -> 15).  The global
-    fit (fit.FitOptions) keeps Options' defaults: with them there the fast got worse (54.2 ->
-    60.1 mm over 8 samples) and the walk no better."""
+    one narrow coarse stage, looser cost tolerance, SEQUENCE_TERMS (README "Results": walk
+    56.8 -> 26.2 mm fitted MPJPE over 16 capture samples, the ring 22 -> 15, with the
+    inflated detailed body of sessions 1-9)."""
     kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2,
               restarts=0,  # the tracker has its own recovery (track.py)
-              field_residual="distance", neutral_prior=0.03, lambda_collision=1.0)
+              **SEQUENCE_TERMS)
+    kw.update(overrides)
+    return Options(**kw)
+
+
+def fitting_options(**overrides):
+    """Options of the global fit's data terms (fit.FitOptions): SEQUENCE_TERMS and, as the
+    tracker (track.TrackOptions says why), no §3.7 part weights.  Against Options' defaults
+    (the paper's f - 1/2 with §3.7 weights), fitted MPJPE over capture samples: walk 23.9 ->
+    21.3 mm (12), fast 53.2 -> 50.3 (16), arms 19.8 -> 14.0 (2; the paper's terms made the
+    fit worse than the tracking, 14.1, moving the shoulders 2-3 cm up and back), the ring
+    11.6 -> 6.9 (2)."""
+    kw = dict(SEQUENCE_TERMS, part_weighting=False)
     kw.update(overrides)
     return Options(**kw)
 
