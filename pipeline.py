@@ -53,10 +53,14 @@ class Options:
     # relative weight of velocity + acceleration terms in the fit (balanced at the start
     # against the data, so a fast motion gets proportionally less: solver/fit.py)
     smoothness: float = 0.5
-    # relative weight keeping the body near its start: the 24-30 frames of the accuracy bench
-    # determine the bone lengths poorly (measured, max bone error walk/arms/fast: 0.3 ->
-    # 2.9/4.5/5.1 %, 1.0 -> 2.4/3.4/1.9 %, 3.0 -> 2.6/2.9/2.2 % and the lowest MPJPE)
-    body_prior: float = 3.0
+    # relative weight keeping the body near its start (solver/fit.py): the 24-30 frames of
+    # the accuracy bench determine the widths (shoulders, hips) poorly.  Measured with the
+    # fit's data terms of problem.fitting_options, fitted MPJPE (mm) / max bone error, means
+    # over capture samples (walk 6, arms 2, fast 16, ring 2): 0.1 -> walk 18.9 / 1.2 %, arms
+    # 12.2 / 3.2 %; 0.3 -> walk 20.4 / 1.4 %, arms 12.6 / 2.0 %, fast 51.6 / up to 4.5 %
+    # (shoulder width), ring 6.4 / 1.9 %; 1.0 -> 20.9 / 2.2 %, 13.4 / 1.8 %, 50.5 / 2.5 %,
+    # 6.5 / 1.7 %; 3.0 -> 21.1 / 2.6 %, 14.0 / 2.8 %, 50.3 / 2.7 %, 6.9 / 2.4 %
+    body_prior: float = 1.0
     # silhouettes refined by the body model (issue 9): for cameras with neither given masks
     # nor a clean plate, each frame's predicted body projected into the camera seeds GrabCut
     # (capture.segmentation.refine_with_prior) and blobs no body explains (other people,
