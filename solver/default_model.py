@@ -1,8 +1,9 @@
 """Generator of the bundled default body models (solver/data/*.json).
 
 Run `python -m metaball_mocap.solver.default_model` to rewrite the files; the solver only
-ever *loads* them (the model is data).  Proportions are fractions of the stature H from
-Winter, "Biomechanics and Motor Control of Human Movement", 4th ed. (2009), Fig. 4.1
+ever *loads* them (the model is data).  Writing the shape level runs the solver's own LM
+once (_match_skin: it is fitted to the tracking level's skin).  Proportions are fractions
+of the stature H from Winter, "Biomechanics and Motor Control of Human Movement", 4th ed. (2009), Fig. 4.1
 (segment lengths after Drillis & Contini 1966).  Joint-centre offsets that the table does
 not give (pelvis height of L5/S1, hip-joint spacing, clavicle origin) and all primitive
 sizes are estimates for an average adult, marked "estimate" in the file.
@@ -296,8 +297,8 @@ def _shape_primitives(tracking):
 
 
 def _match_skin(shape_data, tracking_data, n_points=20000):
-    """The detailed model with the tracking model's skin: its 14 shape parameters (Table of
-    SHAPE) fitted by least squares (Eq. 14-15, points only) to points on the tracking skin at
+    """The detailed model with the tracking model's skin: its 14 shape parameters (SHAPE)
+    fitted by least squares (Eq. 14-15, points only) to points on the tracking skin at
     the rest state, then baked into the primitives' radii so the defaults stay 1.  The split
     keeps each lone primitive's skin (split_radii) but not the tails of its field, which
     neighbouring primitives add up differently; this fit closes that gap (to a few mm)."""
