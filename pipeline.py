@@ -477,19 +477,19 @@ def in_view(rig):
     return test
 
 
-def joint_visibility(result):
-    """[n_frames, n_named]: how much of the parts meeting at each named joint a camera of the
-    rig sees at each frame's result (solver.visibility.joint_visibility), or None without a
-    rig.  Below solver.visibility.SEEN the joint is the model's guess: a limb hidden behind
-    the body (the walk's far arm from a stereo pair on one side) or out of view."""
+def joint_visibility(model, states, rig):
+    """[n_states, n_named]: how much of the parts meeting at each named joint a camera of
+    `rig` sees at each of `model`'s `states` (solver.visibility.joint_visibility), or None
+    without a rig.  Below solver.visibility.SEEN the joint is the model's guess: a limb hidden
+    behind the body (the walk's far arm from a stereo pair on one side) or out of view."""
     from .solver.visibility import joint_visibility as visibility
 
-    if result.rig is None or not len(result.rig):
+    if rig is None or not len(rig):
         return None
-    centres = [camera.center for camera in result.rig]
-    test = in_view(result.rig)
-    return np.array([visibility(result.model, x, centres, test) for x in result.states]).reshape(
-        len(result.states), len(result.model.named_joint_names))
+    centres = [camera.center for camera in rig]
+    test = in_view(rig)
+    return np.array([visibility(model, x, centres, test) for x in states]).reshape(
+        len(states), len(model.named_joint_names))
 
 
 def joints3d(result, seen=None):
@@ -497,7 +497,7 @@ def joints3d(result, seen=None):
     with, given the rig, the visibility of each joint (`seen`, else joint_visibility)."""
     from .solver.kinematics import named_joint_positions
 
-    seen = joint_visibility(result) if seen is None else seen
+    seen = joint_visibility(result.model, result.states, result.rig) if seen is None else seen
     frames = []
     for k, (i, t, x) in enumerate(zip(result.frames, result.tracks, result.states, strict=True)):
         frame = {"index": int(i), "status": t.status,
@@ -582,7 +582,7 @@ def write(result, out_dir, progress=None, overlays=True):
         os.replace(tmp, path)
         paths[name] = path
 
-    seen = joint_visibility(result)
+    seen = joint_visibility(result.model, result.states, result.rig)
     if seen is not None:  # as joints3d.json has it, so that its flags and report.json's agree
         seen = np.round(seen, 2)
     dump("joints3d.json", joints3d(result, seen))

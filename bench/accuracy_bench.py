@@ -152,9 +152,10 @@ def _mm(value):
 
 def truth_seen(folder, rig):
     """{frame index: bool per accuracy.LIMB_JOINTS}: which limb joints a camera of `rig` sees
-    at the true pose (ground_truth/body.json and motion.npz; solver.visibility), or None."""
+    at the true pose (ground_truth/body.json and motion.npz; pipeline.joint_visibility), or
+    None."""
     from ..solver.body import load_body
-    from ..solver.visibility import SEEN, joint_visibility
+    from ..solver.visibility import SEEN
 
     motion = os.path.join(folder, "ground_truth", "motion.npz")
     if rig is None or not os.path.exists(motion):
@@ -162,9 +163,10 @@ def truth_seen(folder, rig):
     model = load_body(os.path.join(folder, "ground_truth", "body.json"))
     data = np.load(motion)
     idx = [model.named_joint_names.index(j) for j in accuracy.LIMB_JOINTS]
-    centres, test = [camera.center for camera in rig], pipeline.in_view(rig)
-    return {int(i): joint_visibility(model, x, centres, test)[idx] >= SEEN
-            for i, x in zip(data["frames"], data["states"], strict=True)}
+    seen = pipeline.joint_visibility(model, data["states"], rig)
+    if seen is None:
+        return None
+    return {int(i): v[idx] >= SEEN for i, v in zip(data["frames"], seen, strict=True)}
 
 
 def truth_joints(folder):
