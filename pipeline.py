@@ -53,14 +53,26 @@ class Options:
     # relative weight of velocity + acceleration terms in the fit (balanced at the start
     # against the data, so a fast motion gets proportionally less: solver/fit.py)
     smoothness: float = 0.5
-    # relative weight keeping the body near its start (solver/fit.py): the 24-30 frames of
-    # the accuracy bench determine the widths (shoulders, hips) poorly.  Measured with the
-    # fit's data terms of problem.fitting_options, fitted MPJPE (mm) / max bone error, means
-    # over capture samples (walk 6, arms 2, fast 16, ring 2): 0.1 -> walk 18.9 / 1.2 %, arms
-    # 12.2 / 3.2 %; 0.3 -> walk 20.4 / 1.4 %, arms 12.6 / 2.0 %, fast 51.6 / up to 4.5 %
-    # (shoulder width), ring 6.4 / 1.9 %; 1.0 -> 20.9 / 2.2 %, 13.4 / 1.8 %, 50.5 / 2.5 %,
-    # 6.5 / 1.7 %; 3.0 -> 21.1 / 2.6 %, 14.0 / 2.8 %, 50.3 / 2.7 %, 6.9 / 2.4 %
-    body_prior: float = 1.0
+    # relative weight keeping the body near its start (solver/fit.py), and its factor for
+    # the joint spacings across the trunk (hip and shoulder width), which the surface barely
+    # tells apart from the trunk's own width (a shape group) over the 24-30 frames of the
+    # accuracy bench.  Fitted MPJPE (mm) / largest bone error, means over capture samples
+    # (walk 12, arms 2, fast 16, ring 2, ring without masks 2; fewer where shown), with the
+    # fit's data terms of problem.fitting_options:
+    #   0.1, widths x10: walk 19.0 / 1.5 %, arms 12.1 / 1.4 %, fast 51.4 / 2.7 %, ring 6.8 /
+    #     2.2 %, without masks 9.6 / 1.5 %.  Where the tracking is right (the walk) the
+    #     freer shape moves towards the truth (arm widths 1.006 -> 1.041 / 1.045, truth
+    #     1.065 / 1.050; the upper arm's length +2.2 -> +0.4 %); where it is not (the fast's
+    #     lost arm and leg) it takes up some of the error (hand size 1.01 -> 1.09, truth 0.90)
+    #   0.1 alone (walk 6): walk 18.9 / 1.2 %, arms 12.2 / 3.2 % (hip width)
+    #   0.1 on the lengths only (walk 6): walk 20.3, arms 12.0
+    #   0.2, widths x5 (walk 6, fast 8): walk 20.0, fast 49.4; 0.1 with shape x3: 20.0, 49.3
+    #   0.3: walk 20.4 (6) / 1.4 %, arms 12.6 / 2.0 %, fast 51.6 / 4.5 % (shoulder width)
+    #   1.0 (session 10): walk 21.2 / 2.3 %, arms 13.4 / 1.8 %, fast 50.5 / 2.5 %, ring 6.5
+    #     / 1.7 %, without masks 9.7 / 2.2 %
+    #   3.0: walk 21.1 (6) / 2.6 %, arms 14.0 / 2.8 %, fast 50.3 / 2.7 %, ring 6.9 / 2.4 %
+    body_prior: float = 0.1
+    body_prior_widths: float = 10.0
     # silhouettes refined by the body model (issue 9): for cameras with neither given masks
     # nor a clean plate, each frame's predicted body projected into the camera seeds GrabCut
     # (capture.segmentation.refine_with_prior) and blobs no body explains (other people,
@@ -361,6 +373,7 @@ def run(sequence_dir, options=None, progress=None):
             velocity=o.smoothness,
             acceleration=o.smoothness,
             shared_prior=o.body_prior,
+            prior_factors={f"skeleton.{w}": o.body_prior_widths for w in ("hip_width", "shoulder_width")},
             informative_frames=o.informative_frames if len(frames) > o.informative_frames else 0,
         )
         result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options, progress=stage("fit"))

@@ -57,6 +57,7 @@ class FitOptions:
     ftol: float = 1e-5                      # relative decrease of the total cost
     shared: tuple = ("skeleton", "shape")   # shared slices; add "radii" to free every primitive radius
     shared_prior: float = 0.0               # relative weight pulling s towards its start value
+    prior_factors: dict = field(default_factory=dict)  # shared entry name -> factor on shared_prior
     velocity: float = 0.0                   # relative weight of pose velocity smoothness
     acceleration: float = 0.0               # relative weight of pose acceleration smoothness
     limit_prior: float = 0.0                # relative weight of the joint-limit prior
@@ -520,6 +521,7 @@ def _fit_sequence(model, observations, states, o, progress):
     s_scale = np.where(np.abs(seq.s0) > 1e-9, np.abs(seq.s0), 1.0)
     prior_h = (o.shared_prior * float(np.mean(np.diag(data.C) * s_scale ** 2)) / s_scale ** 2
                if n_s else np.zeros(0))
+    prior_h *= _prior_factors(layout, seq.shared, o.prior_factors)
 
     def total(X, s, data_cost, contact=None):
         rc, rg, rd, c1, c2, contact = reg.evaluate(X, contact)
@@ -590,6 +592,18 @@ def _fit_sequence(model, observations, states, o, progress):
                      initial_cost=initial_cost, data_cost=data.cost, initial_data_cost=initial_data,
                      iterations=it, history=history, informative_frames=list(seq.informative),
                      fallback_frames=fallback, smoothness_factor=smooth_factor)
+
+
+def _prior_factors(layout, shared, factors):
+    """Per shared entry, its factor on the body prior (FitOptions.prior_factors, 1 where
+    unnamed); a name that is not a shared entry is an error."""
+    names = [layout.names[i] for i in shared]
+    out = np.ones(len(names))
+    for name, value in factors.items():
+        if name not in names:
+            raise SolverError(f"FitOptions.prior_factors: {name!r} is not a shared parameter")
+        out[names.index(name)] = float(value)
+    return out
 
 
 def _damped_step(A, C1, C2, B, g, C, g_s, held_p, held_s, Dp2, Ds2, mu, lim_p, lim_s, per_entry):

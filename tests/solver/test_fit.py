@@ -4,6 +4,7 @@ temporal smoothness, most informative frames."""
 import numpy as np
 import pytest
 
+from metaball_mocap.errors import SolverError
 from metaball_mocap.solver import body, fit, kinematics, lm, synthetic
 from metaball_mocap.solver.problem import make_observations
 from metaball_mocap.solver.state import StateLayout
@@ -94,6 +95,23 @@ def test_fit_recovers_the_skeleton_and_improves_every_pose(sequence):
     # one shared set: every frame carries the same skeleton
     shared = layout.select(["skeleton", "shape"])
     assert all(np.array_equal(s[shared], result.states[0][shared]) for s in result.states)
+
+
+def test_a_prior_factor_holds_one_shared_parameter_and_frees_the_rest(sequence):
+    """FitOptions.prior_factors: the body prior of one named entry multiplied (pipeline's
+    stiffer hip and shoulder widths); an unknown name is an error, not silently ignored."""
+    model, layout, truth, observations, start = sequence
+    held = "skeleton.upper_arm_length"
+    opts = dict(max_iterations=12, shared_prior=0.02)
+    result = fit.fit_sequence(model, observations, start,
+                              fit.FitOptions(prior_factors={held: 1e6}, **opts))
+    k, thigh = layout.index(held), layout.index("skeleton.thigh_length")
+    assert abs(result.states[0][k] / start[0][k] - 1) < 1e-3
+    # the thigh is free: it moves most of the way to the truth, as without the factor
+    assert abs(result.states[0][thigh] - truth[0][thigh]) < 0.5 * abs(start[0][thigh] - truth[0][thigh])
+    with pytest.raises(SolverError, match="skeleton.arm_span"):
+        fit.fit_sequence(model, observations, start,
+                         fit.FitOptions(prior_factors={"skeleton.arm_span": 2.0}, **opts))
 
 
 def test_velocity_smoothness_reduces_jitter(sequence):
