@@ -1,4 +1,5 @@
-"""Self-penetration (beyond the paper): a limb may not sink into the trunk.
+"""Self-penetration (beyond the paper): a limb may not sink into the trunk, nor a leg into
+the other leg.
 
 A limb that no camera sees -- the walk's far arm, hidden behind the torso from a stereo
 pair -- is free, for the data, to settle inside the torso, where it claims the torso's own
@@ -20,6 +21,15 @@ root moves both and drops out.  Only pose columns get derivatives (skeleton, rad
 held by the caller: tracking).  Primitives that overlap the trunk where the limb joins it
 (the deltoid) are not limb primitives here: those whose centre lies within `root_zone` of
 their limb's root joint in the rest pose.
+
+The legs (PAIRS): each leg's primitives against the other leg's field, at half the margin
+(LEG_MARGIN: the thighs meet near the crotch, and the tracking body's legs touch at the
+walk's true poses with the full margin, by up to 2.2 mm).  The far leg of a person seen
+from the side, hidden behind the near one, otherwise settles on the near leg's points: the
+fast's left knee was tracked 10-13 cm from the right one in its first 14 frames, 20-25 cm
+in truth, 70-150 mm off.  Fitted MPJPE over capture samples with / without the leg rows:
+fast 48.7 / 51.4 mm (16; tracking 49.7 / 52.8), walk 18.9 / 19.0 (12), arms 12.1 / 12.1,
+the ring 6.8 / 6.8; at the full margin walk 20.3 (6 samples), fast 47.7 (8).
 """
 
 import math
@@ -32,20 +42,55 @@ from .kinematics import dof_ancestors
 
 LIMB_PARTS = ("l_upper_arm", "l_lower_arm", "l_hand", "r_upper_arm", "r_lower_arm", "r_hand")
 TRUNK_PARTS = ("pelvis", "torso", "head")
+LEFT_LEG = ("l_thigh", "l_shin", "l_foot")
+RIGHT_LEG = ("r_thigh", "r_shin", "r_foot")
+LEG_MARGIN = 0.5
+# (limb parts, the parts they may not sink into, factor on the margin): the arms and the
+# trunk, each leg and the other
+PAIRS = ((LIMB_PARTS, TRUNK_PARTS, 1.0), (LEFT_LEG, RIGHT_LEG, LEG_MARGIN), (RIGHT_LEG, LEFT_LEG, LEG_MARGIN))
 
 
 class Collisions:
-    """The limb / trunk primitive pairs of a model and what their rows need."""
+    """The limb / obstacle primitive pairs of a model (PAIRS) and what their rows need."""
 
-    def __init__(self, model, fr_rest, margin=1.0, root_zone=0.1):
+    def __init__(self, model, fr_rest, margin=1.0, root_zone=0.1, pairs=None):
+        a = model.arrays
+        # anc[k, b]: DoF k moves the frame of DoF b (k is b or one of its ancestors)
+        self.ancestors = np.ascontiguousarray(dof_ancestors(model).T)
+        self.kind = a.dof_kind.copy()
+        self.margin = float(margin)
+        self.bone = a.prim_bone
+        self.groups = [_Group(model, fr_rest, self.ancestors, limb, obstacle, factor, root_zone)
+                       for limb, obstacle, factor in (PAIRS if pairs is None else pairs)]
+        self.groups = [g for g in self.groups if g.limb.size and g.trunk.size]
+
+    def rows(self, fr, free):
+        """(r [m], J [m, n_free]) of the violated hinges at the state of kinematics.Frames
+        `fr`; free: state indices of the columns (non-pose columns get zero derivatives)."""
+        dofs = np.where(free < self.kind.shape[0], free, -1).astype(np.int64)
+        out_r, out_J = [], []
+        for grp in self.groups:
+            n = grp.limb.size
+            r, J = np.empty(n), np.zeros((n, free.size))
+            m = hinge_rows(fr.prim_R, fr.prim_c, fr.prim_l, grp.limb, grp.trunk, self.bone, self.ancestors,
+                           self.kind, fr.w, fr.p, grp.length, self.margin * grp.margin, dofs, r, J)
+            out_r.append(r[:m])
+            out_J.append(J[:m])
+        if not out_r:
+            return np.zeros(0), np.zeros((0, free.size))
+        return np.concatenate(out_r), np.concatenate(out_J)
+
+
+class _Group:
+    """One (limb parts, obstacle parts) pair of Collisions: the limb primitives (those away
+    from the limb's root joint) and the obstacle's primitives and field length."""
+
+    def __init__(self, model, fr_rest, anc, limb_parts, obstacle_parts, margin, root_zone):
+        self.margin = float(margin)
         a = model.arrays
         parts = model.part_names
-        limb_ids = [parts.index(p) for p in LIMB_PARTS if p in parts]
-        trunk_ids = [parts.index(p) for p in TRUNK_PARTS if p in parts]
-        # anc[k, b]: DoF k moves the frame of DoF b (k is b or one of its ancestors)
-        anc = np.ascontiguousarray(dof_ancestors(model).T)
-        self.ancestors = anc
-        self.kind = a.dof_kind.copy()
+        limb_ids = [parts.index(p) for p in limb_parts if p in parts]
+        trunk_ids = [parts.index(p) for p in obstacle_parts if p in parts]
         trunk_bones = np.unique(a.prim_bone[np.isin(a.prim_part, trunk_ids)])
         carries_trunk = anc[:, trunk_bones].any(axis=1)  # DoF k moves some trunk primitive
         limb = []
@@ -58,21 +103,9 @@ class Collisions:
                 limb.append(i)
         self.limb = np.array(limb, np.int64)
         self.trunk = np.flatnonzero(np.isin(a.prim_part, trunk_ids)).astype(np.int64)
-        self.margin = float(margin)
-        self.bone = a.prim_bone
         # length of the field's distance (a lone primitive's radial distance when it equals
-        # its radius): the trunk primitives' median mean radius at rest
+        # its radius): the obstacle primitives' median mean radius at rest
         self.length = float(np.median(fr_rest.prim_l[self.trunk].mean(axis=1))) if self.trunk.size else 0.0
-
-    def rows(self, fr, free):
-        """(r [m], J [m, n_free]) of the violated hinges at the state of kinematics.Frames
-        `fr`; free: state indices of the columns (non-pose columns get zero derivatives)."""
-        n = self.limb.size
-        r, J = np.empty(n), np.zeros((n, free.size))
-        dofs = np.where(free < self.kind.shape[0], free, -1).astype(np.int64)
-        m = hinge_rows(fr.prim_R, fr.prim_c, fr.prim_l, self.limb, self.trunk, self.bone, self.ancestors,
-                       self.kind, fr.w, fr.p, self.length, self.margin, dofs, r, J)
-        return r[:m], J[:m]
 
 
 @njit(cache=True, nogil=True)

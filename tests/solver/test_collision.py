@@ -12,6 +12,7 @@ from metaball_mocap.solver.state import StateLayout
 
 ARM_IN_TORSO = {"l_shoulder.ry": 1.5, "l_shoulder.rz": -1.4, "l_elbow.rz": -1.6}  # forearm through the chest
 LEFT_ARM = ("l_upper_arm", "l_lower_arm", "l_hand")
+LEFT_LEG = ("l_thigh", "l_shin", "l_foot")
 
 
 def _with(model, x, values):
@@ -83,6 +84,33 @@ def test_a_hidden_arm_is_pushed_out_of_the_torso(tracking_model, known, weight):
     names = model.named_joint_names
     err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
     for name in ("head", "r_elbow", "r_wrist", "l_knee", "r_ankle"):
+        assert err[names.index(name)] < 0.015
+
+
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_a_hidden_leg_is_pushed_out_of_the_other(tracking_model, known, weight):
+    """No observation sees the left leg (the far leg, behind the near one), which starts
+    crossed into the right one (knees 5 cm apart): only the leg-against-leg rows move it out.
+    Those rows are quiet on the walk's natural poses (test_natural_poses_do_not_collide)."""
+    model = tracking_model
+    layout = StateLayout(model)
+    coll, _ = _collisions(model)
+    rng = np.random.default_rng(5)
+    parts = [p for p in model.part_names if p not in LEFT_LEG]
+    pts = synthetic.surface_points(model, known, 3000, rng, noise=0.003, parts=parts)
+    start = _with(model, known, {"l_hip.ry": 0.3, "l_hip.rx": known[layout.index("r_hip.rx")]})
+    r0, _ = coll.rows(frames(model, start, layout), layout.select("pose"))
+    assert r0.size and r0.max() > 0.03
+    res = lm.solve(model, make_observations(pts), start, options=tracking_options(lambda_collision=weight))
+    r, _ = coll.rows(frames(model, res.x, layout), layout.select("pose"))
+    depth = r.max() if r.size else 0.0
+    if weight == 0.0:
+        assert depth > 0.02  # measured: 6.3 cm deep at the start, still 2.6 cm at the end
+    else:
+        assert depth < 0.005
+    names = model.named_joint_names
+    err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
+    for name in ("head", "l_wrist", "r_wrist", "r_knee", "r_ankle"):
         assert err[names.index(name)] < 0.015
 
 
