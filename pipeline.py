@@ -58,7 +58,8 @@ class Options:
     # tells apart from the trunk's own width (a shape group) over the 24-30 frames of the
     # accuracy bench.  Fitted MPJPE (mm) / largest bone error, means over capture samples
     # (walk 12, arms 2, fast 16, ring 2, ring without masks 2; fewer where shown), with the
-    # fit's data terms of problem.fitting_options:
+    # fit's data terms of problem.fitting_options, before the legs' collision rows
+    # (collision.py; with them: walk 18.9, fast 48.7):
     #   0.1, widths x10: walk 19.0 / 1.5 %, arms 12.1 / 1.4 %, fast 51.4 / 2.7 %, ring 6.8 /
     #     2.2 %, without masks 9.6 / 1.5 %.  Where the tracking is right (the walk) the
     #     freer shape moves towards the truth (arm widths 1.006 -> 1.041 / 1.045, truth

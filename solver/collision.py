@@ -53,7 +53,7 @@ PAIRS = ((LIMB_PARTS, TRUNK_PARTS, 1.0), (LEFT_LEG, RIGHT_LEG, LEG_MARGIN), (RIG
 class Collisions:
     """The limb / obstacle primitive pairs of a model (PAIRS) and what their rows need."""
 
-    def __init__(self, model, fr_rest, margin=1.0, root_zone=0.1, pairs=None):
+    def __init__(self, model, fr_rest, margin=1.0, root_zone=0.1):
         a = model.arrays
         # anc[k, b]: DoF k moves the frame of DoF b (k is b or one of its ancestors)
         self.ancestors = np.ascontiguousarray(dof_ancestors(model).T)
@@ -61,7 +61,7 @@ class Collisions:
         self.margin = float(margin)
         self.bone = a.prim_bone
         self.groups = [_Group(model, fr_rest, self.ancestors, limb, obstacle, factor, root_zone)
-                       for limb, obstacle, factor in (PAIRS if pairs is None else pairs)]
+                       for limb, obstacle, factor in PAIRS]
         self.groups = [g for g in self.groups if g.limb.size and g.trunk.size]
 
     def rows(self, fr, free):
