@@ -61,30 +61,34 @@ def test_natural_poses_do_not_collide(tracking_model, known):
         assert r.size == 0
 
 
+def _hidden_limb(model, known, hidden, start_values, weight, seed):
+    """Solve from `known` with `start_values` on a limb whose parts `hidden` no observation
+    sees: (deepest hinge at the start, at the solution, named-joint errors to `known`)."""
+    layout = StateLayout(model)
+    coll, _ = _collisions(model)
+    rng = np.random.default_rng(seed)
+    parts = [p for p in model.part_names if p not in hidden]
+    pts = synthetic.surface_points(model, known, 3000, rng, noise=0.003, parts=parts)
+    start = _with(model, known, start_values)
+    r0, _ = coll.rows(frames(model, start, layout), layout.select("pose"))
+    res = lm.solve(model, make_observations(pts), start, options=tracking_options(lambda_collision=weight))
+    r, _ = coll.rows(frames(model, res.x, layout), layout.select("pose"))
+    err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
+    return r0.max(initial=0.0), r.max(initial=0.0), dict(zip(model.named_joint_names, err, strict=True))
+
+
 @pytest.mark.parametrize("weight", [0.0, 1.0])
 def test_a_hidden_arm_is_pushed_out_of_the_torso(tracking_model, known, weight):
     """No observation sees the left arm, which starts through the chest: only the collision
     rows move it out (without them it stays where it started)."""
-    model = tracking_model
-    layout = StateLayout(model)
-    coll, _ = _collisions(model)
-    rng = np.random.default_rng(3)
-    parts = [p for p in model.part_names if p not in LEFT_ARM]
-    pts = synthetic.surface_points(model, known, 3000, rng, noise=0.003, parts=parts)
-    start = _with(model, known, ARM_IN_TORSO)
-    r0, _ = coll.rows(frames(model, start, layout), layout.select("pose"))
-    res = lm.solve(model, make_observations(pts), start, options=tracking_options(lambda_collision=weight))
-    r, _ = coll.rows(frames(model, res.x, layout), layout.select("pose"))
-    depth = r.max() if r.size else 0.0
+    depth0, depth, err = _hidden_limb(tracking_model, known, LEFT_ARM, ARM_IN_TORSO, weight, 3)
     if weight == 0.0:
-        assert depth > 0.5 * r0.max()
+        assert depth > 0.5 * depth0
     else:
         assert depth < 0.005  # m: out of the torso
     # the observed body is where it was
-    names = model.named_joint_names
-    err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
     for name in ("head", "r_elbow", "r_wrist", "l_knee", "r_ankle"):
-        assert err[names.index(name)] < 0.015
+        assert err[name] < 0.015
 
 
 @pytest.mark.parametrize("weight", [0.0, 1.0])
@@ -92,26 +96,16 @@ def test_a_hidden_leg_is_pushed_out_of_the_other(tracking_model, known, weight):
     """No observation sees the left leg (the far leg, behind the near one), which starts
     crossed into the right one (knees 5 cm apart): only the leg-against-leg rows move it out.
     Those rows are quiet on the walk's natural poses (test_natural_poses_do_not_collide)."""
-    model = tracking_model
-    layout = StateLayout(model)
-    coll, _ = _collisions(model)
-    rng = np.random.default_rng(5)
-    parts = [p for p in model.part_names if p not in LEFT_LEG]
-    pts = synthetic.surface_points(model, known, 3000, rng, noise=0.003, parts=parts)
-    start = _with(model, known, {"l_hip.ry": 0.3, "l_hip.rx": known[layout.index("r_hip.rx")]})
-    r0, _ = coll.rows(frames(model, start, layout), layout.select("pose"))
-    assert r0.size and r0.max() > 0.03
-    res = lm.solve(model, make_observations(pts), start, options=tracking_options(lambda_collision=weight))
-    r, _ = coll.rows(frames(model, res.x, layout), layout.select("pose"))
-    depth = r.max() if r.size else 0.0
+    layout = StateLayout(tracking_model)
+    crossed = {"l_hip.ry": 0.3, "l_hip.rx": known[layout.index("r_hip.rx")]}
+    depth0, depth, err = _hidden_limb(tracking_model, known, LEFT_LEG, crossed, weight, 5)
+    assert depth0 > 0.03
     if weight == 0.0:
         assert depth > 0.02  # measured: 6.3 cm deep at the start, still 2.6 cm at the end
     else:
         assert depth < 0.005
-    names = model.named_joint_names
-    err = np.linalg.norm(named_joint_positions(model, res.x) - named_joint_positions(model, known), axis=1)
     for name in ("head", "l_wrist", "r_wrist", "r_knee", "r_ankle"):
-        assert err[names.index(name)] < 0.015
+        assert err[name] < 0.015
 
 
 def test_neutral_prior_straightens_an_unobserved_spine(tracking_model, known):
