@@ -154,13 +154,12 @@ def truth_seen(folder, rig):
     """{frame index: bool per accuracy.LIMB_JOINTS}: which limb joints a camera of `rig` sees
     at the true pose (ground_truth/body.json and motion.npz; pipeline.joint_visibility), or
     None."""
-    from ..solver.body import load_body
     from ..solver.visibility import SEEN
 
     motion = os.path.join(folder, "ground_truth", "motion.npz")
     if rig is None or not os.path.exists(motion):
         return None
-    model = load_body(os.path.join(folder, "ground_truth", "body.json"))
+    model = body.load_body(os.path.join(folder, "ground_truth", "body.json"))
     data = np.load(motion)
     idx = [model.named_joint_names.index(j) for j in accuracy.LIMB_JOINTS]
     seen = pipeline.joint_visibility(model, data["states"], rig)
