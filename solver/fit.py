@@ -44,6 +44,7 @@ from numba import njit
 
 from ..errors import SolverError
 from ..progress import call
+from . import parallel
 from .joint_fit import named_joint_jacobian, single_blas_thread
 from .lm import Status, step_limits, update_damping
 from .problem import Options, Problem, fitting_options
@@ -422,22 +423,34 @@ class _Sequence:
         pose = np.arange(self.n_pose)
         for f in range(self.F):
             free = np.concatenate([pose, self.shared]) if f in inf else pose
-            p = Problem(self.model, self.observations[f], free, self.o.solver)
-            p.start(self.state(f))
-            self.problems[f] = p
+            self.problems[f] = Problem(self.model, self.observations[f], free, self.o.solver)
+        for _ in parallel.imap_ordered(lambda f: self.problems[f].start(self.state(f)), range(self.F)):
+            pass
 
-    def evaluate(self, X, s, want=True, segment=True):
+    def evaluate(self, X, s, want=True, segment=True, speculate=False):
         """The data term at poses X and shared s: a _Blocks (with `want`, also each frame's
-        A_f, B_f, g_f and the summed C, g_s)."""
+        A_f, B_f, g_f and the summed C, g_s).  Without want and segment: a trial's costs
+        (with `speculate`, preparing the evaluation that follows an accepted step)."""
         n, n_s, F = self.n_pose, self.shared.size, self.F
         out = _Blocks(costs=np.zeros(F))
         if want:
             out.A, out.B, out.g = np.zeros((F, n, n)), np.zeros((F, n, n_s)), np.zeros((F, n))
             out.C, out.g_s = np.zeros((n_s, n_s)), np.zeros(n_s)
-        for f, p in enumerate(self.problems):
+        def one(f):  # frames are independent: on several cores (parallel.py)
+            p = self.problems[f]
             if p.obs.n == 0:
+                return None
+            if not (want or segment):  # a trial (Problem.trial_cost; speculate: as lm.py)
+                return p.trial_cost(self.state(f, X, s), speculate=speculate)
+            return p.evaluate(self.state(f, X, s), want=want, segment=segment)
+
+        for f, ev in enumerate(parallel.imap_ordered(one, range(self.F))):
+            if ev is None:
                 continue
-            ev = p.evaluate(self.state(f, X, s), want=want, segment=segment)
+            if not (want or segment):
+                out.costs[f] = ev
+                continue
+            p = self.problems[f]
             out.costs[f] = ev.cost
             if want:
                 out.A[f], out.g[f] = ev.H[:n, :n], ev.g[:n]
@@ -468,14 +481,16 @@ def select_informative_frames(seq, k):
     Schur-reduced block C_f - B_f' A_f^-1 B_f (its pose marginalised out)."""
     seq.build_problems(range(seq.F))
     n, n_s = seq.n_pose, seq.shared.size
-    infos = []
-    for f, p in enumerate(seq.problems):
+
+    def info(f):
+        p = seq.problems[f]
         if p.obs.n == 0:
-            infos.append(np.zeros((n_s, n_s)))
-            continue
+            return np.zeros((n_s, n_s))
         H = p.evaluate(seq.state(f)).H
         A = H[:n, :n] + 1e-9 * (np.trace(H[:n, :n]) / n + 1e-12) * np.eye(n)
-        infos.append(H[n:, n:] - H[n:, :n] @ np.linalg.solve(A, H[:n, n:]))
+        return H[n:, n:] - H[n:, :n] @ np.linalg.solve(A, H[:n, n:])
+
+    infos = parallel.map_ordered(info, range(seq.F))
     eps = 1e-6 * max(1e-300, float(np.mean([np.trace(i) for i in infos])) / max(n_s, 1))
     total, chosen = eps * np.eye(n_s), []
     for _ in range(min(k, seq.F)):
@@ -534,6 +549,7 @@ def _fit_sequence(model, observations, states, o, progress):
     D_s = np.zeros(n_s)
     mu, nu = o.solver.mu0, 2.0
     history, status, it = [cost], Status.MAX_ITERATIONS, 0
+    speculate = True
     while it < o.max_iterations:
         it += 1
         call(progress, it / o.max_iterations, f"fit iteration {it}, cost {cost:.5g}")
@@ -559,11 +575,12 @@ def _fit_sequence(model, observations, states, o, progress):
             trial = seq.evaluate(Xt, st)
         else:
             # as lm.py: judged with this iteration's segmentation, re-segmented once accepted
-            trial = seq.evaluate(Xt, st, want=False, segment=False)
+            trial = seq.evaluate(Xt, st, want=False, segment=False, speculate=speculate)
         trial_cost, trial_reg = total(Xt, st, trial.cost, None if o.resegment_trial else contact)
         actual = cost - trial_cost
         rho = actual / pred if pred > 0 else (-1.0 if actual <= 0 else 1.0)
         mu, nu = update_damping(mu, nu, rho)
+        speculate = rho > 0
         if rho > 0:
             previous = cost
             if o.resegment_trial:

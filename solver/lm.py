@@ -210,6 +210,7 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
     history = [ev.cost]
     status = Status.MAX_ITERATIONS
     it = 0
+    speculate = True
     while it < max_iterations:
         if scaled_gradient(ev.g, D, ev.cost) <= o.gtol:
             status = Status.GRADIENT
@@ -223,7 +224,8 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
         xt = x.copy()
         xt[free] = xf + dx
         # trial cost with this iteration's segmentation and §3.7 weights (a consistent model)
-        cost_t = problem.trial_cost(xt)
+        # (speculating that it is accepted unless the last one was not: Problem.trial_cost)
+        cost_t = problem.trial_cost(xt, speculate=speculate)
         nev += 1
         actual = ev.cost - cost_t
         rho = gain_ratio(actual, pred)
@@ -231,6 +233,7 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
             print(it, f"{ev.cost:.4f} pred {pred:.3g} act {actual:.3g} rho {rho:.3f} mu {mu:.3g} "
                   f"|dx| {np.abs(dx).max():.3g}")
         mu, nu = update_damping(mu, nu, rho)
+        speculate = rho > 0.0
         if rho > 0.0:
             # accepted: re-segment, re-weight, re-estimate X* and the normal equations there
             x, cost_before = xt, ev.cost

@@ -329,6 +329,9 @@ class Problem:
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
         # (key, stats, normal equations or None) of the pass Problem.start ran, until the next pass
         self._fresh = None
+        # (x, points stats at x, the segmentation before) of a speculative trial (trial_cost)
+        self._speculation = None
+        self._no_stats = np.zeros((0, 3))
         # Options.neutral_prior / lambda_collision: the free rotation columns (their weights'
         # scale) and the weights (set by start)
         self._rotation_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
@@ -378,34 +381,52 @@ class Problem:
         shape = np.ascontiguousarray(x[s["shape"]])
         return fr, reach, radii, shape
 
-    def _run(self, x, segment, want, rows_p=None, rows_r=None):
-        """Both kernels; returns per-type stats arrays."""
+    def _run(self, x, segment, want, rows_p=None, rows_r=None, trial=None, points=None):
+        """The kernels of every observation type; returns per-type stats arrays.
+        trial: a speculative trial (trial_cost): the points' pass segments and evaluates
+        at x and accumulates into `trial` the trial's stats under the previous segmentation;
+        rays and free space run as a trial.  points: the speculation's points stats at x
+        (evaluate after it): the points' pass is not run again."""
         self._fresh = None
+        if points is None:
+            self._drop_speculation()
         a = self.model.arrays
         fr, reach, radii, shape = self._geometry(x)
         self._fr = fr
         n_parts = self.model.n_parts
         sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
+        kept = (self._Hp, self._gp) if points is not None else ()  # the speculation's points
         for buf in (self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf):
-            buf[...] = 0.0
+            if not any(buf is k for k in kept):
+                buf[...] = 0.0
         geo, dofg = pack_geometry(fr)
-        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims) if segment \
-            else np.zeros((n_parts, 4))
+        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims) \
+            if segment or trial is not None else np.zeros((n_parts, 4))
         common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
                   a.prim_part, reach, sphere)
         P, R = self._pt, self._ry
-        if self.mode == 1 and self.options.model_to_data > 0 and self.obs.points.shape[0]:
+        own_points = P["assign"]  # the free-space segments' own parts
+        if trial is not None:
+            own_points = P["assign"].copy()
+        if points is not None:
+            sp = points
+        elif self.mode == 1 and self.options.model_to_data > 0 and self.obs.points.shape[0]:
             if segment or self._m2d is None:
                 self._m2d = self._model_to_data(fr)
             Xm, am = self._m2d
             n = Xm.shape[0]
             points_pass(Xm, *common, False, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
                         np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows,
-                        self._no_vis)
-        if self.obs.points.shape[0]:
-            points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
-                        P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
-                        self._no_rows if rows_p is None else rows_p, self._vis_p)
+                        self._no_vis, self._no_stats)
+        if self.obs.points.shape[0] and points is None:
+            if trial is not None:  # a full pass at x that also judges the trial (points_pass)
+                points_pass(self.obs.points, *common, True, self.reject, self.part_scale, True, self.mode,
+                            P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
+                            self._no_rows, self._vis_p, trial)
+            else:
+                points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
+                            P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
+                            self._no_rows if rows_p is None else rows_p, self._vis_p, self._no_stats)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
@@ -414,7 +435,7 @@ class Problem:
         if self._fs_O.shape[0] and rows_p is None:
             F = self._fs
             n_background = self._fs_O.shape[0] - self._fs_index.size
-            own = np.concatenate([P["assign"][self._fs_index], np.full(n_background, -2, np.int64)])
+            own = np.concatenate([own_points[self._fs_index], np.full(n_background, -2, np.int64)])
             free_space_pass(self._fs_O, self._fs_U, self._fs_length, own, self._fs_kind, geo, dofg,
                             self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
                             sphere, segment, self.part_scale, self._skin_gradient, self.mode, want,
@@ -423,6 +444,13 @@ class Problem:
                             F["weight"], F["geo"], self._Hf, self._gf, sf)
         self._sf = sf
         return sp, sr
+
+    def _drop_speculation(self):
+        """A speculative trial (trial_cost) that no evaluation took: back to the
+        segmentation before it."""
+        if self._speculation is not None:
+            self._pt["assign"][:] = self._speculation[2]
+            self._speculation = None
 
     def _model_to_data(self, fr):
         """For every part, its k nearest stereo points (radial distance), forced to that part."""
@@ -556,8 +584,12 @@ class Problem:
         recomputed here unless segment=False, which reuses the previous assignment)."""
         fresh, self._fresh = self._fresh, None
         normal = None
+        spec = self._speculation
         if segment and want and fresh is not None and self._same_pass(fresh[0], x):
             sp, sr, normal = fresh[1:]  # start(x) just ran this pass: its buffers hold it
+        elif segment and want and spec is not None and np.array_equal(spec[0], x):
+            self._speculation = None  # the accepted speculative trial did the points' pass
+            sp, sr = self._run(x, segment, want, points=spec[1])
         else:
             sp, sr = self._run(x, segment, want)
         H, g, cost = normal if normal is not None else self._normal_equations(sp, sr, want)
@@ -573,10 +605,25 @@ class Problem:
                    "point_skin_distance": self._pt["geo"].copy(),
                    "ray_skin_distance": self._ry["geo"].copy()})
 
-    def trial_cost(self, x):
+    def trial_cost(self, x, speculate=False):
         """evaluate(x, want=False, segment=False).cost (the previous segmentation and §3.7
-        weights; what an LM trial step is judged by) without building an Evaluation."""
-        sp, sr = self._run(x, False, False)
+        weights; what an LM trial step is judged by) without building an Evaluation.
+
+        speculate (the LM expects the step to be accepted): the stereo points' pass also
+        segments them anew and computes their normal equations at x (residuals.points_pass,
+        trial_stats), so that evaluate(x) next runs only the rays' and free space's; if
+        anything else follows, the previous segmentation is put back.  The same cost and
+        the same evaluation, bit for bit (tests/solver/test_speed_paths.py); a rejected
+        step costs a full points' pass instead of a trial's.  Not with model_to_data."""
+        self._drop_speculation()
+        trial = None
+        if speculate and self.obs.points.shape[0] and not (self.mode == 1 and self.options.model_to_data > 0):
+            trial = np.zeros((self.model.n_parts, 3))
+            before = self._pt["assign"].copy()
+        sp, sr = self._run(x, False, False, trial=trial)
+        if trial is not None:
+            self._speculation = (np.array(x, float, copy=True), sp, before)
+            sp = trial
         _, _, cost = self._normal_equations(sp, sr, False)
         return self._regularisers(x, False, None, None, cost)
 

@@ -474,14 +474,28 @@ def _finish_cost(o, bp, r, part_scale, visible, resid, weight, geo_dist, stats):
 
 
 @njit(cache=True, nogil=True)
+def _trial_add(trial_stats, bp, r, part_scale, visible):
+    """A speculative trial's (count, sum rho) of residual r on part bp, as _finish_cost's."""
+    rho, _wt, _wh = robust(r, part_scale[bp])
+    trial_stats[bp, 0] += 1.0
+    trial_stats[bp, 1] += rho * visible
+
+
+@njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
-                rows, visible):
+                rows, visible, trial_stats):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows.
     visible [n, n_parts] weighs point o's row by visible[o, its part] (visibility.py); with
-    0 rows every point has weight 1."""
+    0 rows every point has weight 1.
+
+    trial_stats with n_parts rows (a speculative trial, Problem.trial_cost; with `segment`):
+    the pass also accumulates there the (count, sum rho) that a cost-only pass with the
+    incoming `assign` would (the trial's judgement under the previous segmentation, bit for
+    bit), while it segments anew and computes everything else at this state, ready for the
+    evaluation that follows if the step is accepted."""
     n_prims = geo.shape[0]
     maxp = 1
     for bp in range(n_parts):
@@ -500,6 +514,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     # a trial evaluation (no segmentation, no normal equations, no rows) needs the cost only:
     # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
     cost_only = not segment and row_kind == 0
+    speculative = segment and trial_stats.shape[0] == n_parts
     count = np.zeros(n_parts, np.int64)
     M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
     g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
@@ -517,8 +532,9 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode), part_scale,
                          visible[o, bp] if use_visible else 1.0, resid, weight, geo_dist, stats)
             continue
+        bp_old = assign[o]
         if segment:
-            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
+            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, bp_old,
                                           X0, X1, X2, y)
             if use_visible and bp >= 0 and visible[o, bp] < 1.0:  # prefer a part visible there
                 b2, d2 = closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible[o])
@@ -530,6 +546,9 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         else:
             bp = assign[o]
         if bp < 0:
+            if speculative and bp_old >= 0:
+                _trial_add(trial_stats, bp_old, cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
+                           part_scale, visible[o, bp_old] if use_visible else 1.0)
             assign[o] = -1
             resid[o] = 0.0
             weight[o] = 0.0
@@ -538,6 +557,10 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         assign[o] = bp
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, row_kind, mode)
+        if speculative and bp_old >= 0:
+            _trial_add(trial_stats, bp_old,
+                       r if bp_old == bp else cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
+                       part_scale, visible[o, bp_old] if use_visible else 1.0)
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
         # H, g: rows buffered per part and added BLOCK at a time (_flush_rows)

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import Cancelled
 from ..progress import call
-from . import lm
+from . import lm, parallel
 from .kinematics import dof_ancestors, frames
 from .prediction import HISTORY, constant_velocity
 from .problem import Options, tracking_options
@@ -227,6 +227,12 @@ class Tracker:
         score, distance, ratio = frame_score(result, self.options.solver.reject_distance)
         return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label, held=held)
 
+    def _solve_all(self, observations, jobs, predicted):
+        """_solve for every (start, label, solver options or None) of `jobs`, on several
+        cores (parallel.py; the same results as one after the other), in their order."""
+        return parallel.map_ordered(lambda job: self._solve(observations, job[0], job[1], predicted, job[2]),
+                                    jobs)
+
     def _unobserved(self, result, observations):
         """Joint DoFs (not the root) whose moving parts carry fewer than min_support
         observations at the solution (silhouette rays count where they see the part from
@@ -270,20 +276,19 @@ class Tracker:
             return FrameTrack(index, predicted, LOST, "bridged", bridged=True, n_points=n_points,
                               n_rays=n_rays, solver_status="no observations",
                               seconds=time.perf_counter() - t0)
-        candidates = [self._solve(observations, self.state, "previous", predicted)]
+        jobs = [(self.state, "previous", None)]
         if self.options.use_prediction and len(self.history) >= 2:
-            candidates.append(self._solve(observations, predicted, "predicted", predicted))
-        best = min(candidates, key=lambda c: c["score"])
+            jobs.append((predicted, "predicted", None))
+        best = min(self._solve_all(observations, jobs, predicted), key=lambda c: c["score"])
         if self.inlier_ratios and best["ratio"] < self.options.recentre_ratio * np.median(self.inlier_ratios):
             start = self._recentred(observations, predicted)
             if start is not None:
-                solvers = [(self.options.solver, "recentred")]
+                jobs = [(start, "recentred", None)]
                 if self.options.recentre_coarse is not None:
                     schedule, hold = self.options.recentre_coarse
-                    solvers.append((replace(self.options.solver, coarse_schedule=schedule, coarse_hold=hold),
-                                    "recentred wide"))
-                for solver, label in solvers:
-                    c = self._solve(observations, start, label, predicted, solver)
+                    jobs.append((start, "recentred wide",
+                                 replace(self.options.solver, coarse_schedule=schedule, coarse_hold=hold)))
+                for c in self._solve_all(observations, jobs, predicted):
                     if c["score"] < best["score"]:
                         best = c
         status = TRACKED

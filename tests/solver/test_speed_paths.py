@@ -194,3 +194,51 @@ def test_free_space_skips_only_parts_that_cannot_reach_the_skin(tracking_model, 
             assert bound >= peak[bp] * (1 - 1e-9)
             n_pruned += bound <= 0.5
     assert n_pruned > 60 * model.n_parts // 2  # it does prune most parts
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2])
+def test_a_speculative_trial_judges_and_evaluates_as_the_plain_passes(tracking_model, known, recovery_data,
+                                                                      perturbed, mode):
+    """Problem.trial_cost(x, speculate=True) also segments and evaluates the stereo points at
+    x (the LM expects the step to be accepted): the same trial cost as a plain trial, then
+    the same evaluation at x as a fresh pass, and after a rejected step the segmentation is
+    the one before it -- with silhouette rays and free-space segments in the problem too."""
+    model = tracking_model
+    layout = StateLayout(model)
+    O, U = synthetic.silhouette_rays(model, known, "l_thigh", [0.5, -3.0, 0.5], 10, spread=0.6)
+    camera = np.array([0.3, -3.0, 1.2])
+    obs = make_observations(recovery_data, O, U, point_viewpoints=np.tile(camera, (len(recovery_data), 1)))
+    x0 = perturbed(model, known, np.random.default_rng(8), 3.0, 0.01)
+    plain, spec = (Problem(model, obs, "pose", Options()) for _ in range(2))
+    for p in (plain, spec):
+        p.mode = mode
+        p.start(x0)
+        p.evaluate(x0)
+    step = np.zeros(layout.size)
+    step[layout.index("l_elbow.rz")] = 0.02
+    step[layout.index("pelvis.tx")] = 0.005
+
+    def same_evaluation(y):
+        a, b = spec.evaluate(y), plain.evaluate(y)
+        assert a.cost == b.cost
+        np.testing.assert_array_equal(a.H, b.H)
+        np.testing.assert_array_equal(a.g, b.g)
+        for k in ("point_part", "ray_part", "point_residual", "ray_residual", "free_space_counts"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        for k in a.stats:
+            np.testing.assert_array_equal(a.stats[k], b.stats[k])
+        return a
+
+    y1 = x0 + step  # accepted
+    assert spec.trial_cost(y1, speculate=True) == plain.trial_cost(y1)
+    assert spec._speculation is not None
+    ev = same_evaluation(y1)
+    assert spec._speculation is None and (ev.point_part >= 0).sum() > 2500 and ev.free_space_counts.sum() > 0
+    y2 = y1.copy()  # a large step that moves points to other parts, then rejected
+    y2[layout.index("l_shoulder.rz")] += 0.4
+    y2[layout.index("l_elbow.rz")] -= 0.6
+    assert spec.trial_cost(y2, speculate=True) == plain.trial_cost(y2)
+    assert (spec._speculation[2] != spec._pt["assign"]).sum() > 10  # the speculation re-segmented
+    y3 = y1 + 0.5 * step  # the next trial is judged with y1's segmentation again
+    assert spec.trial_cost(y3, speculate=True) == plain.trial_cost(y3)
+    same_evaluation(y3)
