@@ -2,7 +2,8 @@
 
 - tracking frames/s, solver only: the simple (54-primitive) model, ~4,000 stereo points per
   frame from the model's own skin (5 mm noise, 10 % outliers), a walk at 25 frames/s,
-  prediction on (both starts solved), one core (target >= 100 frames/s);
+  prediction on (both starts solved, on two threads: solver/parallel.py), and the same on
+  one thread (target >= 100 frames/s);
 - fitting 100 frames with the detailed model (target <= 30 s), timed without tracemalloc
   (which traces every numpy allocation and slowed this fit ~2.5x), with its CPU time
   (time.process_time) and the load average next to the wall time: the machine is shared;
@@ -16,7 +17,7 @@ import tracemalloc
 
 import numpy as np
 
-from ..solver import body, fit, synthetic, track
+from ..solver import body, fit, parallel, synthetic, track
 from ..solver.problem import make_observations
 from ..solver.state import StateLayout
 
@@ -52,18 +53,24 @@ def observations(model, states, rng, n_points):
     return out
 
 
-def tracking(n_frames, n_points):
+def tracking(n_frames, n_points, threads=None):
+    """threads: parallel.set_threads for the run (None: the default, every core)."""
     model = body.default_body("tracking")
     rng = np.random.default_rng(0)
     truth = walk(model, n_frames)
     obs = observations(model, truth, rng, n_points)
-    track.track(model, list(enumerate(obs[:2])), truth[0])  # JIT and caches warm
-    t = time.perf_counter()
-    results = track.track(model, list(enumerate(obs)), truth[0])
-    seconds = time.perf_counter() - t
+    parallel.set_threads(threads)
+    try:
+        track.track(model, list(enumerate(obs[:2])), truth[0])  # JIT and caches warm
+        t = time.perf_counter()
+        results = track.track(model, list(enumerate(obs)), truth[0])
+        seconds = time.perf_counter() - t
+    finally:
+        parallel.set_threads(None)
     return {
         "frames": n_frames,
         "points_per_frame": n_points,
+        "threads": parallel.threads() if threads is None else threads,
         "frames_per_s": n_frames / seconds,
         "ms_per_frame_median": 1000 * float(np.median([r.seconds for r in results])),
         "lost": sum(r.status == track.LOST for r in results),
@@ -120,6 +127,7 @@ def _mpjpe(model, states, truth):
 def run(quick=False):
     out = {"tracking": tracking(20 if quick else 100, 4000)}
     out["tracking_frames_per_s"] = out["tracking"]["frames_per_s"]
+    out["tracking_one_thread"] = tracking(20 if quick else 100, 4000, threads=1)
     fitting(3, 300, 1, trace=False)  # JIT and caches warm
     out["fit_100"] = fitting(10 if quick else 100, 1500, 3 if quick else 20, trace=False)
     out["fit_100_frames_s"] = out["fit_100"]["seconds"]
