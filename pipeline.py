@@ -271,8 +271,12 @@ def automatic_state(model, observations, lookahead=6):
     # the best facing direction and every other that fits frame 0 almost as well
     close = [c for c in candidates if c[0] <= 1.5 * best_score + 1e-12][:4]
     trials = []
+    # crude starts: the solve around held joints gets the whole schedule too (the short one of
+    # TrackOptions.held_solver assumes a converged first solve; with it the demo's trials
+    # picked a start whose frame 0 is 10.2 cm off instead of 5.7)
+    options = track.TrackOptions(held_solver={})
     for _score, x in close:
-        results = track.track(model, list(enumerate(observations[:lookahead])), x)
+        results = track.track(model, list(enumerate(observations[:lookahead])), x, options)
         score = float(np.mean([r.score for r in results]))
         moved = results[-1].state[:2] - results[0].state[:2]
         forward = float(facing(results[0].state) @ moved) if np.linalg.norm(moved) > 0.15 else 0.0

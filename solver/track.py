@@ -80,6 +80,15 @@ class TrackOptions:
     # available": joint DoFs that move fewer than min_support observations keep their last
     # tracked value (a constant-velocity prediction runs away over a long occlusion)
     min_support: int = 25
+    # ... and the rest is solved again around them from the solution with those joints put
+    # back: changes to `solver` for that solve.  Only the held limb moved, and a limb with
+    # too little data to move it; no coarse stage and no subset then, 5 iterations on every
+    # observation.  Against the whole schedule again (session 12, capture samples on this
+    # machine): tracking 25 % faster on the walk (12 samples) and 20 % on the fast (16),
+    # fitted MPJPE walk 19.11 -> 19.52 mm (per-sample differences +0.41, standard error
+    # 0.64), fast 52.46 -> 51.94 (-0.52, 2.70): within the spread (README, "Results")
+    held_solver: dict = field(default_factory=lambda: dict(coarse_iterations=0, subset_iterations=0,
+                                                            max_iterations=5))
     # ... where a part's silhouette rays count only if they come from cameras at least this
     # many degrees apart as seen from it (view_supported_rays; in frames with stereo points).
     # The walk's far arm, hidden behind the torso from the stereo pair, keeps ~20 of the
@@ -222,7 +231,8 @@ class Tracker:
             x = result.x.copy()
             x[held] = self.state[held]
             free = np.setdiff1d(self.pose, held)
-            result = lm.solve(self.model, observations, x, free, self.options.solver)
+            result = lm.solve(self.model, observations, x, free,
+                              replace(self.options.solver, **self.options.held_solver))
         x = result.x if np.all(np.isfinite(result.x)) else start
         score, distance, ratio = frame_score(result, self.options.solver.reject_distance)
         return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label, held=held)

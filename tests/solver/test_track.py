@@ -129,6 +129,20 @@ def test_joints_without_data_keep_their_last_value(model):
     assert all(r.state[elbow] == truth[0][elbow] for r in results)      # never moved without data
     assert all(r.status == track.TRACKED for r in results)
     assert "r_elbow.rz" not in results[-1].held
+    # the rest is solved again around the held elbow by the short solve of
+    # TrackOptions.held_solver (5 iterations, no coarse stage), as well as by the whole schedule
+    assert all(r.iterations <= 5 for r in results)
+    whole = track.track(model, frames, truth[0], track.TrackOptions(held_solver={}))
+    assert all(r.iterations > 5 for r in whole)
+    names = list(model.named_joint_names)
+    others = [names.index(j) for j in LIMB_JOINTS if j not in ("l_shoulder", "l_elbow", "l_wrist")]
+
+    def worst(r, x):  # the largest error of the other limbs' joints
+        d = kinematics.named_joint_positions(model, r.state) - kinematics.named_joint_positions(model, x)
+        return np.linalg.norm(d[others], axis=1).max()
+
+    for short, full, x in zip(results, whole, truth, strict=True):
+        assert worst(short, x) < 0.012 and abs(worst(short, x) - worst(full, x)) < 0.001
 
 
 def test_a_limb_hidden_between_two_sightings_is_interpolated(model):
