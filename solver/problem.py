@@ -383,10 +383,11 @@ class Problem:
 
     def _run(self, x, segment, want, rows_p=None, rows_r=None, trial=None, points=None):
         """The kernels of every observation type; returns per-type stats arrays.
-        trial: a speculative trial (trial_cost): the points' pass segments and evaluates
-        at x and accumulates into `trial` the trial's stats under the previous segmentation;
-        rays and free space run as a trial.  points: the speculation's points stats at x
-        (evaluate after it): the points' pass is not run again."""
+        trial: (stats, the points' assignment before) of a speculative trial (trial_cost):
+        the points' pass segments and evaluates at x and accumulates into `stats` the
+        trial's under the previous segmentation; rays and free space run as a trial.
+        points: the speculation's points stats at x (evaluate after it): the points' pass
+        is not run again."""
         self._fresh = None
         if points is None:
             self._drop_speculation()
@@ -395,19 +396,17 @@ class Problem:
         self._fr = fr
         n_parts = self.model.n_parts
         sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
-        kept = (self._Hp, self._gp) if points is not None else ()  # the speculation's points
-        for buf in (self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf):
-            if not any(buf is k for k in kept):
-                buf[...] = 0.0
+        for buf in (self._Hr, self._gr, self._Hf, self._gf):
+            buf[...] = 0.0
+        if points is None:  # else they hold the speculation's points
+            self._Hp[...] = self._gp[...] = 0.0
         geo, dofg = pack_geometry(fr)
         sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims) \
             if segment or trial is not None else np.zeros((n_parts, 4))
         common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
                   a.prim_part, reach, sphere)
         P, R = self._pt, self._ry
-        own_points = P["assign"]  # the free-space segments' own parts
-        if trial is not None:
-            own_points = P["assign"].copy()
+        own_points = P["assign"] if trial is None else trial[1]  # the free-space segments' own parts
         if points is not None:
             sp = points
         elif self.mode == 1 and self.options.model_to_data > 0 and self.obs.points.shape[0]:
@@ -422,7 +421,7 @@ class Problem:
             if trial is not None:  # a full pass at x that also judges the trial (points_pass)
                 points_pass(self.obs.points, *common, True, self.reject, self.part_scale, True, self.mode,
                             P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
-                            self._no_rows, self._vis_p, trial)
+                            self._no_rows, self._vis_p, trial[0])
             else:
                 points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
                             P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
@@ -618,12 +617,11 @@ class Problem:
         self._drop_speculation()
         trial = None
         if speculate and self.obs.points.shape[0] and not (self.mode == 1 and self.options.model_to_data > 0):
-            trial = np.zeros((self.model.n_parts, 3))
-            before = self._pt["assign"].copy()
+            trial = (np.zeros((self.model.n_parts, 3)), self._pt["assign"].copy())
         sp, sr = self._run(x, False, False, trial=trial)
         if trial is not None:
-            self._speculation = (np.array(x, float, copy=True), sp, before)
-            sp = trial
+            self._speculation = (np.array(x, float, copy=True), sp, trial[1])
+            sp = trial[0]
         _, _, cost = self._normal_equations(sp, sr, False)
         return self._regularisers(x, False, None, None, cost)
 
