@@ -12,6 +12,7 @@ calling thread.
 """
 
 import os
+import warnings
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
@@ -35,7 +36,7 @@ def threads():
         try:
             return max(1, int(value))
         except ValueError:
-            pass
+            warnings.warn(f"{ENV}={value!r} is not a number of threads; using every core", stacklevel=2)
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):

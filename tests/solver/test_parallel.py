@@ -6,9 +6,8 @@ import threading
 import numpy as np
 import pytest
 
-from metaball_mocap.solver import body, fit, parallel, synthetic, track
-from metaball_mocap.solver.problem import make_observations
-from metaball_mocap.solver.state import StateLayout
+from metaball_mocap.bench.track_bench import observations, walk
+from metaball_mocap.solver import body, fit, parallel, track
 
 
 @pytest.fixture()
@@ -16,24 +15,6 @@ def threads():
     """Run a test's body with a given thread count, then restore the default."""
     yield parallel.set_threads
     parallel.set_threads(None)
-
-
-def _walk(model, n, rng, points=1200):
-    layout = StateLayout(model)
-    states, frames = [], []
-    for f in range(n):
-        x = layout.default_state()
-        x[layout.index("pelvis.ty")] -= 0.04 * f
-        for side, phase in (("l", 0.0), ("r", np.pi)):
-            x[layout.index(f"{side}_hip.rx")] = 0.45 * np.sin(0.25 * f + phase)
-            x[layout.index(f"{side}_shoulder.rx")] = -0.4 * np.sin(0.25 * f + phase)
-        x = np.clip(x, layout.lower, layout.upper)
-        cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-0.3, 0.3)]
-        P = [synthetic.surface_points(model, x, points // 2, rng, noise=0.005, camera=c) for c in cams]
-        P.append(synthetic.outliers(points // 10, rng, x[:3]))
-        states.append(x)
-        frames.append(make_observations(points=np.concatenate(P)))
-    return states, frames
 
 
 def test_map_ordered_keeps_the_order_uses_threads_and_raises_the_first_error(threads):
@@ -63,7 +44,8 @@ def test_map_ordered_keeps_the_order_uses_threads_and_raises_the_first_error(thr
 
 def test_tracking_and_the_global_fit_are_the_same_on_one_and_on_two_threads(threads):
     model = body.default_body("tracking")
-    truth, frames = _walk(model, 5, np.random.default_rng(3))
+    truth = walk(model, 5)
+    frames = observations(model, truth, np.random.default_rng(3), 1200)
     runs = {}
     for n in (1, 2):
         threads(n)
@@ -82,3 +64,14 @@ def test_tracking_and_the_global_fit_are_the_same_on_one_and_on_two_threads(thre
     assert fits[1].cost == fits[2].cost
     for a, b in zip(fits[1].states, fits[2].states, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_thread_count_comes_from_the_environment_and_a_bad_value_is_warned_about(threads, monkeypatch):
+    monkeypatch.setenv(parallel.ENV, "3")
+    assert parallel.threads() == 3
+    threads(1)
+    assert parallel.threads() == 1  # set_threads wins
+    threads(None)
+    monkeypatch.setenv(parallel.ENV, "many")
+    with pytest.warns(UserWarning, match="many"):
+        assert parallel.threads() >= 1
