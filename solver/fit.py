@@ -424,31 +424,23 @@ class _Sequence:
         for f in range(self.F):
             free = np.concatenate([pose, self.shared]) if f in inf else pose
             self.problems[f] = Problem(self.model, self.observations[f], free, self.o.solver)
-        for _ in parallel.imap_ordered(lambda f: self.problems[f].start(self.state(f)), range(self.F)):
-            pass
+        parallel.map_ordered(lambda f: self.problems[f].start(self.state(f)), range(self.F))
 
-    def evaluate(self, X, s, want=True, segment=True, speculate=False):
+    def evaluate(self, X, s, want=True, segment=True):
         """The data term at poses X and shared s: a _Blocks (with `want`, also each frame's
-        A_f, B_f, g_f and the summed C, g_s).  Without want and segment: a trial's costs
-        (with `speculate`, preparing the evaluation that follows an accepted step)."""
+        A_f, B_f, g_f and the summed C, g_s)."""
         n, n_s, F = self.n_pose, self.shared.size, self.F
         out = _Blocks(costs=np.zeros(F))
         if want:
             out.A, out.B, out.g = np.zeros((F, n, n)), np.zeros((F, n, n_s)), np.zeros((F, n))
             out.C, out.g_s = np.zeros((n_s, n_s)), np.zeros(n_s)
+
         def one(f):  # frames are independent: on several cores (parallel.py)
             p = self.problems[f]
-            if p.obs.n == 0:
-                return None
-            if not (want or segment):  # a trial (Problem.trial_cost; speculate: as lm.py)
-                return p.trial_cost(self.state(f, X, s), speculate=speculate)
-            return p.evaluate(self.state(f, X, s), want=want, segment=segment)
+            return p.evaluate(self.state(f, X, s), want=want, segment=segment) if p.obs.n else None
 
         for f, ev in enumerate(parallel.imap_ordered(one, range(self.F))):
             if ev is None:
-                continue
-            if not (want or segment):
-                out.costs[f] = ev
                 continue
             p = self.problems[f]
             out.costs[f] = ev.cost
@@ -458,6 +450,18 @@ class _Sequence:
                     out.B[f] = ev.H[:n, n:]
                     out.C += ev.H[n:, n:]
                     out.g_s += ev.g[n:]
+        out.cost = float(out.costs.sum())
+        return out
+
+    def trial(self, X, s, speculate):
+        """The data cost of a trial step to poses X and shared s, each frame's judged with
+        its current segmentation (Problem.trial_cost; `speculate`: as lm.py): a _Blocks
+        with costs only."""
+        def one(f):
+            p = self.problems[f]
+            return p.trial_cost(self.state(f, X, s), speculate=speculate) if p.obs.n else 0.0
+
+        out = _Blocks(costs=np.array(parallel.map_ordered(one, range(self.F)), float))
         out.cost = float(out.costs.sum())
         return out
 
@@ -575,7 +579,7 @@ def _fit_sequence(model, observations, states, o, progress):
             trial = seq.evaluate(Xt, st)
         else:
             # as lm.py: judged with this iteration's segmentation, re-segmented once accepted
-            trial = seq.evaluate(Xt, st, want=False, segment=False, speculate=speculate)
+            trial = seq.trial(Xt, st, speculate)
         trial_cost, trial_reg = total(Xt, st, trial.cost, None if o.resegment_trial else contact)
         actual = cost - trial_cost
         rho = actual / pred if pred > 0 else (-1.0 if actual <= 0 else 1.0)

@@ -418,14 +418,12 @@ class Problem:
                         np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows,
                         self._no_vis, self._no_stats)
         if self.obs.points.shape[0] and points is None:
-            if trial is not None:  # a full pass at x that also judges the trial (points_pass)
-                points_pass(self.obs.points, *common, True, self.reject, self.part_scale, True, self.mode,
-                            P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
-                            self._no_rows, self._vis_p, trial[0])
-            else:
-                points_pass(self.obs.points, *common, segment, self.reject, self.part_scale, want, self.mode,
-                            P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
-                            self._no_rows if rows_p is None else rows_p, self._vis_p, self._no_stats)
+            # a speculative trial: a full pass at x that also judges the trial (points_pass)
+            seg_p, want_p, judged = (segment, want, self._no_stats) if trial is None \
+                else (True, True, trial[0])
+            points_pass(self.obs.points, *common, seg_p, self.reject, self.part_scale, want_p, self.mode,
+                        P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
+                        self._no_rows if rows_p is None else rows_p, self._vis_p, judged)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
