@@ -59,11 +59,15 @@ def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible=None)
 
 
 @njit(cache=True, nogil=True)
-def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, X0, X1, X2, y):
+def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, X0, X1, X2, y,
+                         bound=np.inf):
     """closest_part visiting parts (first the part `first`, e.g. the previous assignment)
     and skipping a whole part when its bounding sphere (sphere[bp] = centre, radius) is
-    farther than the best distance so far."""
-    best = np.inf
+    farther than the best distance so far.  With a finite `bound`, a point farther than
+    `bound` from every part returns (-1, inf) without visiting them all (a distance beyond
+    it is not needed: a stereo outlier otherwise costs every primitive's d_i); closer
+    points get the same (part, distance) as without."""
+    best = bound
     part = -1
     n_parts = sphere.shape[0]
     for k in range(-1, n_parts):
@@ -86,6 +90,8 @@ def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, f
             if dist < best:
                 best = dist
                 part = bp
+    if part < 0:
+        return -1, np.inf
     return part, best
 
 

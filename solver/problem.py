@@ -343,6 +343,10 @@ class Problem:
         self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
             if self.options.lambda_collision > 0 else None
         self._fr = None
+        # (x, _geometry's tuple at x) and (Frames, collision rows there): an accepted trial's
+        # evaluation runs at the trial's state
+        self._geometry_at = None
+        self._collision_rows = None
 
     @property
     def fine_mode(self):
@@ -374,12 +378,20 @@ class Problem:
         self._fs_kind = np.concatenate([np.zeros(sel.size, np.int64), np.ones(len(BO), np.int64)])
 
     def _geometry(self, x):
+        """(Frames, reach, radii, shape, geo, dofg, part spheres) at state x: what the kernels
+        take; kept for the next call at the same x."""
+        if self._geometry_at is not None and np.array_equal(self._geometry_at[0], x):
+            return self._geometry_at[1]
         fr = frames(self.model, x, self.layout)
         reach = fr.prim_l.max(axis=1) * SQRT_D_SKIN
         s = self.layout.slices
         radii = np.ascontiguousarray(x[s["radii"]]).reshape(-1, 3)
         shape = np.ascontiguousarray(x[s["shape"]])
-        return fr, reach, radii, shape
+        geo, dofg = pack_geometry(fr)
+        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims)
+        out = (fr, reach, radii, shape, geo, dofg, sphere)
+        self._geometry_at = (np.array(x, float, copy=True), out)
+        return out
 
     def _run(self, x, segment, want, rows_p=None, rows_r=None, trial=None, points=None):
         """The kernels of every observation type; returns per-type stats arrays.
@@ -392,7 +404,7 @@ class Problem:
         if points is None:
             self._drop_speculation()
         a = self.model.arrays
-        fr, reach, radii, shape = self._geometry(x)
+        fr, reach, radii, shape, geo, dofg, sphere = self._geometry(x)
         self._fr = fr
         n_parts = self.model.n_parts
         sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
@@ -400,9 +412,6 @@ class Problem:
             buf[...] = 0.0
         if points is None:  # else they hold the speculation's points
             self._Hp[...] = self._gp[...] = 0.0
-        geo, dofg = pack_geometry(fr)
-        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims) \
-            if segment or trial is not None else np.zeros((n_parts, 4))
         common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
                   a.prim_part, reach, sphere)
         P, R = self._pt, self._ry
@@ -414,15 +423,15 @@ class Problem:
                 self._m2d = self._model_to_data(fr)
             Xm, am = self._m2d
             n = Xm.shape[0]
-            points_pass(Xm, *common, False, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
+            points_pass(Xm, *common, False, np.inf, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
                         np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows,
                         self._no_vis, self._no_stats)
         if self.obs.points.shape[0] and points is None:
             # a speculative trial: a full pass at x that also judges the trial (points_pass)
             seg_p, want_p, judged = (segment, want, self._no_stats) if trial is None \
                 else (True, True, trial[0])
-            points_pass(self.obs.points, *common, seg_p, self.reject, self.part_scale, want_p, self.mode,
-                        P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
+            points_pass(self.obs.points, *common, seg_p, self.reject, self._search_bound(), self.part_scale,
+                        want_p, self.mode, P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
                         self._no_rows if rows_p is None else rows_p, self._vis_p, judged)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
@@ -441,6 +450,12 @@ class Problem:
                             F["weight"], F["geo"], self._Hf, self._gf, sf)
         self._sf = sf
         return sp, sr
+
+    def _search_bound(self):
+        """How far the points' segmentation needs exact distances: the rejection distance,
+        or restart_near where lm.solve's restart test (unexplained_fraction) reads them."""
+        o = self.options
+        return max(self.reject, o.restart_near) if o.restarts > 0 else self.reject
 
     def _drop_speculation(self):
         """A speculative trial (trial_cost) that no evaluation took: back to the
@@ -553,7 +568,9 @@ class Problem:
         gradient and Gauss-Newton curvature are added to g and H."""
         terms = []
         if self._collision_weight > 0.0:  # collision.py hinge rows
-            r, J = self._collisions.rows(self._fr, self.free)
+            if self._collision_rows is None or self._collision_rows[0] is not self._fr:
+                self._collision_rows = (self._fr, *self._collisions.rows(self._fr, self.free))
+            r, J = self._collision_rows[1:]
             if r.size:
                 terms.append((self._collision_weight, None, r, J))
         if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0

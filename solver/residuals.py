@@ -483,9 +483,11 @@ def _trial_add(trial_stats, bp, r, part_scale, visible):
 
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
-                segment, reject, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
-                rows, visible, trial_stats):
-    """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`),
+                segment, reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g,
+                stats, rows, visible, trial_stats):
+    """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`;
+    points farther than reject are rejected, and their distance dist[o] is exact up to
+    `search` >= reject, inf beyond),
     Eq. 15 residuals, robust weights and (want) per-part normal equations H, g; stats[bp] =
     (count, sum rho, sum w |J|^2).  rows [n, max_act] receives compact rows if it has n rows.
     visible [n, n_parts] weighs point o's row by visible[o, its part] (visibility.py); with
@@ -535,7 +537,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         bp_old = assign[o]
         if segment:
             bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, bp_old,
-                                          X0, X1, X2, y)
+                                          X0, X1, X2, y, search)
             if use_visible and bp >= 0 and visible[o, bp] < 1.0:  # prefer a part visible there
                 b2, d2 = closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible[o])
                 if b2 >= 0 and d2 <= reject:

@@ -167,6 +167,40 @@ def test_grouped_ray_segmentation_equals_the_full_search(tracking_model, known):
     assert n_same_part > 10
 
 
+def test_bounded_point_segmentation_equals_the_full_search(tracking_model, known):
+    """points_pass segments with closest_part_grouped (the previous part first, whole parts
+    skipped by their bounding spheres, the search cut at a bound): the same part and
+    distance as visiting every primitive for points closer than the bound, (-1, inf) for
+    the others, whatever part is tried first."""
+    from metaball_mocap.solver.field import closest_part, closest_part_grouped, part_spheres
+    from metaball_mocap.solver.kinematics import frames
+    from metaball_mocap.solver.residuals import SQRT_D_T
+
+    model = tracking_model
+    fr = frames(model, known, StateLayout(model))
+    reach = fr.prim_l.max(axis=1) * SQRT_D_T
+    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
+    part_ptr, part_prims = problem.terms.part_ptr, problem.terms.part_prims
+    sphere = part_spheres(fr.prim_c, reach, part_ptr, part_prims)
+    rng = np.random.default_rng(4)
+    y = np.empty(3)
+    counts = {"near": 0, "far": 0}
+    for k in range(2000):
+        X = fr.prim_c[rng.integers(model.n_primitives)] + rng.normal(0, (0.05, 0.15, 0.4)[k % 3], 3)
+        full = closest_part(fr.prim_R, fr.prim_c, fr.prim_l, model.arrays.prim_part, reach, *X, y)
+        first = int(rng.integers(-1, model.n_parts))
+        bound = (0.02, 0.06, 0.3)[(k // 3) % 3]
+        grouped = closest_part_grouped(fr.prim_R, fr.prim_c, fr.prim_l, reach, part_ptr, part_prims, sphere,
+                                       first, *X, y, bound)
+        if full[1] < bound:
+            assert grouped == full
+            counts["near"] += 1
+        else:
+            assert grouped == (-1, np.inf)
+            counts["far"] += 1
+    assert min(counts.values()) > 200
+
+
 def test_free_space_skips_only_parts_that_cannot_reach_the_skin(tracking_model, known):
     """free_space_pass skips a part when _segment_field_bound says its field stays below the
     skin (or below the best part's peak) on the whole segment: the bound is never below the
