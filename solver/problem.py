@@ -423,16 +423,17 @@ class Problem:
                 self._m2d = self._model_to_data(fr)
             Xm, am = self._m2d
             n = Xm.shape[0]
-            points_pass(Xm, *common, False, np.inf, np.inf, self.part_scale, want, self.mode, am.copy(), np.zeros(n),
-                        np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp, self._no_rows,
-                        self._no_vis, self._no_stats)
+            points_pass(Xm, *common, False, np.inf, np.inf, self.part_scale, want, self.mode, am.copy(),
+                        np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp,
+                        self._no_rows, self._no_vis, self._no_stats)
         if self.obs.points.shape[0] and points is None:
             # a speculative trial: a full pass at x that also judges the trial (points_pass)
             seg_p, want_p, judged = (segment, want, self._no_stats) if trial is None \
                 else (True, True, trial[0])
             points_pass(self.obs.points, *common, seg_p, self.reject, self._search_bound(), self.part_scale,
-                        want_p, self.mode, P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp, self._gp, sp,
-                        self._no_rows if rows_p is None else rows_p, self._vis_p, judged)
+                        want_p, self.mode, P["assign"], P["resid"], P["weight"], P["dist"], P["geo"],
+                        self._Hp, self._gp, sp, self._no_rows if rows_p is None else rows_p, self._vis_p,
+                        judged)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
