@@ -271,13 +271,10 @@ def automatic_state(model, observations, lookahead=6):
     # the best facing direction and every other that fits frame 0 almost as well
     close = [c for c in candidates if c[0] <= 1.5 * best_score + 1e-12][:4]
     trials = []
-    # crude starts: half of the tracker's Eq. 15 iterations on every observation, not one,
-    # and the solve around held joints the whole schedule (TrackOptions.solver's and
-    # .held_solver's short ones assume a start near the solution: with the first the demo's
-    # trials picked a start whose frame 0 is 10.1 cm off instead of 5.5, with the second
-    # 10.2 instead of 5.7)
+    # crude starts: the solve around held joints gets the whole schedule too (the short one of
+    # TrackOptions.held_solver assumes a converged first solve; with it the demo's trials
+    # picked a start whose frame 0 is 10.2 cm off instead of 5.7)
     options = track.TrackOptions(held_solver={})
-    options.solver = dataclasses.replace(options.solver, subset_iterations=5)
     for _score, x in close:
         results = track.track(model, list(enumerate(observations[:lookahead])), x, options)
         score = float(np.mean([r.score for r in results]))

@@ -106,8 +106,7 @@ class Options:
     # 5 of 10, fitted MPJPE over capture samples (README "Results"): fast 77.9 -> 67.4 mm
     # (8 samples), the ring 24.7 -> 21.4 with its masks and 28.4 -> 19.7 without (2), arms
     # unchanged, the walk 63.9 -> 69.2 (16; its far arm's fate spreads 30-140 mm per
-    # sample); 25 % faster (9 of 10 since session 13: track.TrackOptions).  Run to
-    # convergence it ends where all points end
+    # sample); 25 % faster.  Run to convergence it ends where all points end
     # (tests/solver/test_speed_paths.py).  0: every iteration on every observation
     subset_iterations: int = 0
     damping_floor: float = 1e-3  # Moré scaling floor, fraction of the largest scale

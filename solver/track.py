@@ -49,14 +49,9 @@ class TrackOptions:
     # 10-170 torso, pelvis and near-thigh points per frame).  Fitted MPJPE over 4 capture
     # samples with / without them: walk 73.7 / 51.7, ring 40.6 / 30.2 (3 samples), ring with
     # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results").
-    # The first 9 Eq. 15 iterations on the 1,000-point subset (Options.subset_iterations),
-    # the last on every observation.  Against 5 and 5 (session 13, capture samples), fitted
-    # MPJPE walk 19.52 -> 18.66 mm (per-sample differences -0.86, standard error 0.60; 12
-    # samples), fast 51.94 -> 49.89 (-2.06, 2.30; 16); 7 and 8 of 10 were as good (walk
-    # -0.63 and -0.22, fast -3.31 and -4.48) but left the tuck jump of
-    # tests/solver/test_track.py to the wide recentred solve less often (README, "Results")
+    # The first 5 Eq. 15 iterations on the 1,000-point subset (Options.subset_iterations)
     solver: object = field(default_factory=lambda: tracking_options(
-        max_iterations=10, coarse_iterations=5, subset_iterations=9, part_weighting=False))
+        max_iterations=10, coarse_iterations=5, subset_iterations=5, part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # A frame is lost when its median inlier distance to the model exceeds both max_distance
