@@ -137,20 +137,28 @@ def test_twist_form_normal_equations_equal_the_rows(tracking_model, known, recov
     assert ca == pytest.approx(cb, rel=1e-12) and ra == pytest.approx(rb, rel=1e-12)
 
 
+def _grouping(model, state):
+    """(Frames, reaches, part_ptr, part_prims, part spheres) of `model` at `state`: what the
+    grouped segmentation searches take."""
+    from metaball_mocap.solver.field import part_spheres
+    from metaball_mocap.solver.kinematics import frames
+    from metaball_mocap.solver.residuals import SQRT_D_T
+
+    fr = frames(model, state, StateLayout(model))
+    reach = fr.prim_l.max(axis=1) * SQRT_D_T
+    terms = Problem(model, make_observations(np.zeros((1, 3))), "pose").terms
+    return fr, reach, terms.part_ptr, terms.part_prims, part_spheres(fr.prim_c, reach, terms.part_ptr,
+                                                                       terms.part_prims)
+
+
 def test_grouped_ray_segmentation_equals_the_full_search(tracking_model, known):
     """rays_pass segments with ray_closest_part_grouped (the previous part first, whole parts
     skipped by their bounding spheres): the same part, distance and t as visiting every
     primitive, for rays near the body and far from it, whatever part is tried first."""
-    from metaball_mocap.solver.field import part_spheres, ray_closest_part, ray_closest_part_grouped
-    from metaball_mocap.solver.kinematics import frames
-    from metaball_mocap.solver.residuals import SQRT_D_T
+    from metaball_mocap.solver.field import ray_closest_part, ray_closest_part_grouped
 
     model = tracking_model
-    fr = frames(model, known, StateLayout(model))
-    reach = fr.prim_l.max(axis=1) * SQRT_D_T
-    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
-    part_ptr, part_prims = problem.terms.part_ptr, problem.terms.part_prims
-    sphere = part_spheres(fr.prim_c, reach, part_ptr, part_prims)
+    fr, reach, part_ptr, part_prims, sphere = _grouping(model, known)
     rng = np.random.default_rng(3)
     centre = fr.prim_c.mean(axis=0)
     n_same_part = 0
@@ -172,16 +180,10 @@ def test_bounded_point_segmentation_equals_the_full_search(tracking_model, known
     skipped by their bounding spheres, the search cut at a bound): the same part and
     distance as visiting every primitive for points closer than the bound, (-1, inf) for
     the others, whatever part is tried first."""
-    from metaball_mocap.solver.field import closest_part, closest_part_grouped, part_spheres
-    from metaball_mocap.solver.kinematics import frames
-    from metaball_mocap.solver.residuals import SQRT_D_T
+    from metaball_mocap.solver.field import closest_part, closest_part_grouped
 
     model = tracking_model
-    fr = frames(model, known, StateLayout(model))
-    reach = fr.prim_l.max(axis=1) * SQRT_D_T
-    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
-    part_ptr, part_prims = problem.terms.part_ptr, problem.terms.part_prims
-    sphere = part_spheres(fr.prim_c, reach, part_ptr, part_prims)
+    fr, reach, part_ptr, part_prims, sphere = _grouping(model, known)
     rng = np.random.default_rng(4)
     y = np.empty(3)
     counts = {"near": 0, "far": 0}
