@@ -342,9 +342,8 @@ class Problem:
         self._collision_weight = 0.0
         self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
             if self.options.lambda_collision > 0 else None
-        self._fr = None
-        # (x, _geometry's tuple at x) and (Frames, collision rows there): an accepted trial's
-        # evaluation runs at the trial's state
+        # (x, _geometry's tuple at x) and (that tuple, collision rows there): an accepted
+        # trial's evaluation runs at the trial's state
         self._geometry_at = None
         self._collision_rows = None
 
@@ -405,7 +404,6 @@ class Problem:
             self._drop_speculation()
         a = self.model.arrays
         fr, reach, radii, shape, geo, dofg, sphere = self._geometry(x)
-        self._fr = fr
         n_parts = self.model.n_parts
         sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
         for buf in (self._Hr, self._gr, self._Hf, self._gf):
@@ -569,8 +567,9 @@ class Problem:
         gradient and Gauss-Newton curvature are added to g and H."""
         terms = []
         if self._collision_weight > 0.0:  # collision.py hinge rows
-            if self._collision_rows is None or self._collision_rows[0] is not self._fr:
-                self._collision_rows = (self._fr, *self._collisions.rows(self._fr, self.free))
+            geometry = self._geometry(x)  # the last pass's, at the same x
+            if self._collision_rows is None or self._collision_rows[0] is not geometry:
+                self._collision_rows = (geometry, *self._collisions.rows(geometry[0], self.free))
             r, J = self._collision_rows[1:]
             if r.size:
                 terms.append((self._collision_weight, None, r, J))
