@@ -63,22 +63,28 @@ class Collisions:
         self.groups = [_Group(model, fr_rest, self.ancestors, limb, obstacle, factor, root_zone)
                        for limb, obstacle, factor in PAIRS]
         self.groups = [g for g in self.groups if g.limb.size and g.trunk.size]
+        # the groups packed for group_rows (one kernel call for all of them)
+        self.limbs = np.concatenate([g.limb for g in self.groups] + [np.zeros(0, np.int64)])
+        self.trunks = np.concatenate([g.trunk for g in self.groups] + [np.zeros(0, np.int64)])
+        self.limb_ptr = np.cumsum([0] + [g.limb.size for g in self.groups]).astype(np.int64)
+        self.trunk_ptr = np.cumsum([0] + [g.trunk.size for g in self.groups]).astype(np.int64)
+        self.lengths = np.array([g.length for g in self.groups], float)
+        self.margins = np.array([self.margin * g.margin for g in self.groups], float)
+        self._dofs = {}  # free.tobytes() -> each column's DoF or -1
 
     def rows(self, fr, free):
         """(r [m], J [m, n_free]) of the violated hinges at the state of kinematics.Frames
-        `fr`; free: state indices of the columns (non-pose columns get zero derivatives)."""
-        dofs = np.where(free < self.kind.shape[0], free, -1).astype(np.int64)
-        out_r, out_J = [], []
-        for grp in self.groups:
-            n = grp.limb.size
-            r, J = np.empty(n), np.zeros((n, free.size))
-            m = hinge_rows(fr.prim_R, fr.prim_c, fr.prim_l, grp.limb, grp.trunk, self.bone, self.ancestors,
-                           self.kind, fr.w, fr.p, grp.length, self.margin * grp.margin, dofs, r, J)
-            out_r.append(r[:m])
-            out_J.append(J[:m])
-        if not out_r:
-            return np.zeros(0), np.zeros((0, free.size))
-        return np.concatenate(out_r), np.concatenate(out_J)
+        `fr`, group after group; free: state indices of the columns (non-pose columns get zero
+        derivatives)."""
+        key = free.tobytes()
+        dofs = self._dofs.get(key)
+        if dofs is None:
+            dofs = self._dofs[key] = np.where(free < self.kind.shape[0], free, -1).astype(np.int64)
+        r, J = np.empty(self.limbs.size), np.zeros((self.limbs.size, free.size))
+        m = group_rows(fr.prim_R, fr.prim_c, fr.prim_l, self.limbs, self.limb_ptr, self.trunks,
+                       self.trunk_ptr, self.bone, self.ancestors, self.kind, fr.w, fr.p, self.lengths,
+                       self.margins, dofs, r, J)
+        return r[:m], J[:m]
 
 
 class _Group:
@@ -106,6 +112,19 @@ class _Group:
         # length of the field's distance (a lone primitive's radial distance when it equals
         # its radius): the obstacle primitives' median mean radius at rest
         self.length = float(np.median(fr_rest.prim_l[self.trunk].mean(axis=1))) if self.trunk.size else 0.0
+
+
+@njit(cache=True, nogil=True)
+def group_rows(Rw, cw, lw, limbs, limb_ptr, trunks, trunk_ptr, bone, anc, kind, w, p, lengths, margins, dofs,
+               r, J):
+    """hinge_rows of every group (limbs[limb_ptr[q]:limb_ptr[q + 1]] against
+    trunks[trunk_ptr[q]:...], lengths[q], margins[q]) one after the other into r, J (J
+    zeroed by the caller); returns the number of rows."""
+    m = 0
+    for q in range(lengths.shape[0]):
+        m += hinge_rows(Rw, cw, lw, limbs[limb_ptr[q]:limb_ptr[q + 1]], trunks[trunk_ptr[q]:trunk_ptr[q + 1]],
+                        bone, anc, kind, w, p, lengths[q], margins[q], dofs, r[m:], J[m:])
+    return m
 
 
 @njit(cache=True, nogil=True)

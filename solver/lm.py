@@ -11,6 +11,7 @@ compares like with like; silhouette points X* are re-estimated); once a step is 
 segmentation (§3.6), X* (§3.4) and the §3.7 weights are recomputed at the new state.
 """
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -164,14 +165,43 @@ def scaled_gradient(g, D, cost):
     """max_j |g_j| / (D_j |r|_P): the cosine-like gradient measure of MINPACK."""
     if g.size == 0:
         return 0.0
-    return float(np.max(np.abs(g) / D) / np.sqrt(max(2.0 * cost, 1e-300)))
+    return _scaled_gradient(g, D, float(cost))
+
+
+@njit(cache=True, nogil=True)
+def _scaled_gradient(g, D, cost):
+    """scaled_gradient of a non-empty g, as np.max (NaN wins) and Python's max would."""
+    m = _ratio(abs(g[0]), D[0])
+    for j in range(1, g.shape[0]):
+        v = _ratio(abs(g[j]), D[j])
+        if v > m or v != v:
+            m = v
+        if m != m:
+            break
+    c = 2.0 * cost
+    if 1e-300 > c:
+        c = 1e-300
+    return m / np.sqrt(c)
+
+
+@njit(cache=True, nogil=True)
+def _ratio(a, b):
+    """a / b with numpy's IEEE result for b == 0 (numba's raises; Options.damping_floor = 0)."""
+    if b == 0.0:
+        return np.nan if a == 0.0 or a != a else np.inf * a
+    return a / b
+
+
+def _norm(v):
+    """np.linalg.norm of a 1-D float array (its own formula: sqrt of v . v), without its checks."""
+    return math.sqrt(v.dot(v))
 
 
 def termination(actual, cost, dx, x, ftol, xtol):
     """Status after an accepted step, or None to continue."""
     if abs(actual) <= ftol * max(cost, 1e-300):
         return Status.COST
-    if np.linalg.norm(dx) <= xtol * (xtol + np.linalg.norm(x)):
+    if _norm(dx) <= xtol * (xtol + _norm(x)):
         return Status.STEP
     return None
 
@@ -245,11 +275,12 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
             update_scaling(D, ev.H, o.damping_floor)
             history.append(ev.cost)
             stop = termination(actual, cost_before, dx, xf, ftol, o.xtol)
-            report(progress, it / max(1, max_iterations), f"cost {ev.cost:.4g}")
+            if progress is not None:
+                report(progress, it / max(1, max_iterations), f"cost {ev.cost:.4g}")
             if stop is not None:
                 status = stop
                 break
-        elif np.linalg.norm(dx) <= o.xtol * (o.xtol + np.linalg.norm(xf)) or mu > 1e16:
+        elif _norm(dx) <= o.xtol * (o.xtol + _norm(xf)) or mu > 1e16:
             status = Status.STEP  # no decrease even with a tiny step: at the minimum
             break
     return result(status, x, ev, cost0, it, nev, history)

@@ -11,12 +11,13 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..errors import InputError
 from . import visibility, weights
-from .field import SQRT_D_SKIN, part_distances, part_spheres
+from .field import SQRT_D_SKIN, part_distances
 from .kinematics import frames
-from .residuals import Terms, free_space_pass, pack_geometry, pack_terms, points_pass, rays_pass
+from .residuals import Terms, free_space_pass, pack_terms, points_pass, rays_pass, state_geometry
 from .state import StateLayout
 
 BACKGROUND_RAY_LENGTH = 50.0  # m: a background ray is free space this far from its camera
@@ -167,6 +168,22 @@ def fitting_options(**overrides):
     return Options(**kw)
 
 
+def same_state(kept, x):
+    """np.array_equal(kept, x) for a kept float state (the caches' test: the same x), in a
+    kernel when x is a 1-D float array too (np.array_equal costs 4.5 us, ~80 tests a solve)."""
+    if isinstance(x, np.ndarray) and x.dtype == np.float64 and x.ndim == 1 == kept.ndim:
+        return kept.shape == x.shape and _equal(kept, x)
+    return np.array_equal(kept, x)
+
+
+@njit(cache=True, nogil=True)
+def _equal(a, b):
+    for i in range(a.shape[0]):
+        if not a[i] == b[i]:
+            return False
+    return True
+
+
 def _per_model(model, table, key, build):
     """build(), once per model and key: kept on the model (tables that depend only on its
     structure, which no code changes after loading)."""
@@ -174,6 +191,33 @@ def _per_model(model, table, key, build):
     if key not in cache:
         cache[key] = build()
     return cache[key]
+
+
+def _layout(model):
+    """The model's StateLayout (built once per model: 47 us a build, 2-3 Problems a solve;
+    no code changes it or the model's bounds after loading)."""
+    return _per_model(model, "_layout_cache", None, lambda: StateLayout(model))
+
+
+def _selection(layout, free):
+    """layout.select(free), kept per model for a named selection ("pose", ...)."""
+    if isinstance(free, str):  # a copy: Problem.free reaches the caller as Result.free
+        return _per_model(layout.model, "_selection_cache", free, lambda: layout.select(free)).copy()
+    return layout.select(free)
+
+
+def _free_tables(model, layout, free, neutral_joints):
+    """(rotation columns, neutral-prior columns) of the free indices `free`
+    (Options.neutral_prior / lambda_collision), once per model, selection and joints."""
+    def build():
+        rotation = np.flatnonzero((free >= 3) & (free < model.n_dof))
+        names = [layout.names[k] for k in free]
+        neutral = np.array([c for c, n in enumerate(names) if n.split(".")[0] in neutral_joints], np.int64)
+        for a in (rotation, neutral):
+            a.setflags(write=False)
+        return rotation, neutral
+
+    return _per_model(model, "_free_tables_cache", (free.tobytes(), tuple(neutral_joints)), build)
 
 
 def _collisions(model, layout, margin):
@@ -292,8 +336,8 @@ class Problem:
         self.model = model
         self.obs = observations
         self.options = options or Options()
-        self.layout = StateLayout(model)
-        self.free = self.layout.select(free)
+        self.layout = _layout(model)
+        self.free = _selection(self.layout, free)
         self.terms, self._terms, self._idx = _terms(model, self.layout, self.free)
         self.coef_points = 1.0
         self.coef_rays = 1.0
@@ -334,10 +378,8 @@ class Problem:
         self._no_stats = np.zeros((0, 3))
         # Options.neutral_prior / lambda_collision: the free rotation columns (their weights'
         # scale) and the weights (set by start)
-        self._rotation_cols = np.flatnonzero((self.free >= 3) & (self.free < model.n_dof))
-        names = [self.layout.names[k] for k in self.free]
-        self._neutral_cols = np.array([c for c, n in enumerate(names) if n.split(".")[0] in
-                                       self.options.neutral_joints], np.int64)
+        self._rotation_cols, self._neutral_cols = _free_tables(model, self.layout, self.free,
+                                                               self.options.neutral_joints)
         self._neutral_weight = 0.0
         self._collision_weight = 0.0
         self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
@@ -364,12 +406,16 @@ class Problem:
         else:
             sel = np.arange(0, P.shape[0], max(1, -(-P.shape[0] // o.free_space_rays)), dtype=np.int64)
             sel = sel[np.all(np.isfinite(V[sel]), axis=1)]
-        D = P[sel] - V[sel] if sel.size else np.zeros((0, 3))
-        L = np.linalg.norm(D, axis=1)
         BO, BU = self.obs.background_origins, self.obs.background_directions
         use = o.background_rays == "on" or (o.background_rays == "auto" and P.shape[0] == 0)
         if BO is None or o.lambda_free_space <= 0 or not use:
             BO = BU = np.zeros((0, 3))
+        if sel.size == 0 and len(BO) == 0:  # none (the common case without viewpoints): no arithmetic
+            self._fs_index, self._fs_O, self._fs_U = sel, np.zeros((0, 3)), np.zeros((0, 3))
+            self._fs_length, self._fs_kind = np.zeros(0), np.zeros(0, np.int64)
+            return
+        D = P[sel] - V[sel] if sel.size else np.zeros((0, 3))
+        L = np.linalg.norm(D, axis=1)
         self._fs_index = sel
         self._fs_O = np.ascontiguousarray(np.concatenate([V[sel] if sel.size else np.zeros((0, 3)), BO]))
         self._fs_U = np.ascontiguousarray(np.concatenate([D / np.maximum(L, 1e-12)[:, None], BU]))
@@ -379,15 +425,13 @@ class Problem:
     def _geometry(self, x):
         """(Frames, reach, radii, shape, geo, dofg, part spheres) at state x: what the kernels
         take; kept for the next call at the same x."""
-        if self._geometry_at is not None and np.array_equal(self._geometry_at[0], x):
+        if self._geometry_at is not None and same_state(self._geometry_at[0], x):
             return self._geometry_at[1]
-        fr = frames(self.model, x, self.layout)
-        reach = fr.prim_l.max(axis=1) * SQRT_D_SKIN
+        fr, reach, geo, dofg, sphere = state_geometry(self.model, x, self.layout, self.terms.part_ptr,
+                                                      self.terms.part_prims)
         s = self.layout.slices
         radii = np.ascontiguousarray(x[s["radii"]]).reshape(-1, 3)
         shape = np.ascontiguousarray(x[s["shape"]])
-        geo, dofg = pack_geometry(fr)
-        sphere = part_spheres(fr.prim_c, reach, self.terms.part_ptr, self.terms.part_prims)
         out = (fr, reach, radii, shape, geo, dofg, sphere)
         self._geometry_at = (np.array(x, float, copy=True), out)
         return out
@@ -474,18 +518,17 @@ class Problem:
         return X, parts
 
     def _scales(self, sp, sr):
-        o = self.options
-        Pp = weights.part_weights(sp[:, 0]) if o.part_weighting else (sp[:, 0] > 0).astype(float)
-        Pr = weights.part_weights(sr[:, 0]) if o.part_weighting else (sr[:, 0] > 0).astype(float)
-        return Pp * self.coef_points, Pr * self.coef_rays, Pp, Pr
+        return weights.scales(sp, sr, bool(self.options.part_weighting), float(self.coef_points),
+                              float(self.coef_rays))
 
     def skin_gradients(self, x):
         """Per part: the field's gradient at a lone primitive's skin, 2 sqrt(d_T) / l, with l
         the part's mean radius (field units per metre)."""
-        fr = frames(self.model, x, self.layout)
-        part = self.model.arrays.prim_part
-        mean_l = np.bincount(part, fr.prim_l.mean(axis=1), self.model.n_parts) / np.maximum(
-            np.bincount(part, minlength=self.model.n_parts), 1)
+        fr = self._geometry(x)[0]  # the frames the pass at x (start) takes next
+        part, n_parts = self.model.arrays.prim_part, self.model.n_parts
+        counts = _per_model(self.model, "_part_sizes_cache", None,
+                            lambda: np.maximum(np.bincount(part, minlength=n_parts), 1))
+        mean_l = np.bincount(part, fr.prim_l.mean(axis=1), n_parts) / counts
         return 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
 
     def start(self, x):
@@ -545,19 +588,14 @@ class Problem:
     def _normal_equations(self, sp, sr, want):
         """(H, g, cost) of the last pass (per-type stats sp, sr): the per-part blocks scaled by
         the §3.7 and Eq. 13 weights and scattered to the free columns (want=False: cost only)."""
-        scp, scr, _, _ = self._scales(sp, sr)
         sf = self._sf
         # free-space rows are field residuals like the points' (the rays' without points)
         coef = self.coef_points if self.obs.points.shape[0] else self.coef_rays
-        scf = np.full(self.model.n_parts, coef * self.options.lambda_free_space)
-        nf = self.n_free
-        H, g = np.zeros((nf, nf)), np.zeros(nf)
         t = self.terms
-        if want:
-            weights.assemble(self._Hp, self._gp, t.part_cols, t.part_nact, scp, H, g)
-            weights.assemble(self._Hr, self._gr, t.part_cols, t.part_nact, scr, H, g)
-            if sf[:, 0].any():
-                weights.assemble(self._Hf, self._gf, t.part_cols, t.part_nact, scf, H, g)
+        H, g, scp, scr, scf = weights.normal_equations(
+            sp, sr, sf, self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf, t.part_cols, t.part_nact,
+            bool(self.options.part_weighting), float(self.coef_points), float(self.coef_rays),
+            float(coef * self.options.lambda_free_space), self.n_free, want)
         cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]) + float(scf @ sf[:, 1]))
         return H, g, cost
 
@@ -590,7 +628,7 @@ class Problem:
 
     def _same_pass(self, key, x):
         now = (self.part_scale, self._vis_p, self._vis_r)
-        return (np.array_equal(key[0], x) and key[1] == self.mode and key[2] == self.reject
+        return (same_state(key[0], x) and key[1] == self.mode and key[2] == self.reject
                 and all(a is b for a, b in zip(key[3:], now, strict=True)))
 
     def evaluate(self, x, want=True, segment=True):
@@ -601,7 +639,7 @@ class Problem:
         spec = self._speculation
         if segment and want and fresh is not None and self._same_pass(fresh[0], x):
             sp, sr, normal = fresh[1:]  # start(x) just ran this pass: its buffers hold it
-        elif segment and want and spec is not None and np.array_equal(spec[0], x):
+        elif segment and want and spec is not None and same_state(spec[0], x):
             self._speculation = None  # the accepted speculative trial did the points' pass
             sp, sr = self._run(x, segment, want, points=spec[1])
         else:

@@ -32,11 +32,13 @@ from .field import (
     closest_part,
     closest_part_grouped,
     line_field,
+    part_spheres,
     ray_closest_part,
     ray_closest_part_grouped,
     ray_field_maximum,
     ray_quadratics,
 )
+from .kinematics import Frames, forward_kinematics, primitive_frames
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -157,6 +159,44 @@ class Terms:
 #   idx = part_ptr (n_parts+1) | term_ptr (n_parts+1) | part_prims | prim_slot | part_nact | part_nslots
 #         | part_twist (1: the part's rows are taken in twist form, see twist_parts)
 #   work = e (maxp) | G (3 maxp) | Y (3 maxp) | Wslot (3 MAX_SLOTS) | J (max_act) | y (3)
+
+
+def state_geometry(model, x, layout, part_ptr, part_prims):
+    """(kinematics.Frames, reach, geo, dofg, part spheres) at full state `x`: what
+    kinematics.frames, pack_geometry and field.part_spheres compute (reach = the largest
+    radius times sqrt(d_T)), in one kernel call (geometry_kernel; the same numbers)."""
+    a = model.arrays
+    s = layout.slices
+    n, n_prim = model.n_dof, model.n_primitives
+    f = Frames()
+    f.R, f.p, f.w, f.tdir = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    f.prim_R, f.prim_c = np.empty((n_prim, 3, 3)), np.empty((n_prim, 3))
+    f.prim_l, f.prim_c1 = np.empty((n_prim, 3)), np.empty((n_prim, 3))
+    reach, geo, dofg = np.empty(n_prim), np.empty((n_prim, 18)), np.empty((n, 12))
+    sphere = geometry_kernel(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir,
+                             a.dof_skel, a.prim_bone, a.prim_rot, a.prim_c0, a.prim_c1, a.prim_skel,
+                             a.prim_shape, np.ascontiguousarray(x[:n]),
+                             np.ascontiguousarray(x[s["skeleton"]]),
+                             np.ascontiguousarray(x[s["radii"]]).reshape(-1, 3),
+                             np.ascontiguousarray(x[s["shape"]]), part_ptr, part_prims, f.R, f.p, f.w, f.tdir,
+                             f.prim_R, f.prim_c, f.prim_l, f.prim_c1, reach, geo, dofg)
+    return f, reach, geo, dofg, sphere
+
+
+@njit(cache=True, nogil=True)
+def geometry_kernel(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, dof_skel, prim_bone,
+                    prim_rot, prim_c0, prim_c1, prim_skel, prim_shape, theta, skel, radii, shape, part_ptr,
+                    part_prims, R, p, w, tdir, Rw, cw, lw, c1w, reach, geo, dofg):
+    """state_geometry's kernels in one call (a call's overhead is most of a small kernel's
+    time); returns the part spheres."""
+    forward_kinematics(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, dof_skel, theta,
+                       skel, R, p, w, tdir)
+    primitive_frames(prim_bone, prim_rot, prim_c0, prim_c1, prim_skel, prim_shape, radii, shape, skel, R, p,
+                     Rw, cw, lw, c1w)
+    for i in range(lw.shape[0]):
+        reach[i] = max(lw[i, 0], max(lw[i, 1], lw[i, 2])) * SQRT_D_T
+    _pack(Rw, cw, lw, c1w, w, p, tdir, geo, dofg)
+    return part_spheres(cw, reach, part_ptr, part_prims)
 
 
 def pack_geometry(fr):

@@ -82,6 +82,8 @@ class StateLayout:
         if isinstance(free, str):
             free = list(GROUPS.get(free, (free,)))
         arr = np.asarray(free)
+        if arr.ndim == 1 and arr.dtype.kind in "iu" and arr.size and 0 <= arr.min() and arr.max() < self.size:
+            return np.unique(arr).astype(np.int64)  # indices (lm._solve_once's stages): sorted, unique
         if arr.dtype == bool:
             if arr.shape != (self.size,):
                 raise SolverError(f"free mask must have length {self.size}")

@@ -58,3 +58,41 @@ def assemble(Hp, gp, part_cols, part_nact, scale, H, g):
                 H[ca, cb] += v
                 if cb != ca:
                     H[cb, ca] += v
+
+
+@njit(cache=True, nogil=True)
+def scales(sp, sr, part_weighting, coef_points, coef_rays):
+    """Problem._scales: per part, the points' and rays' §3.7 weights (part_weights of the
+    counts sp[:, 0], sr[:, 0], or 1 per part with any observation) times the Eq. 13
+    coefficients; returns (scaled points, scaled rays, points, rays)."""
+    if part_weighting:
+        Pp = _part_weights(np.ascontiguousarray(sp[:, 0]))
+        Pr = _part_weights(np.ascontiguousarray(sr[:, 0]))
+    else:
+        Pp = np.zeros(sp.shape[0])
+        Pr = np.zeros(sr.shape[0])
+        for bp in range(sp.shape[0]):
+            Pp[bp] = 1.0 if sp[bp, 0] > 0 else 0.0
+        for bp in range(sr.shape[0]):
+            Pr[bp] = 1.0 if sr[bp, 0] > 0 else 0.0
+    return Pp * coef_points, Pr * coef_rays, Pp, Pr
+
+
+@njit(cache=True, nogil=True)
+def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, part_weighting, coef_points,
+                     coef_rays, coef_free, n_free, want):
+    """Problem._normal_equations' weights and assembly in one call: (H, g, points' scale,
+    rays' scale, free space's scale) with H, g assembled (want) from the points' blocks,
+    then the rays', then the free space's if it has rows (that order: the same sums)."""
+    scp, scr, _, _ = scales(sp, sr, part_weighting, coef_points, coef_rays)
+    scf = np.full(sp.shape[0], coef_free)
+    H, g = np.zeros((n_free, n_free)), np.zeros(n_free)
+    if want:
+        assemble(Hp, gp, part_cols, part_nact, scp, H, g)
+        assemble(Hr, gr, part_cols, part_nact, scr, H, g)
+        any_free = False
+        for bp in range(sf.shape[0]):
+            any_free |= sf[bp, 0] != 0.0
+        if any_free:
+            assemble(Hf, gf, part_cols, part_nact, scf, H, g)
+    return H, g, scp, scr, scf

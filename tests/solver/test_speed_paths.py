@@ -278,3 +278,97 @@ def test_a_speculative_trial_judges_and_evaluates_as_the_plain_passes(tracking_m
     y3 = y1 + 0.5 * step  # the next trial is judged with y1's segmentation again
     assert spec.trial_cost(y3, speculate=True) == plain.trial_cost(y3)
     same_evaluation(y3)
+
+
+def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, perturbed):
+    """residuals.state_geometry, collision.group_rows (via Collisions.rows), weights.scales and
+    weights.normal_equations, lm.scaled_gradient and problem.same_state give bit for bit what
+    the numpy steps they replaced (written out here) give."""
+    from metaball_mocap.solver import lm, weights
+    from metaball_mocap.solver.collision import Collisions, hinge_rows
+    from metaball_mocap.solver.field import SQRT_D_SKIN, part_spheres
+    from metaball_mocap.solver.kinematics import frames
+    from metaball_mocap.solver.problem import same_state
+    from metaball_mocap.solver.residuals import pack_geometry, state_geometry
+
+    model, layout = tracking_model, StateLayout(tracking_model)
+    x = perturbed(model, known, np.random.default_rng(8), 40.0, 0.01)  # far enough to collide
+    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
+    fr = frames(model, x, layout)
+    reach = fr.prim_l.max(axis=1) * SQRT_D_SKIN
+    geo, dofg = pack_geometry(fr)
+    sphere = part_spheres(fr.prim_c, reach, problem.terms.part_ptr, problem.terms.part_prims)
+    fused = state_geometry(model, x, layout, problem.terms.part_ptr, problem.terms.part_prims)
+    for name in fr.__slots__:
+        np.testing.assert_array_equal(getattr(fused[0], name), getattr(fr, name))
+    for a, b in zip(fused[1:], (reach, geo, dofg, sphere), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    col = Collisions(model, frames(model, layout.default_state(), layout), 1.0)
+    free = problem.free
+    dofs = np.where(free < col.kind.shape[0], free, -1).astype(np.int64)
+    out_r, out_J = [], []
+    for grp in col.groups:
+        r, J = np.empty(grp.limb.size), np.zeros((grp.limb.size, free.size))
+        m = hinge_rows(fr.prim_R, fr.prim_c, fr.prim_l, grp.limb, grp.trunk, col.bone, col.ancestors,
+                       col.kind, fr.w, fr.p, grp.length, col.margin * grp.margin, dofs, r, J)
+        out_r.append(r[:m])
+        out_J.append(J[:m])
+    r, J = col.rows(fr, free)
+    assert r.size > 0
+    np.testing.assert_array_equal(r, np.concatenate(out_r))
+    np.testing.assert_array_equal(J, np.concatenate(out_J))
+
+    rng = np.random.default_rng(9)
+    n, k, nf = model.n_parts, problem.terms.max_act, problem.n_free
+    sp, sr, sf = (np.column_stack([rng.integers(0, 4, n), rng.random(n), rng.random(n)]).astype(float)
+                  for _ in range(3))
+    blocks = [(rng.random((n, k, k)), rng.random((n, k))) for _ in range(3)]
+    t = problem.terms
+    for part_weighting in (True, False):
+        Pp, Pr = ((weights.part_weights(s[:, 0]) if part_weighting else (s[:, 0] > 0).astype(float))
+                  for s in (sp, sr))
+        got = weights.scales(sp, sr, part_weighting, 0.7, 1.3)
+        for a, b in zip(got, (Pp * 0.7, Pr * 1.3, Pp, Pr), strict=True):
+            np.testing.assert_array_equal(a, b)
+        H, g = np.zeros((nf, nf)), np.zeros(nf)
+        for (Hb, gb), sc in zip(blocks, (Pp * 0.7, Pr * 1.3, np.full(n, 0.4) if sf[:, 0].any() else None),
+                                strict=True):
+            if sc is not None:
+                weights.assemble(Hb, gb, t.part_cols, t.part_nact, sc, H, g)
+        H2, g2, *_ = weights.normal_equations(sp, sr, sf, *blocks[0], *blocks[1], *blocks[2], t.part_cols,
+                                              t.part_nact, part_weighting, 0.7, 1.3, 0.4, nf, True)
+        np.testing.assert_array_equal(H2, H)
+        np.testing.assert_array_equal(g2, g)
+
+    g, D = rng.normal(size=nf), rng.random(nf) + 0.1
+    for cost in (0.0, 3.7, -1.0, np.nan):
+        want = float(np.max(np.abs(g) / D) / np.sqrt(max(2.0 * cost, 1e-300)))
+        np.testing.assert_array_equal(lm.scaled_gradient(g, D, cost), want)
+    D[3] = 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for g3 in (1.0, 0.0):
+            g[3] = g3
+            np.testing.assert_array_equal(lm.scaled_gradient(g, D, 2.0),
+                                          float(np.max(np.abs(g) / D) / np.sqrt(4.0)))
+
+    for y in (x, x + 0.0, -x, x[:-1], np.where(x == 0.0, -0.0, x), np.where(x == x[5], np.nan, x)):
+        assert same_state(x, y) == np.array_equal(x, y)
+    z = np.where(x == x[5], np.nan, x)
+    assert same_state(z, z) == np.array_equal(z, z)
+
+
+def test_cached_selections_and_layouts_are_not_shared_mutably(tracking_model, known, recovery_data):
+    """A Problem's layout is kept per model; its free indices are the caller's own copy
+    (Result.free), so changing them does not change the next Problem's."""
+    from metaball_mocap.solver import lm
+
+    obs = make_observations(recovery_data)
+    a = Problem(tracking_model, obs, "pose")
+    assert Problem(tracking_model, obs, "pose").layout is a.layout
+    result = lm.solve(tracking_model, obs, known, "pose", Options(max_iterations=1, restarts=0))
+    result.free[:] = 0
+    np.testing.assert_array_equal(Problem(tracking_model, obs, "pose").free,
+                                  StateLayout(tracking_model).select("pose"))
+    idx = np.array([40, 3, 7, 3], np.int32)
+    np.testing.assert_array_equal(a.layout.select(idx), np.array(sorted(set(idx.tolist())), np.int64))
