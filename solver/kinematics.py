@@ -39,18 +39,23 @@ def forward_kinematics(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, 
     n = dof_parent.shape[0]
     Rb = np.empty((3, 3))
     Rz = np.empty((3, 3))
+    eye, zero = np.eye(3), np.zeros(3)
+    t = np.empty(3)  # the offset (plus the skeleton parameter's translation), no allocation per DoF
     for k in range(n):
         par = dof_parent[k]
         # parent frame
         if par < 0:
-            Rp = np.eye(3)
-            pp = np.zeros(3)
+            Rp = eye
+            pp = zero
         else:
             Rp = R[par]
             pp = p[par]
-        t = dof_offset[k].copy()
+        for i in range(3):
+            t[i] = dof_offset[k, i]
         if dof_skel[k] >= 0:
-            t += skel[dof_skel[k]] * dof_dir[k]
+            sk = skel[dof_skel[k]]
+            for i in range(3):
+                t[i] += sk * dof_dir[k, i]
         for i in range(3):
             tdir[k, i] = Rp[i, 0] * dof_dir[k, 0] + Rp[i, 1] * dof_dir[k, 1] + Rp[i, 2] * dof_dir[k, 2]
             p[k, i] = pp[i] + Rp[i, 0] * t[0] + Rp[i, 1] * t[1] + Rp[i, 2] * t[2]
@@ -78,11 +83,15 @@ def primitive_frames(prim_bone, prim_rot, prim_c0, prim_c1, prim_skel, prim_shap
     """World rotation Rw, centre cw, effective radii lw (= L * shape, Eq. 6) of every
     primitive, and the world direction c1w its centre moves per unit of its skeleton parameter."""
     n = prim_bone.shape[0]
+    c = np.empty(3)  # the local centre, no allocation per primitive
     for i in range(n):
         b = prim_bone[i]
-        c = prim_c0[i].copy()
+        for r in range(3):
+            c[r] = prim_c0[i, r]
         if prim_skel[i] >= 0:
-            c += skel[prim_skel[i]] * prim_c1[i]
+            sk = skel[prim_skel[i]]
+            for r in range(3):
+                c[r] += sk * prim_c1[i, r]
         for r in range(3):
             cw[i, r] = p[b, r] + R[b, r, 0] * c[0] + R[b, r, 1] * c[1] + R[b, r, 2] * c[2]
             c1w[i, r] = R[b, r, 0] * prim_c1[i, 0] + R[b, r, 1] * prim_c1[i, 1] + R[b, r, 2] * prim_c1[i, 2]
