@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from ..progress import call as report
-from .problem import Observations, Options, Problem, make_observations
+from .problem import Observations, Options, Problem, _per_model, make_observations
 
 DEBUG = False
 
@@ -150,7 +150,15 @@ def update_damping(mu, nu, rho):
 
 
 def step_limits(layout, options):
-    """Largest change per iteration of each state entry (a crude trust region)."""
+    """Largest change per iteration of each state entry (a crude trust region); kept per
+    model and limits (20 us a build, 3 LM runs a solve).  A copy: the caller's own."""
+    m = layout.model
+    key = (options.max_step_translation, options.max_step_angle, options.max_step_relative,
+           m.skeleton.tobytes(), m.radii.tobytes())
+    return _per_model(m, "_step_limits_cache", key, lambda: _step_limits(layout, options)).copy()
+
+
+def _step_limits(layout, options):
     lim = np.full(layout.size, np.inf)
     s = layout.slices
     lim[:3] = options.max_step_translation
@@ -159,6 +167,32 @@ def step_limits(layout, options):
     lim[s["radii"]] = options.max_step_relative * layout.model.radii.ravel()
     lim[s["shape"]] = options.max_step_relative
     return lim
+
+
+@njit(cache=True, nogil=True)
+def clip(x, lo, hi):
+    """np.clip(x, lo, hi) of 1-D float arrays, a new array (np.clip's dispatch costs 40 us):
+    its own rule, min(max(x, lo), hi) with NaN kept and the bound taken on ties (signed
+    zeros: tests/solver/test_speed_paths.py)."""
+    out = np.empty(x.shape[0])
+    for i in range(x.shape[0]):
+        v = x[i]
+        if v == v:
+            v = v if v > lo[i] else lo[i]
+        if v == v:
+            v = v if v < hi[i] else hi[i]
+        out[i] = v
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _rejected(part):
+    """Number of observations assigned to no part (-1)."""
+    n = 0
+    for p in part:
+        if p < 0:
+            n += 1
+    return n
 
 
 def scaled_gradient(g, D, cost):
@@ -212,15 +246,15 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
     max_iterations = o.max_iterations if max_iterations is None else max_iterations
     ftol = o.ftol if ftol is None else ftol
     layout = problem.layout
-    x = np.clip(layout.check(x0).copy(), layout.lower, layout.upper)
+    x = clip(layout.check(x0), layout.lower, layout.upper)
     free = problem.free
     lo, hi = layout.lower[free], layout.upper[free]
     limit = step_limits(layout, o)[free]
     obs = problem.obs
 
     def result(status, xr, ev, cost0, it, nev, history):
-        rej_p = int((ev.point_part < 0).sum()) if ev is not None else obs.points.shape[0]
-        rej_r = int((ev.ray_part < 0).sum()) if ev is not None else obs.ray_origins.shape[0]
+        rej_p = _rejected(ev.point_part) if ev is not None else obs.points.shape[0]
+        rej_r = _rejected(ev.ray_part) if ev is not None else obs.ray_origins.shape[0]
         return Result(x=xr, status=status, cost=ev.cost if ev is not None else 0.0, initial_cost=cost0,
                       iterations=it, evaluations=nev, free=free, dropped_points=obs.dropped_points,
                       dropped_rays=obs.dropped_rays, rejected_points=rej_p, rejected_rays=rej_r,

@@ -450,8 +450,12 @@ class Problem:
         fr, reach, radii, shape, geo, dofg, sphere = self._geometry(x)
         n_parts = self.model.n_parts
         sp, sr, sf = np.zeros((n_parts, 3)), np.zeros((n_parts, 3)), np.zeros((n_parts, 3))
-        for buf in (self._Hr, self._gr, self._Hf, self._gf):
-            buf[...] = 0.0
+        # the rays' and free space's blocks: only their passes write them (without rays or
+        # segments they stay zero)
+        if self.obs.ray_origins.shape[0]:
+            self._Hr[...] = self._gr[...] = 0.0
+        if self._fs_O.shape[0]:
+            self._Hf[...] = self._gf[...] = 0.0
         if points is None:  # else they hold the speculation's points
             self._Hp[...] = self._gp[...] = 0.0
         common = (geo, dofg, self._terms, self._idx, n_parts, radii, shape, fr.prim_R, fr.prim_c, fr.prim_l,
@@ -592,7 +596,7 @@ class Problem:
         # free-space rows are field residuals like the points' (the rays' without points)
         coef = self.coef_points if self.obs.points.shape[0] else self.coef_rays
         t = self.terms
-        H, g, scp, scr, scf = weights.normal_equations(
+        H, g, (scp, scr, scf) = weights.normal_equations(
             sp, sr, sf, self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf, t.part_cols, t.part_nact,
             bool(self.options.part_weighting), float(self.coef_points), float(self.coef_rays),
             float(coef * self.options.lambda_free_space), self.n_free, want)
@@ -650,7 +654,8 @@ class Problem:
         return Evaluation(
             cost=cost, H=H, g=g, point_part=self._pt["assign"].copy(), ray_part=self._ry["assign"].copy(),
             point_residual=self._pt["resid"].copy(), ray_residual=self._ry["resid"].copy(),
-            ray_points=O + self._ry["t"][:, None] * U, point_counts=sp[:, 0].copy(),
+            ray_points=O + self._ry["t"][:, None] * U if U.shape[0] else np.zeros((0, 3)),
+            point_counts=sp[:, 0].copy(),
             ray_counts=sr[:, 0].copy(), free_space_counts=self._sf[:, 0].copy(),
             stats={"point_weight": self._pt["weight"].copy(), "ray_weight": self._ry["weight"].copy(),
                    "point_distance": self._pt["dist"].copy(), "ray_distance": self._ry["dist"].copy(),

@@ -81,11 +81,17 @@ def scales(sp, sr, part_weighting, coef_points, coef_rays):
 @njit(cache=True, nogil=True)
 def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, part_weighting, coef_points,
                      coef_rays, coef_free, n_free, want):
-    """Problem._normal_equations' weights and assembly in one call: (H, g, points' scale,
-    rays' scale, free space's scale) with H, g assembled (want) from the points' blocks,
-    then the rays', then the free space's if it has rows (that order: the same sums)."""
+    """Problem._normal_equations' weights and assembly in one call: (H, g, scales) with
+    scales [3, n_parts] the points', rays' and free space's per-part scales and H, g
+    assembled (want) from the points' blocks, then the rays', then the free space's if it
+    has rows (that order: the same sums).  (Three arrays returned, not five: each costs a
+    boxing.)"""
+    sc = np.empty((3, sp.shape[0]))
     scp, scr, _, _ = scales(sp, sr, part_weighting, coef_points, coef_rays)
-    scf = np.full(sp.shape[0], coef_free)
+    sc[0] = scp
+    sc[1] = scr
+    sc[2] = coef_free
+    scf = sc[2]
     H, g = np.zeros((n_free, n_free)), np.zeros(n_free)
     if want:
         assemble(Hp, gp, part_cols, part_nact, scp, H, g)
@@ -95,4 +101,4 @@ def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, p
             any_free |= sf[bp, 0] != 0.0
         if any_free:
             assemble(Hf, gf, part_cols, part_nact, scf, H, g)
-    return H, g, scp, scr, scf
+    return H, g, sc

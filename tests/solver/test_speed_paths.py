@@ -282,8 +282,9 @@ def test_a_speculative_trial_judges_and_evaluates_as_the_plain_passes(tracking_m
 
 def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, perturbed):
     """residuals.state_geometry, collision.group_rows (via Collisions.rows), weights.scales and
-    weights.normal_equations, lm.scaled_gradient and problem.same_state give bit for bit what
-    the numpy steps they replaced (written out here) give."""
+    weights.normal_equations, lm.scaled_gradient, lm.clip, lm.step_limits (kept per model)
+    and problem.same_state give bit for bit what the numpy steps they replaced (written out
+    here) give."""
     from metaball_mocap.solver import lm, weights
     from metaball_mocap.solver.collision import Collisions, hinge_rows
     from metaball_mocap.solver.field import SQRT_D_SKIN, part_spheres
@@ -336,8 +337,9 @@ def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, pertu
                                 strict=True):
             if sc is not None:
                 weights.assemble(Hb, gb, t.part_cols, t.part_nact, sc, H, g)
-        H2, g2, *_ = weights.normal_equations(sp, sr, sf, *blocks[0], *blocks[1], *blocks[2], t.part_cols,
+        H2, g2, sc = weights.normal_equations(sp, sr, sf, *blocks[0], *blocks[1], *blocks[2], t.part_cols,
                                               t.part_nact, part_weighting, 0.7, 1.3, 0.4, nf, True)
+        np.testing.assert_array_equal(sc, [Pp * 0.7, Pr * 1.3, np.full(n, 0.4)])
         np.testing.assert_array_equal(H2, H)
         np.testing.assert_array_equal(g2, g)
 
@@ -351,6 +353,16 @@ def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, pertu
             g[3] = g3
             np.testing.assert_array_equal(lm.scaled_gradient(g, D, 2.0),
                                           float(np.max(np.abs(g) / D) / np.sqrt(4.0)))
+
+    lo, hi = layout.lower.copy(), layout.upper.copy()
+    lo[:4], hi[4:6] = [0.0, -0.0, 0.0, -0.0], [0.0, -0.0]
+    for y in (x, -x, 3.0 * x, np.where(x == x[5], np.nan, x), np.zeros_like(x), np.full_like(x, -0.0)):
+        got, want = lm.clip(y, lo, hi), np.clip(y, lo, hi)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+    opts = Options(max_step_angle=0.2)
+    np.testing.assert_array_equal(lm.step_limits(layout, opts), lm._step_limits(layout, opts))
+    assert lm.step_limits(layout, opts) is not lm.step_limits(layout, opts)
 
     for y in (x, x + 0.0, -x, x[:-1], np.where(x == 0.0, -0.0, x), np.where(x == x[5], np.nan, x)):
         assert same_state(x, y) == np.array_equal(x, y)
