@@ -184,6 +184,28 @@ def _equal(a, b):
     return True
 
 
+@njit(cache=True, nogil=True)
+def _seen_median(H, cols):
+    """Median of H's diagonal over `cols` where it exceeds 1e-9 of its largest (the DoFs the
+    data see), 0 if none: np.median's value (the middle one, or the mean of the middle two)."""
+    diag = np.empty(cols.shape[0])
+    for a in range(cols.shape[0]):
+        diag[a] = H[cols[a], cols[a]]
+    top = diag[0]
+    for a in range(1, diag.shape[0]):  # np.max: NaN wins
+        if diag[a] > top or diag[a] != diag[a]:
+            top = diag[a]
+    if 1e-300 > top:  # Python's max(top, 1e-300)
+        top = 1e-300
+    seen = np.sort(diag[diag > 1e-9 * top])
+    m = seen.shape[0]
+    if m == 0:
+        return 0.0
+    if m % 2 == 1:
+        return seen[m // 2]
+    return (seen[m // 2 - 1] + seen[m // 2]) / 2.0
+
+
 def _per_model(model, table, key, build):
     """build(), once per model and key: kept on the model (tables that depend only on its
     structure, which no code changes after loading)."""
@@ -380,6 +402,7 @@ class Problem:
         # scale) and the weights (set by start)
         self._rotation_cols, self._neutral_cols = _free_tables(model, self.layout, self.free,
                                                                self.options.neutral_joints)
+        self._neutral_state = self.free[self._neutral_cols]  # their state indices
         self._neutral_weight = 0.0
         self._collision_weight = 0.0
         self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
@@ -527,13 +550,21 @@ class Problem:
 
     def skin_gradients(self, x):
         """Per part: the field's gradient at a lone primitive's skin, 2 sqrt(d_T) / l, with l
-        the part's mean radius (field units per metre)."""
-        fr = self._geometry(x)[0]  # the frames the pass at x (start) takes next
-        part, n_parts = self.model.arrays.prim_part, self.model.n_parts
-        counts = _per_model(self.model, "_part_sizes_cache", None,
-                            lambda: np.maximum(np.bincount(part, minlength=n_parts), 1))
-        mean_l = np.bincount(part, fr.prim_l.mean(axis=1), n_parts) / counts
-        return 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
+        the part's mean radius (field units per metre).  They depend only on the radii and
+        shape entries of x (Eq. 6): the last ones are kept per model (a tracker's every solve
+        has the same)."""
+        s = self.layout.slices
+        key = (np.ascontiguousarray(x[s["radii"]]).tobytes(), np.ascontiguousarray(x[s["shape"]]).tobytes())
+        kept = self.model.__dict__.get("_skin_gradients_kept")
+        if kept is None or kept[0] != key:
+            fr = self._geometry(x)[0]  # the frames the pass at x (start) takes next
+            part, n_parts = self.model.arrays.prim_part, self.model.n_parts
+            counts = _per_model(self.model, "_part_sizes_cache", None,
+                                lambda: np.maximum(np.bincount(part, minlength=n_parts), 1))
+            mean_l = np.bincount(part, fr.prim_l.mean(axis=1), n_parts) / counts
+            kept = (key, 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6))
+            self.model.__dict__["_skin_gradients_kept"] = kept
+        return kept[1].copy()
 
     def start(self, x):
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""
@@ -560,9 +591,7 @@ class Problem:
         normal = None
         if max(o.neutral_prior, o.lambda_collision) > 0.0 and self._rotation_cols.size:
             normal = self._normal_equations(sp, sr, True)
-            diag = np.diag(normal[0])[self._rotation_cols]
-            seen = diag[diag > 1e-9 * max(float(diag.max()), 1e-300)]  # the DoFs the data see
-            scale = float(np.median(seen)) if seen.size else 0.0
+            scale = _seen_median(normal[0], self._rotation_cols)
             self._neutral_weight = o.neutral_prior * scale
             self._collision_weight = o.lambda_collision * scale / 0.01
         # what evaluate(x) would compute again right after (lm.levenberg_marquardt): kept
@@ -617,7 +646,7 @@ class Problem:
                 terms.append((self._collision_weight, None, r, J))
         if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0
             cols = self._neutral_cols
-            terms.append((self._neutral_weight, cols, x[self.free[cols]], None))
+            terms.append((self._neutral_weight, cols, x[self._neutral_state], None))
         for w, cols, r, J in terms:
             cost += 0.5 * w * float(r @ r)
             if not want:

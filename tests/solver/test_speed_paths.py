@@ -364,6 +364,16 @@ def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, pertu
     np.testing.assert_array_equal(lm.step_limits(layout, opts), lm._step_limits(layout, opts))
     assert lm.step_limits(layout, opts) is not lm.step_limits(layout, opts)
 
+    from metaball_mocap.solver.problem import _seen_median
+
+    for m in (7, 8, 1):
+        A = rng.random((nf, nf)) * (rng.random(nf) > 0.2)
+        cols = np.arange(m, dtype=np.int64) * 3
+        diag = np.diag(A)[cols]
+        seen = diag[diag > 1e-9 * max(float(diag.max()), 1e-300)]
+        assert _seen_median(A, cols) == (float(np.median(seen)) if seen.size else 0.0)
+    assert _seen_median(np.zeros((3, 3)), np.arange(3)) == 0.0
+
     for y in (x, x + 0.0, -x, x[:-1], np.where(x == 0.0, -0.0, x), np.where(x == x[5], np.nan, x)):
         assert same_state(x, y) == np.array_equal(x, y)
     z = np.where(x == x[5], np.nan, x)
@@ -384,3 +394,31 @@ def test_cached_selections_and_layouts_are_not_shared_mutably(tracking_model, kn
                                   StateLayout(tracking_model).select("pose"))
     idx = np.array([40, 3, 7, 3], np.int32)
     np.testing.assert_array_equal(a.layout.select(idx), np.array(sorted(set(idx.tolist())), np.int64))
+
+
+def test_skin_gradients_follow_the_radii_and_shape(tracking_model, known, recovery_data):
+    """Problem.skin_gradients keeps the last radii / shape's per model: other radii or shape
+    give their own, the same give the same, and what it returns is the caller's."""
+    from metaball_mocap.solver.field import SQRT_D_SKIN
+    from metaball_mocap.solver.kinematics import frames
+
+    model, layout = tracking_model, StateLayout(tracking_model)
+    problem = Problem(model, make_observations(recovery_data), "pose")
+
+    def plain(x):
+        fr = frames(model, x, layout)
+        part = model.arrays.prim_part
+        mean_l = np.bincount(part, fr.prim_l.mean(axis=1), model.n_parts) / np.maximum(
+            np.bincount(part, minlength=model.n_parts), 1)
+        return 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6)
+
+    a = problem.skin_gradients(known)
+    np.testing.assert_array_equal(a, plain(known))
+    a[:] = 0.0
+    np.testing.assert_array_equal(problem.skin_gradients(known), plain(known))
+    for entry in ("radii", "shape"):
+        y = known.copy()
+        y[layout.slices[entry]] *= 1.1
+        np.testing.assert_array_equal(problem.skin_gradients(y), plain(y))
+        assert not np.array_equal(plain(y), plain(known))
+    np.testing.assert_array_equal(problem.skin_gradients(known), plain(known))
