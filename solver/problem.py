@@ -206,6 +206,16 @@ def _seen_median(H, cols):
     return (seen[m // 2 - 1] + seen[m // 2]) / 2.0
 
 
+@njit(cache=True, nogil=True)
+def _add_identity_rows(H, g, cols, r, w):
+    """g[cols] += w r and H[cols, cols] += w (cols distinct): the numpy statements' sums, without
+    their fancy indexing (5 us a call)."""
+    for a in range(cols.shape[0]):
+        c = cols[a]
+        g[c] += w * r[a]
+        H[c, c] += w
+
+
 def _per_model(model, table, key, build):
     """build(), once per model and key: kept on the model (tables that depend only on its
     structure, which no code changes after loading)."""
@@ -652,8 +662,7 @@ class Problem:
             if not want:
                 continue
             if J is None:  # identity rows on `cols`
-                g[cols] += w * r
-                H[cols, cols] += w
+                _add_identity_rows(H, g, cols, r, w)
             else:
                 g += w * (J.T @ r)
                 H += w * (J.T @ J)

@@ -364,7 +364,16 @@ def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, pertu
     np.testing.assert_array_equal(lm.step_limits(layout, opts), lm._step_limits(layout, opts))
     assert lm.step_limits(layout, opts) is not lm.step_limits(layout, opts)
 
-    from metaball_mocap.solver.problem import _seen_median
+    from metaball_mocap.solver.problem import _add_identity_rows, _seen_median
+
+    cols, r, w = np.array([3, 0, 7], np.int64), rng.normal(size=3), 0.37
+    A, b = rng.random((nf, nf)), rng.random(nf)
+    A2, b2 = A.copy(), b.copy()
+    b[cols] += w * r
+    A[cols, cols] += w
+    _add_identity_rows(A2, b2, cols, r, w)
+    np.testing.assert_array_equal(A2, A)
+    np.testing.assert_array_equal(b2, b)
 
     for m in (7, 8, 1):
         A = rng.random((nf, nf)) * (rng.random(nf) > 0.2)
