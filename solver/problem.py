@@ -635,10 +635,13 @@ class Problem:
         # free-space rows are field residuals like the points' (the rays' without points)
         coef = self.coef_points if self.obs.points.shape[0] else self.coef_rays
         t = self.terms
-        H, g, (scp, scr, scf) = weights.normal_equations(
+        nf = self.n_free
+        H, g, sc = np.zeros((nf, nf)), np.zeros(nf), np.empty((3, self.model.n_parts))
+        weights.normal_equations(
             sp, sr, sf, self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf, t.part_cols, t.part_nact,
             bool(self.options.part_weighting), float(self.coef_points), float(self.coef_rays),
-            float(coef * self.options.lambda_free_space), self.n_free, want)
+            float(coef * self.options.lambda_free_space), want, H, g, sc)
+        scp, scr, scf = sc
         cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]) + float(scf @ sf[:, 1]))
         return H, g, cost
 

@@ -173,22 +173,23 @@ def state_geometry(model, x, layout, part_ptr, part_prims):
     f.prim_R, f.prim_c = np.empty((n_prim, 3, 3)), np.empty((n_prim, 3))
     f.prim_l, f.prim_c1 = np.empty((n_prim, 3)), np.empty((n_prim, 3))
     reach, geo, dofg = np.empty(n_prim), np.empty((n_prim, 18)), np.empty((n, 12))
-    sphere = geometry_kernel(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir,
+    sphere = np.empty((part_ptr.shape[0] - 1, 4))
+    geometry_kernel(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir,
                              a.dof_skel, a.prim_bone, a.prim_rot, a.prim_c0, a.prim_c1, a.prim_skel,
                              a.prim_shape, np.ascontiguousarray(x[:n]),
                              np.ascontiguousarray(x[s["skeleton"]]),
                              np.ascontiguousarray(x[s["radii"]]).reshape(-1, 3),
                              np.ascontiguousarray(x[s["shape"]]), part_ptr, part_prims, f.R, f.p, f.w, f.tdir,
-                             f.prim_R, f.prim_c, f.prim_l, f.prim_c1, reach, geo, dofg)
+                             f.prim_R, f.prim_c, f.prim_l, f.prim_c1, reach, geo, dofg, sphere)
     return f, reach, geo, dofg, sphere
 
 
 @njit(cache=True, nogil=True)
 def geometry_kernel(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, dof_skel, prim_bone,
                     prim_rot, prim_c0, prim_c1, prim_skel, prim_shape, theta, skel, radii, shape, part_ptr,
-                    part_prims, R, p, w, tdir, Rw, cw, lw, c1w, reach, geo, dofg):
+                    part_prims, R, p, w, tdir, Rw, cw, lw, c1w, reach, geo, dofg, sphere):
     """state_geometry's kernels in one call (a call's overhead is most of a small kernel's
-    time); returns the part spheres."""
+    time), the part spheres into `sphere` (returning an array costs 5 us: its boxing)."""
     forward_kinematics(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, dof_skel, theta,
                        skel, R, p, w, tdir)
     primitive_frames(prim_bone, prim_rot, prim_c0, prim_c1, prim_skel, prim_shape, radii, shape, skel, R, p,
@@ -196,7 +197,7 @@ def geometry_kernel(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof
     for i in range(lw.shape[0]):
         reach[i] = max(lw[i, 0], max(lw[i, 1], lw[i, 2])) * SQRT_D_T
     _pack(Rw, cw, lw, c1w, w, p, tdir, geo, dofg)
-    return part_spheres(cw, reach, part_ptr, part_prims)
+    sphere[:] = part_spheres(cw, reach, part_ptr, part_prims)
 
 
 def pack_geometry(fr):

@@ -80,19 +80,16 @@ def scales(sp, sr, part_weighting, coef_points, coef_rays):
 
 @njit(cache=True, nogil=True)
 def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, part_weighting, coef_points,
-                     coef_rays, coef_free, n_free, want):
-    """Problem._normal_equations' weights and assembly in one call: (H, g, scales) with
-    scales [3, n_parts] the points', rays' and free space's per-part scales and H, g
-    assembled (want) from the points' blocks, then the rays', then the free space's if it
-    has rows (that order: the same sums).  (Three arrays returned, not five: each costs a
-    boxing.)"""
-    sc = np.empty((3, sp.shape[0]))
+                     coef_rays, coef_free, want, H, g, sc):
+    """Problem._normal_equations' weights and assembly in one call: sc [3, n_parts] the
+    points', rays' and free space's per-part scales, and H, g (zeros) assembled (want) from
+    the points' blocks, then the rays', then the free space's if it has rows (that order:
+    the same sums).  Outputs, not returned arrays: returning one costs its boxing (~3 us)."""
     scp, scr, _, _ = scales(sp, sr, part_weighting, coef_points, coef_rays)
     sc[0] = scp
     sc[1] = scr
     sc[2] = coef_free
     scf = sc[2]
-    H, g = np.zeros((n_free, n_free)), np.zeros(n_free)
     if want:
         assemble(Hp, gp, part_cols, part_nact, scp, H, g)
         assemble(Hr, gr, part_cols, part_nact, scr, H, g)
@@ -101,4 +98,3 @@ def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, p
             any_free |= sf[bp, 0] != 0.0
         if any_free:
             assemble(Hf, gf, part_cols, part_nact, scf, H, g)
-    return H, g, sc

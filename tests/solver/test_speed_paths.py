@@ -337,8 +337,9 @@ def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, pertu
                                 strict=True):
             if sc is not None:
                 weights.assemble(Hb, gb, t.part_cols, t.part_nact, sc, H, g)
-        H2, g2, sc = weights.normal_equations(sp, sr, sf, *blocks[0], *blocks[1], *blocks[2], t.part_cols,
-                                              t.part_nact, part_weighting, 0.7, 1.3, 0.4, nf, True)
+        H2, g2, sc = np.zeros((nf, nf)), np.zeros(nf), np.empty((3, n))
+        weights.normal_equations(sp, sr, sf, *blocks[0], *blocks[1], *blocks[2], t.part_cols, t.part_nact,
+                                 part_weighting, 0.7, 1.3, 0.4, True, H2, g2, sc)
         np.testing.assert_array_equal(sc, [Pp * 0.7, Pr * 1.3, np.full(n, 0.4)])
         np.testing.assert_array_equal(H2, H)
         np.testing.assert_array_equal(g2, g)
