@@ -157,6 +157,8 @@ def view_supported_rays(ray_part, origins, ray_points, n_parts, min_angle_deg):
     viewpoint (or of a narrow stereo pair) fix a limb across the line of sight only, not its
     depth, and those next to the torso's outline are the torso's."""
     out = np.zeros(n_parts)
+    if ray_part.size == 0:  # no rays (stereo points only): nothing to count, no loop over the parts
+        return out
     cos_max = np.cos(np.radians(min_angle_deg))
     for bp in range(n_parts):
         sel = ray_part == bp
