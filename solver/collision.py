@@ -40,6 +40,8 @@ from numba import njit
 from .field import SQRT_D_SKIN as SQRT_D_T
 from .kinematics import dof_ancestors
 
+MAX_DOF_TABLES = 256  # Collisions.rows' DoF tables kept (one per free set)
+
 LIMB_PARTS = ("l_upper_arm", "l_lower_arm", "l_hand", "r_upper_arm", "r_lower_arm", "r_hand")
 TRUNK_PARTS = ("pelvis", "torso", "head")
 LEFT_LEG = ("l_thigh", "l_shin", "l_foot")
@@ -79,6 +81,8 @@ class Collisions:
         key = free.tobytes()
         dofs = self._dofs.get(key)
         if dofs is None:
+            if len(self._dofs) >= MAX_DOF_TABLES:  # a tracker's held-joint sets can keep coming
+                self._dofs.clear()
             dofs = self._dofs[key] = np.where(free < self.kind.shape[0], free, -1).astype(np.int64)
         r, J = np.empty(self.limbs.size), np.zeros((self.limbs.size, free.size))
         m = group_rows(fr.prim_R, fr.prim_c, fr.prim_l, self.limbs, self.limb_ptr, self.trunks,

@@ -8,6 +8,7 @@ small problems can ask for the rows (`Problem.rows`).
 """
 
 import dataclasses
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -216,13 +217,25 @@ def _add_identity_rows(H, g, cols, r, w):
         H[c, c] += w
 
 
+# entries kept per table and model (_per_model): some keys keep coming, e.g. the free
+# indices of every distinct set of joints a tracker holds
+MAX_KEPT = 256
+_KEPT_LOCK = threading.Lock()  # the tracker's starts run on threads (parallel.py)
+_MISSING = object()
+
+
 def _per_model(model, table, key, build):
     """build(), once per model and key: kept on the model (tables that depend only on its
-    structure, which no code changes after loading)."""
+    structure, which no code changes after loading); past MAX_KEPT keys the oldest goes."""
     cache = model.__dict__.setdefault(table, {})
-    if key not in cache:
-        cache[key] = build()
-    return cache[key]
+    value = cache.get(key, _MISSING)
+    if value is _MISSING:
+        value = build()
+        with _KEPT_LOCK:
+            while len(cache) >= MAX_KEPT:
+                del cache[next(iter(cache))]
+            cache[key] = value
+    return value
 
 
 def _layout(model):

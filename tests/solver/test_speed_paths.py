@@ -1,5 +1,7 @@
 """Shortcuts taken for speed give exactly what the full computation gives."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -432,3 +434,25 @@ def test_skin_gradients_follow_the_radii_and_shape(tracking_model, known, recove
         np.testing.assert_array_equal(problem.skin_gradients(y), plain(y))
         assert not np.array_equal(plain(y), plain(known))
     np.testing.assert_array_equal(problem.skin_gradients(known), plain(known))
+
+
+def test_tables_kept_per_free_set_stay_bounded(tracking_model, known, recovery_data):
+    """The tables kept per model and free set (a tracker holds ever other joints) keep at
+    most MAX_KEPT entries, and a Problem whose tables were dropped builds the same ones."""
+    from metaball_mocap.solver import problem as problem_module
+
+    model = tracking_model
+    obs = make_observations(recovery_data)
+    pose = StateLayout(model).select("pose")
+    first = Problem(model, obs, pose[:-1], Options(lambda_collision=1.0))
+    rows = first._collisions.rows(first._geometry(known)[0], first.free)
+    pairs = itertools.combinations(range(6, pose.size - 1), 2)
+    for pair in itertools.islice(pairs, problem_module.MAX_KEPT + 10):  # as many distinct free sets
+        Problem(model, obs, np.delete(pose, pair), Options(lambda_collision=1.0))
+    for table in ("_terms_cache", "_free_tables_cache"):
+        assert len(model.__dict__[table]) <= problem_module.MAX_KEPT
+    again = Problem(model, obs, pose[:-1], Options(lambda_collision=1.0))
+    assert again.terms is not first.terms  # dropped and built again
+    np.testing.assert_array_equal(again._idx, first._idx)
+    for a, b in zip(again._collisions.rows(again._geometry(known)[0], again.free), rows, strict=True):
+        np.testing.assert_array_equal(a, b)
