@@ -53,6 +53,19 @@ class Options:
     # relative weight of velocity + acceleration terms in the fit (balanced at the start
     # against the data, so a fast motion gets proportionally less: solver/fit.py)
     smoothness: float = 0.5
+    # relative weight pulling each frame's pose towards its tracked one in the fit
+    # (solver/fit.py, FitOptions.anchor).  Where the tracking lost a limb the data cannot
+    # place (the fast's left arm, behind the body from the stereo pair in frames 15-21), the
+    # fit otherwise moved it and the seen shoulder further off.  Fitted MPJPE against none,
+    # means over capture samples with the per-sample differences' standard errors, and the
+    # fast samples whose fit is worse than their tracking (4 of 16 without):
+    #   0.003: fast 51.94 -> 51.48 (-0.46, 0.17; 2 of 16), walk 19.52 -> 19.49 (-0.02, 0.29),
+    #     arms 12.12 -> 12.07, ring 6.82 -> 6.61, without masks 8.77 -> 9.17 (2 samples each;
+    #     -0.1 and +0.9); the demo over capture seeds 0-4 28.7 -> 27.3 (26.4 -> 25.1 at seed 0)
+    #   0.006: fast 51.30 (-0.64, 0.22; 1), walk 19.80 (+0.28, 0.31)
+    #   0.01: fast 51.34 (-0.60, 0.26; none), walk 20.16 (+0.64, 0.34)
+    #   0.1: fast 52.41 (+0.47, 0.46; none), walk 22.35 (+3.12, 0.39; 10 samples)
+    pose_anchor: float = 0.003
     # relative weight keeping the body near its start (solver/fit.py), and its factor for
     # the joint spacings across the trunk (hip and shoulder width), which the surface barely
     # tells apart from the trunk's own width (a shape group) over the 24-30 frames of the
@@ -373,19 +386,28 @@ def run(sequence_dir, options=None, progress=None):
         states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in tracks]
         rng = np.random.default_rng(0)
         subsampled = [_subsample(obs, o.fit_points, rng) for obs in observations]
-        fit_options = fit.FitOptions(
-            max_iterations=o.fit_iterations,
-            velocity=o.smoothness,
-            acceleration=o.smoothness,
-            shared_prior=o.body_prior,
-            prior_factors={f"skeleton.{w}": o.body_prior_widths for w in ("hip_width", "shoulder_width")},
-            informative_frames=o.informative_frames if len(frames) > o.informative_frames else 0,
-        )
-        result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options, progress=stage("fit"))
+        result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
+                                      progress=stage("fit"))
         result.model, result.states = shape_model, result.fit.states
         timings["fitting_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t0
     return result
+
+
+def fit_options(o, n_frames):
+    """solver.fit.FitOptions of the global fit for pipeline Options `o` and `n_frames` frames
+    (`./mocap track` and the Blender fit operator)."""
+    from .solver import fit
+
+    return fit.FitOptions(
+        max_iterations=o.fit_iterations,
+        velocity=o.smoothness,
+        acceleration=o.smoothness,
+        anchor=o.pose_anchor,
+        shared_prior=o.body_prior,
+        prior_factors={f"skeleton.{w}": o.body_prior_widths for w in ("hip_width", "shoulder_width")},
+        informative_frames=o.informative_frames if n_frames > o.informative_frames else 0,
+    )
 
 
 def track_options(overrides):

@@ -55,10 +55,9 @@ class MOCAP_OT_fit(bpy.types.Operator):
             wm = context.window_manager
             wm.progress_begin(0.0, 1.0)
             try:
-                informative = pipeline.Options().informative_frames     # as ./mocap track does
-                options = fit.FitOptions(max_iterations=settings.iterations, velocity=settings.smoothness,
-                                         acceleration=settings.smoothness,
-                                         informative_frames=informative if len(indices) > informative else 0)
+                # as ./mocap track fits (body prior, pose anchor, informative frames)
+                options = pipeline.fit_options(pipeline.Options(fit_iterations=settings.iterations,
+                                                                smoothness=settings.smoothness), len(indices))
                 result = fit.fit_sequence(shape, obs, states, options,
                                           progress=lambda f, msg="": wm.progress_update(f))
             finally:

@@ -63,6 +63,7 @@ class FitOptions:
     acceleration: float = 0.0               # relative weight of pose acceleration smoothness
     limit_prior: float = 0.0                # relative weight of the joint-limit prior
     limit_margin: float = 0.1               # fraction of a joint's range next to each limit
+    anchor: float = 0.0                     # relative weight pulling each pose towards its start
     floor: tuple = None                     # (normal (3,), offset): plane n.X + offset = 0, n up
     floor_weight: float = 0.0               # relative weight of the floor-contact terms
     contact_height: float = 0.03            # m above standing height that counts as contact
@@ -259,8 +260,9 @@ class _Regularisers:
     """Quadratic (Gauss-Newton) pose terms of the whole sequence: cost, per-frame gradient,
     per-frame Hessian diagonal blocks and the couplings C1[f] = H[f + 1, f], C2[f] = H[f + 2, f]."""
 
-    def __init__(self, model, layout, options, n_frames, scale):
+    def __init__(self, model, layout, options, n_frames, scale, start=None):
         self.model, self.layout, self.o = model, layout, options
+        self.start = start                      # [F, n] poses the anchor term pulls towards
         self.n = layout.n_pose
         self.F = n_frames
         self.scale = scale                      # data curvature per pose entry: weights are relative
@@ -323,6 +325,14 @@ class _Regularisers:
             grads += wl * r * dr
             idx = np.arange(n)
             diag[:, idx, idx] += wl * dr * dr
+        if o.anchor > 0 and self.start is not None:
+            # towards the start (the tracked poses): a DoF the data leave free in a frame stays
+            wa = o.anchor * w
+            d = X - self.start
+            cost += 0.5 * float(np.sum(wa * d * d))
+            grads += wa * d
+            idx = np.arange(n)
+            diag[:, idx, idx] += wa
         if self.floor is not None:
             c, contact = self._floor_terms(X, grads, diag, C1, contact)
             cost += c
@@ -533,7 +543,7 @@ def _fit_sequence(model, observations, states, o, progress):
     data = seq.evaluate(seq.X, seq.s)
     start_costs, start_X = data.costs.copy(), seq.X.copy()
     scale = np.mean(np.diagonal(data.A, axis1=1, axis2=2), axis=0) + 1e-12
-    reg = _Regularisers(model, layout, o, F, scale)
+    reg = _Regularisers(model, layout, o, F, scale, seq.X.copy())
     smooth_factor = reg.balance_smoothness(seq.X, data.cost) if o.balance_smoothness else 1.0
     # prior on s: Hessian prior_h / unit of s, relative to the data's mean curvature in
     # units of each parameter's own size

@@ -163,3 +163,33 @@ def test_smoothness_is_balanced_against_the_data_so_a_fast_motion_is_not_flatten
     assert balanced.smoothness_factor < 0.01
     assert mpjpe(model, balanced.states, truth) < mpjpe(model, start, truth)
     assert mpjpe(model, balanced.states, truth) < 0.5 * mpjpe(model, raw.states, truth)
+
+
+def test_the_anchor_holds_the_poses_at_their_start_and_lets_the_body_fit(sequence):
+    """FitOptions.anchor: 0.5 a w |X - X_start|^2 over every frame's pose (w the data's mean
+    curvature per pose entry).  Its gradient and curvature are exact; a stiff anchor keeps
+    every pose at its start while the shared skeleton still fits, a light one moves them
+    less than no anchor."""
+    model, layout, truth, observations, start = sequence
+    n, F = layout.n_pose, len(start)
+    X0 = np.array([s[:n] for s in start])
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.5, 2.0, n)
+    reg = fit._Regularisers(model, layout, fit.FitOptions(anchor=0.3), F, w, X0)
+    X = X0 + rng.normal(0, 0.05, X0.shape)
+    cost, grads, diag, _, _, _ = reg.evaluate(X)
+    np.testing.assert_allclose(cost, 0.5 * np.sum(0.3 * w * (X - X0) ** 2))
+    dX = 1e-6 * rng.normal(size=X.shape)
+    assert abs(reg.evaluate(X + dX)[0] - reg.evaluate(X - dX)[0] - 2 * np.sum(grads * dX)) < 1e-12
+    np.testing.assert_allclose(np.diagonal(diag, axis1=1, axis2=2), np.broadcast_to(0.3 * w, (F, n)))
+
+    opts = dict(max_iterations=8, frame_fallback=-1.0)
+    fits = {a: fit.fit_sequence(model, observations, start, fit.FitOptions(anchor=a, **opts))
+            for a in (0.0, 0.3, 1e4)}
+    moved = {a: np.abs(np.array([s[:n] for s in r.states]) - X0).mean() for a, r in fits.items()}
+    assert moved[1e4] < 0.01 * moved[0.0]
+    assert moved[0.3] < 0.8 * moved[0.0]
+    shared = layout.select(["skeleton", "shape"])
+    stiff = fits[1e4]
+    assert stiff.data_cost < stiff.initial_data_cost  # the body alone still fits
+    assert np.abs(stiff.states[0][shared] - start[0][shared]).max() > 1e-3
