@@ -275,9 +275,16 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     n_slots = idx[o_nact + n_parts + bp]
     oG, oY, oW = maxp, 4 * maxp, 7 * maxp
     oJ = oW + 3 * MAX_SLOTS
+    twist = want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1
+    # e_i, y_i, G_i kept per primitive only where the row's primitive terms (or the coarse
+    # distance) read them; mode 1 reads no e_i (its residual and W are the coarse distance's)
+    per_prim = mode == 1 or (want_row != 0 and not twist)
+    field = mode != 1
+    one = n_slots == 1  # then W is summed in registers (the same sums in the same order)
     for s in range(3 * n_slots):
         work[oW + s] = 0.0
     f = 0.0
+    Ws0 = Ws1 = Ws2 = 0.0
     for q in range(hi - lo):
         i = idx[o_prims + lo + q]
         dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
@@ -285,19 +292,35 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
         y0 = (geo[i, 0] * dx + geo[i, 3] * dy + geo[i, 6] * dz) / l0  # R^T (X - c) / L   (Eq. 6)
         y1 = (geo[i, 1] * dx + geo[i, 4] * dy + geo[i, 7] * dz) / l1
         y2 = (geo[i, 2] * dx + geo[i, 5] * dy + geo[i, 8] * dz) / l2
+        g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
+        G0 = geo[i, 0] * g0 + geo[i, 1] * g1 + geo[i, 2] * g2  # G_i = grad_X d_i
+        G1 = geo[i, 3] * g0 + geo[i, 4] * g1 + geo[i, 5] * g2
+        G2 = geo[i, 6] * g0 + geo[i, 7] * g1 + geo[i, 8] * g2
+        if per_prim:
+            work[oY + 3 * q] = y0
+            work[oY + 3 * q + 1] = y1
+            work[oY + 3 * q + 2] = y2
+            work[oG + 3 * q] = G0
+            work[oG + 3 * q + 1] = G1
+            work[oG + 3 * q + 2] = G2
+        if not field:
+            continue
         d = y0 * y0 + y1 * y1 + y2 * y2
         ei = math.exp(-2.0 * d) if d < D_CUTOFF else 0.0  # Eq. 7 with w_i = 1
-        work[q] = ei
-        g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
-        work[oY + 3 * q] = y0
-        work[oY + 3 * q + 1] = y1
-        work[oY + 3 * q + 2] = y2
-        s = oW + 3 * idx[o_slot + i]
-        for r in range(3):
-            Gr = geo[i, 3 * r] * g0 + geo[i, 3 * r + 1] * g1 + geo[i, 3 * r + 2] * g2  # G_i = grad_X d_i
-            work[oG + 3 * q + r] = Gr
-            work[s + r] += ei * Gr
+        if per_prim:
+            work[q] = ei
+        if one:
+            Ws0 += ei * G0
+            Ws1 += ei * G1
+            Ws2 += ei * G2
+        else:
+            s = oW + 3 * idx[o_slot + i]
+            work[s] += ei * G0
+            work[s + 1] += ei * G1
+            work[s + 2] += ei * G2
         f += ei
+    if one:
+        work[oW], work[oW + 1], work[oW + 2] = Ws0, Ws1, Ws2
     resid = f - 0.5  # Eq. 15: T = 1/2
     kf = 1.0
     if mode == 2:
@@ -318,7 +341,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     gradnorm = 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)  # |grad_X r| = 2 |W| (dr/df)
     if want_row == 0:
         return resid, gradnorm
-    if want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1:  # twist form: Phi = 2 kf (X' x W, W)
+    if twist:  # twist form: Phi = 2 kf (X' x W, W)
         # X' = X - c_0 (the part's first primitive centre; twist_parts): the identity holds
         # for any origin, and one on the part keeps X' x W from cancelling in H = Xi^T M Xi
         i0 = idx[o_prims + lo]
@@ -473,7 +496,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
     """Robust weights, per-part normal equations (upper triangle) and stats of one row;
     weight[o] is the IRLS weight (times `visible`, the observation's visibility weight for
     part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|.
-    Returns the row's curvature weight (times `visible`)."""
+    Returns the row's curvature weight and rho (both times `visible`)."""
     rho, wt, wh = robust(r, part_scale[bp])
     rho *= visible
     wt *= visible
@@ -499,7 +522,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
             for b in range(a, nact):
                 H[bp, a, b] += hj * work[oJ + b]
         stats[bp, 2] += wt * s
-    return wh
+    return wh, rho
 
 
 @njit(cache=True, nogil=True)
@@ -600,15 +623,17 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         assign[o] = bp
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, row_kind, mode)
-        if speculative and bp_old >= 0:
-            _trial_add(trial_stats, bp_old,
-                       r if bp_old == bp else cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
+        if speculative and bp_old >= 0 and bp_old != bp:
+            _trial_add(trial_stats, bp_old, cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
                        part_scale, visible[o, bp_old] if use_visible else 1.0)
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
         # H, g: rows buffered per part and added BLOCK at a time (_flush_rows)
-        wh = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H, g,
-                     stats, rows, vis)
+        wh, rho = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H,
+                          g, stats, rows, vis)
+        if speculative and bp_old == bp:  # the same part: _trial_add's rho is _finish's (the same r)
+            trial_stats[bp, 0] += 1.0
+            trial_stats[bp, 1] += rho
         if row_kind == 2 and idx[o_twist + bp] == 1:
             _twist_add(M, g6, bp, work, oJ, wh, weight[o], r)
         elif want:
@@ -776,8 +801,8 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
                                 maxp, row_kind, mode)
         twist = row_kind == 2 and idx[o_twist + bp] == 1
-        wh = _finish(o, bp, r, gn, part_scale, want and not twist, store, work, oJ, idx[o_nact + bp], resid,
-                     weight, geo_dist, H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
+        wh, _rho = _finish(o, bp, r, gn, part_scale, want and not twist, store, work, oJ, idx[o_nact + bp],
+                           resid, weight, geo_dist, H, g, stats, rows, visible[o, bp] if use_visible else 1.0)
         if twist:
             _twist_add(M, g6, bp, work, oJ, wh, weight[o], r)
     if row_kind == 2:
