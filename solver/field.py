@@ -60,13 +60,14 @@ def closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible=None)
 
 @njit(cache=True, nogil=True)
 def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, X0, X1, X2, y,
-                         bound=np.inf):
+                         bound=np.inf, yfirst=None, oy=0):
     """closest_part visiting parts (first the part `first`, e.g. the previous assignment)
     and skipping a whole part when its bounding sphere (sphere[bp] = centre, radius) is
     farther than the best distance so far.  With a finite `bound`, a point farther than
     `bound` from every part returns (-1, inf) without visiting them all (a distance beyond
     it is not needed: a stereo outlier otherwise costs every primitive's d_i); closer
-    points get the same (part, distance) as without."""
+    points get the same (part, distance) as without.  yfirst[oy + 3 q:oy + 3 q + 3], if given,
+    holds y (local_scaled's, computed the same way) of the part `first`'s q-th primitive."""
     best = bound
     part = -1
     n_parts = sphere.shape[0]
@@ -85,7 +86,11 @@ def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, f
             t = best + prim_reach[i]
             if t <= 0.0 or n2 >= t * t:
                 continue
-            d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
+            if yfirst is not None and k < 0:
+                j = oy + 3 * (q - part_ptr[bp])
+                d = yfirst[j] * yfirst[j] + yfirst[j + 1] * yfirst[j + 1] + yfirst[j + 2] * yfirst[j + 2]
+            else:
+                d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
             dist = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
             if dist < best:
                 best = dist

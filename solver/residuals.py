@@ -276,7 +276,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     oG, oY, oW = maxp, 4 * maxp, 7 * maxp
     oJ = oW + 3 * MAX_SLOTS
     twist = want_row == 2 and idx[o_nact + 2 * n_parts + bp] == 1
-    # e_i, y_i, G_i kept per primitive only where the row's primitive terms (or the coarse
+    # e_i, G_i kept per primitive only where the row's primitive terms (or the coarse
     # distance) read them; mode 1 reads no e_i (its residual and W are the coarse distance's)
     per_prim = mode == 1 or (want_row != 0 and not twist)
     field = mode != 1
@@ -296,10 +296,10 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
         G0 = geo[i, 0] * g0 + geo[i, 1] * g1 + geo[i, 2] * g2  # G_i = grad_X d_i
         G1 = geo[i, 3] * g0 + geo[i, 4] * g1 + geo[i, 5] * g2
         G2 = geo[i, 6] * g0 + geo[i, 7] * g1 + geo[i, 8] * g2
+        work[oY + 3 * q] = y0  # also read by points_pass's segmentation (closest_part_grouped's yfirst)
+        work[oY + 3 * q + 1] = y1
+        work[oY + 3 * q + 2] = y2
         if per_prim:
-            work[oY + 3 * q] = y0
-            work[oY + 3 * q + 1] = y1
-            work[oY + 3 * q + 2] = y2
             work[oG + 3 * q] = G0
             work[oG + 3 * q + 1] = G1
             work[oG + 3 * q + 2] = G2
@@ -599,9 +599,19 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
                          visible[o, bp] if use_visible else 1.0, resid, weight, geo_dist, stats)
             continue
         bp_old = assign[o]
-        if segment:
+        # a point that keeps its part (nearly all with one) has its row computed first, and
+        # the segmentation takes that part's d_i from the row's y_i (the same numbers)
+        pre = segment and bp_old >= 0
+        r, gn = 0.0, 0.0
+        if pre:
+            r, gn = observation_row(X0, X1, X2, bp_old, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
+                                    work, maxp, row_kind, mode)
+            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, bp_old,
+                                          X0, X1, X2, y, search, work, 4 * maxp)
+        elif segment:
             bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, bp_old,
                                           X0, X1, X2, y, search)
+        if segment:
             if use_visible and bp >= 0 and visible[o, bp] < 1.0:  # prefer a part visible there
                 b2, d2 = closest_part(Rw, cw, lw, prim_part, prim_reach, X0, X1, X2, y, visible[o])
                 if b2 >= 0 and d2 <= reject:
@@ -621,8 +631,9 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             geo_dist[o] = np.inf
             continue
         assign[o] = bp
-        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
-                                maxp, row_kind, mode)
+        if not (pre and bp == bp_old):
+            r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
+                                    work, maxp, row_kind, mode)
         if speculative and bp_old >= 0 and bp_old != bp:
             _trial_add(trial_stats, bp_old, cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
                        part_scale, visible[o, bp_old] if use_visible else 1.0)

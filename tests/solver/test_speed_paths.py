@@ -432,3 +432,37 @@ def test_skin_gradients_follow_the_radii_and_shape(tracking_model, known, recove
         np.testing.assert_array_equal(problem.skin_gradients(y), plain(y))
         assert not np.array_equal(plain(y), plain(known))
     np.testing.assert_array_equal(problem.skin_gradients(known), plain(known))
+
+
+def test_segmentation_with_the_rows_y_equals_the_plain_search(tracking_model, known):
+    """points_pass computes a point's row for its previous part first and closest_part_grouped
+    then takes that part's d_i from the row's y_i (yfirst): the same part and distance as
+    computing them, in every mode and row kind."""
+    from metaball_mocap.solver.field import closest_part_grouped
+    from metaball_mocap.solver.residuals import MAX_SLOTS, observation_row, state_geometry
+
+    model, layout = tracking_model, StateLayout(tracking_model)
+    problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
+    t = problem.terms
+    fr, reach, geo, dofg, sphere = state_geometry(model, known, layout, t.part_ptr, t.part_prims)
+    radii = np.ascontiguousarray(known[layout.slices["radii"]]).reshape(-1, 3)
+    shape = np.ascontiguousarray(known[layout.slices["shape"]])
+    maxp = t.max_prims
+    work = np.zeros(7 * maxp + 3 * MAX_SLOTS + t.max_act + 3)
+    y = np.empty(3)
+    rng = np.random.default_rng(11)
+    n_same = 0
+    for k in range(1500):
+        X = fr.prim_c[rng.integers(model.n_primitives)] + rng.normal(0, (0.03, 0.1, 0.3)[k % 3], 3)
+        first = int(rng.integers(0, model.n_parts))
+        bound = (0.05, 0.3, np.inf)[(k // 3) % 3]
+        plain = closest_part_grouped(fr.prim_R, fr.prim_c, fr.prim_l, reach, t.part_ptr, t.part_prims, sphere,
+                                     first, *X, y, bound)
+        for mode, row_kind in ((0, 0), (0, 1), (1, 2), (2, 2)):
+            observation_row(*X, first, geo, dofg, problem._terms, problem._idx, model.n_parts,
+                            model.n_primitives, radii, shape, work, maxp, row_kind, mode)
+            reused = closest_part_grouped(fr.prim_R, fr.prim_c, fr.prim_l, reach, t.part_ptr, t.part_prims,
+                                          sphere, first, *X, y, bound, work, 4 * maxp)
+            assert reused == plain
+        n_same += plain[0] == first
+    assert n_same > 50
