@@ -22,8 +22,12 @@ def _configure_numba_cache():
     if "numba" in sys.modules or not __package__.startswith("bl_ext."):
         # Too late, or loaded from a checkout by ./mocap, which sets NUMBA_CACHE_DIR itself.
         return
+    from .solver import kernel_cache  # no numba: solver/__init__ keys the folder by the sources
+
     path = bpy.utils.extension_path_user(__package__, path="numba_cache", create=True)
     os.environ["NUMBA_CACHE_DIR"] = path
+    kernel_cache.prune(path)  # other versions' kernels
+    kernel_cache.configure()
 
 
 def register():
