@@ -111,20 +111,27 @@ class Frames:
     __slots__ = ("R", "p", "w", "tdir", "prim_R", "prim_c", "prim_l", "prim_c1")
 
 
+def empty_frames(model):
+    """Frames of `model` with every array allocated (uninitialised), for the kernels to fill."""
+    n, n_prim = model.n_dof, model.n_primitives
+    f = Frames()
+    f.R, f.p, f.w, f.tdir = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    f.prim_R, f.prim_c = np.empty((n_prim, 3, 3)), np.empty((n_prim, 3))
+    f.prim_l, f.prim_c1 = np.empty((n_prim, 3)), np.empty((n_prim, 3))
+    return f
+
+
 def frames(model, x, layout=None):
     """Forward kinematics of the full state `x` (numba kernels, Eq. 2)."""
     a = model.arrays
     layout = layout or StateLayout(model)
     s = layout.slices
-    n, n_prim = model.n_dof, model.n_primitives
-    f = Frames()
-    f.R, f.p, f.w, f.tdir = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    n = model.n_dof
+    f = empty_frames(model)
     skel = np.ascontiguousarray(x[s["skeleton"]])
     forward_kinematics(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir,
                        a.dof_skel,
                        np.ascontiguousarray(x[:n]), skel, f.R, f.p, f.w, f.tdir)
-    f.prim_R, f.prim_c = np.empty((n_prim, 3, 3)), np.empty((n_prim, 3))
-    f.prim_l, f.prim_c1 = np.empty((n_prim, 3)), np.empty((n_prim, 3))
     primitive_frames(a.prim_bone, a.prim_rot, a.prim_c0, a.prim_c1, a.prim_skel, a.prim_shape,
                      np.ascontiguousarray(x[s["radii"]]).reshape(-1, 3), np.ascontiguousarray(x[s["shape"]]),
                      skel, f.R, f.p, f.prim_R, f.prim_c, f.prim_l, f.prim_c1)

@@ -38,7 +38,7 @@ from .field import (
     ray_field_maximum,
     ray_quadratics,
 )
-from .kinematics import Frames, forward_kinematics, primitive_frames
+from .kinematics import empty_frames, forward_kinematics, primitive_frames
 
 REVOLUTE, PRISMATIC, SKEL_DOF, SKEL_PRIM, RADIUS, SHAPE = range(6)
 MAX_SLOTS = 16  # bones per body part
@@ -163,15 +163,12 @@ class Terms:
 
 def state_geometry(model, x, layout, part_ptr, part_prims):
     """(kinematics.Frames, reach, geo, dofg, part spheres) at full state `x`: what
-    kinematics.frames, pack_geometry and field.part_spheres compute (reach = the largest
+    kinematics.frames, the packing of geo and dofg (_pack) and field.part_spheres compute (reach = the largest
     radius times sqrt(d_T)), in one kernel call (geometry_kernel; the same numbers)."""
     a = model.arrays
     s = layout.slices
     n, n_prim = model.n_dof, model.n_primitives
-    f = Frames()
-    f.R, f.p, f.w, f.tdir = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-    f.prim_R, f.prim_c = np.empty((n_prim, 3, 3)), np.empty((n_prim, 3))
-    f.prim_l, f.prim_c1 = np.empty((n_prim, 3)), np.empty((n_prim, 3))
+    f = empty_frames(model)
     reach, geo, dofg = np.empty(n_prim), np.empty((n_prim, 18)), np.empty((n, 12))
     sphere = np.empty((part_ptr.shape[0] - 1, 4))
     geometry_kernel(a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir,
@@ -198,14 +195,6 @@ def geometry_kernel(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof
         reach[i] = max(lw[i, 0], max(lw[i, 1], lw[i, 2])) * SQRT_D_T
     _pack(Rw, cw, lw, c1w, w, p, tdir, geo, dofg)
     sphere[:] = part_spheres(cw, reach, part_ptr, part_prims)
-
-
-def pack_geometry(fr):
-    """geo and dofg (see above) from kinematics.Frames."""
-    geo = np.empty((fr.prim_c.shape[0], 18))
-    dofg = np.empty((fr.w.shape[0], 12))
-    _pack(fr.prim_R, fr.prim_c, fr.prim_l, fr.prim_c1, fr.w, fr.p, fr.tdir, geo, dofg)
-    return geo, dofg
 
 
 @njit(cache=True, nogil=True)

@@ -292,14 +292,15 @@ def test_fused_kernels_equal_the_steps_they_replace(tracking_model, known, pertu
     from metaball_mocap.solver.field import SQRT_D_SKIN, part_spheres
     from metaball_mocap.solver.kinematics import frames
     from metaball_mocap.solver.problem import same_state
-    from metaball_mocap.solver.residuals import pack_geometry, state_geometry
+    from metaball_mocap.solver.residuals import _pack, state_geometry
 
     model, layout = tracking_model, StateLayout(tracking_model)
     x = perturbed(model, known, np.random.default_rng(8), 40.0, 0.01)  # far enough to collide
     problem = Problem(model, make_observations(np.zeros((1, 3))), "pose")
     fr = frames(model, x, layout)
     reach = fr.prim_l.max(axis=1) * SQRT_D_SKIN
-    geo, dofg = pack_geometry(fr)
+    geo, dofg = np.empty((model.n_primitives, 18)), np.empty((model.n_dof, 12))
+    _pack(fr.prim_R, fr.prim_c, fr.prim_l, fr.prim_c1, fr.w, fr.p, fr.tdir, geo, dofg)
     sphere = part_spheres(fr.prim_c, reach, problem.terms.part_ptr, problem.terms.part_prims)
     fused = state_geometry(model, x, layout, problem.terms.part_ptr, problem.terms.part_prims)
     for name in fr.__slots__:
