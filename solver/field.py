@@ -101,6 +101,53 @@ def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, f
 
 
 @njit(cache=True, nogil=True)
+def two_closest_parts(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, X0, X1, X2, y, bound,
+                      band):
+    """(part, distance, second part, its distance) of the two parts whose skins
+    (closest_part's radial distances) are closest to X, the second only if it is within
+    `band` of the first (else -1, inf); (-1, inf, -1, inf) if every part is farther than
+    `bound`.  The first is closest_part_grouped's (part, distance) exactly; parts whose
+    bounding sphere is farther than either could be are skipped."""
+    best, second = bound, np.inf
+    part, part2 = -1, -1
+    n_parts = sphere.shape[0]
+    for k in range(-1, n_parts):
+        bp = first if k < 0 else k
+        if bp < 0 or (k >= 0 and bp == first):
+            continue
+        need = min(bound, min(second, best + band))  # what a part must beat to count
+        dx, dy, dz = X0 - sphere[bp, 0], X1 - sphere[bp, 1], X2 - sphere[bp, 2]
+        t = need + sphere[bp, 3]
+        if t <= 0.0 or dx * dx + dy * dy + dz * dz >= t * t:
+            continue
+        dist_bp = need
+        for q in range(part_ptr[bp], part_ptr[bp + 1]):
+            i = part_prims[q]
+            dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+            n2 = dx * dx + dy * dy + dz * dz
+            t = dist_bp + prim_reach[i]
+            if t <= 0.0 or n2 >= t * t:
+                continue
+            d, _ = local_scaled(Rw, cw, lw, i, X0, X1, X2, y)
+            dist = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+            if dist < dist_bp:
+                dist_bp = dist
+        if dist_bp >= need:
+            continue
+        if dist_bp < best:
+            if part >= 0:
+                second, part2 = best, part
+            best, part = dist_bp, bp
+        else:
+            second, part2 = dist_bp, bp
+    if part < 0:
+        return -1, np.inf, -1, np.inf
+    if part2 < 0 or second - best >= band or second > bound:
+        return part, best, -1, np.inf
+    return part, best, part2, second
+
+
+@njit(cache=True, nogil=True)
 def part_spheres(prim_c, reach, part_ptr, part_prims):
     """[n_parts, 4] bounding spheres (centre, radius) of each part's lone-primitive skins."""
     n_parts = part_ptr.shape[0] - 1

@@ -55,6 +55,11 @@ class Options:
     visibility: bool = False
     visibility_floor: float = 1.0
     visibility_margin: float = 0.03  # m
+    # fuzzy segmentation (§3.6's "weighted or fuzzy assignment", residuals.fuzzy_share): > 0,
+    # a stereo point is shared between its two closest parts by the posterior of a mixture
+    # with this Gaussian distance noise (m); 0 = the paper's hard closest-part assignment.
+    # Not with `visibility`
+    fuzzy_segmentation: float = 0.0
     # Eq. 15/16 residual: "field" = f - 1/2 as in the paper; "distance" = the same residual
     # in its distance form (residuals.field_distance: same skin, same slope there, linear in
     # the distance outside it)
@@ -399,6 +404,12 @@ class Problem:
         self._pt = dict(assign=np.full(n, -1, np.int64), resid=np.zeros(n), weight=np.zeros(n),
                         dist=np.zeros(n),
                         geo=np.zeros(n))
+        # fuzzy segmentation (Options.fuzzy_segmentation): each point's second part and the
+        # first one's share; empty when off
+        nz = n if self.options.fuzzy_segmentation > 0.0 else 0
+        if nz and self.options.visibility:
+            raise InputError("solver options fuzzy_segmentation and visibility cannot be combined")
+        self._pt.update(assign2=np.full(nz, -1, np.int64), share=np.ones(nz))
         self._ry = dict(assign=np.full(m, -1, np.int64), resid=np.zeros(m), weight=np.zeros(m),
                         dist=np.zeros(m),
                         t=np.zeros(m), geo=np.zeros(m))
@@ -517,7 +528,7 @@ class Problem:
             n = Xm.shape[0]
             points_pass(Xm, *common, False, np.inf, np.inf, self.part_scale, want, self.mode, am.copy(),
                         np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp,
-                        self._no_rows, self._no_vis, self._no_stats)
+                        self._no_rows, self._no_vis, self._no_stats, 0.0, P["assign2"][:0], P["share"][:0])
         if self.obs.points.shape[0] and points is None:
             # a speculative trial: a full pass at x that also judges the trial (points_pass)
             seg_p, want_p, judged = (segment, want, self._no_stats) if trial is None \
@@ -525,7 +536,7 @@ class Problem:
             points_pass(self.obs.points, *common, seg_p, self.reject, self._search_bound(), self.part_scale,
                         want_p, self.mode, P["assign"], P["resid"], P["weight"], P["dist"], P["geo"],
                         self._Hp, self._gp, sp, self._no_rows if rows_p is None else rows_p, self._vis_p,
-                        judged)
+                        judged, self.options.fuzzy_segmentation, P["assign2"], P["share"])
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
@@ -725,10 +736,12 @@ class Problem:
         trial_stats), so that evaluate(x) next runs only the rays' and free space's; if
         anything else follows, the previous segmentation is put back.  The same cost and
         the same evaluation, bit for bit (tests/solver/test_speed_paths.py); a rejected
-        step costs a full points' pass instead of a trial's.  Not with model_to_data."""
+        step costs a full points' pass instead of a trial's.  Not with model_to_data or
+        fuzzy segmentation."""
         self._drop_speculation()
         trial = None
-        if speculate and self.obs.points.shape[0] and not (self.mode == 1 and self.options.model_to_data > 0):
+        plain = not (self.mode == 1 and self.options.model_to_data > 0) and self._pt["assign2"].size == 0
+        if speculate and self.obs.points.shape[0] and plain:
             trial = (np.zeros((self.model.n_parts, 3)), self._pt["assign"].copy())
         sp, sr = self._run(x, False, False, trial=trial)
         if trial is not None:
@@ -739,7 +752,8 @@ class Problem:
 
     def rows(self, x, segment=True):
         """Unweighted residuals and dense Jacobian rows over the free parameters, points
-        then rays: (r [n_obs], J [n_obs, n_free], parts [n_obs]); rejected rows are zero."""
+        then rays: (r [n_obs], J [n_obs, n_free], parts [n_obs]); rejected rows are zero.
+        With fuzzy segmentation, each point's row on its closest part only."""
         n, m = self.obs.points.shape[0], self.obs.ray_origins.shape[0]
         k = self.terms.max_act
         rp, rr = np.zeros((n, k)), np.zeros((m, k))

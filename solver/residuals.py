@@ -37,6 +37,7 @@ from .field import (
     ray_closest_part_grouped,
     ray_field_maximum,
     ray_quadratics,
+    two_closest_parts,
 )
 from .kinematics import empty_frames, forward_kinematics, primitive_frames
 
@@ -481,10 +482,11 @@ def robust(resid, scale):
 
 @njit(cache=True, nogil=True)
 def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight, geo_dist, H, g, stats,
-            rows, visible=1.0):
+            rows, visible=1.0, count=1.0):
     """Robust weights, per-part normal equations (upper triangle) and stats of one row;
     weight[o] is the IRLS weight (times `visible`, the observation's visibility weight for
-    part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|.
+    part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|;
+    the observation counts `count` in stats[bp, 0] (a fuzzy share, points_pass).
     Returns the row's curvature weight and rho (both times `visible`)."""
     rho, wt, wh = robust(r, part_scale[bp])
     rho *= visible
@@ -499,7 +501,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
     if store:
         for a in range(nact):
             rows[o, a] = work[oJ + a]
-    stats[bp, 0] += 1.0
+    stats[bp, 0] += count
     stats[bp, 1] += rho
     if want:
         s = 0.0
@@ -526,6 +528,30 @@ def _finish_cost(o, bp, r, part_scale, visible, resid, weight, geo_dist, stats):
     stats[bp, 1] += rho * visible
 
 
+# fuzzy segmentation: a second part farther than this many sigma beyond the first gets no share
+FUZZY_BAND = 4.0
+
+
+@njit(cache=True, nogil=True)
+def fuzzy_share(d1, d2, sigma):
+    """The closest part's share of a point at (radial) distances d1 <= d2 from its two closest
+    parts' skins, the fuzzy assignment §3.6 proposes: the posterior of a two-part mixture with
+    Gaussian distance noise sigma, exp(-d1^2 / 2 sigma^2) / (that + exp(-d2^2 / 2 sigma^2)),
+    distances inside a skin taken as 0 (a point inside both is shared equally)."""
+    a, b = max(d1, 0.0), max(d2, 0.0)
+    return 1.0 / (1.0 + math.exp(-(b * b - a * a) / (2.0 * sigma * sigma)))
+
+
+@njit(cache=True, nogil=True)
+def _shared_cost(stats, bp, r, part_scale, share):
+    """A cost-only row of residual r on part bp with its fuzzy share: stats (count, sum rho)
+    += share (1, rho); returns the gradient weight times the share."""
+    rho, wt, _wh = robust(r, part_scale[bp])
+    stats[bp, 0] += share
+    stats[bp, 1] += rho * share
+    return wt * share
+
+
 @njit(cache=True, nogil=True)
 def _trial_add(trial_stats, bp, r, part_scale, visible):
     """A speculative trial's (count, sum rho) of residual r on part bp, as _finish_cost's."""
@@ -537,7 +563,7 @@ def _trial_add(trial_stats, bp, r, part_scale, visible):
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g,
-                stats, rows, visible, trial_stats):
+                stats, rows, visible, trial_stats, fuzzy, assign2, share):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`;
     points farther than reject are rejected, and their distance dist[o] is exact up to
     `search` >= reject, inf beyond),
@@ -550,7 +576,13 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     the pass also accumulates there the (count, sum rho) that a cost-only pass with the
     incoming `assign` would (the trial's judgement under the previous segmentation, bit for
     bit), while it segments anew and computes everything else at this state, ready for the
-    evaluation that follows if the step is accepted."""
+    evaluation that follows if the step is accepted.
+
+    fuzzy > 0 (a length sigma, with assign2 and share of n entries, else 0 entries; not with
+    `visible` rows or a speculative trial): the fuzzy assignment of §3.6 (fuzzy_share) over
+    the point's two closest parts (_fuzzy_points): its row enters part assign[o] with weight
+    share[o] and part assign2[o] (-1: none) with 1 - share[o]; counts (stats[:, 0]) are the
+    summed shares.  Without segmenting, the assignment and shares are the last ones."""
     n_prims = geo.shape[0]
     maxp = 1
     for bp in range(n_parts):
@@ -575,7 +607,13 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
     bufJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
     bufWJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
-    for o in range(X.shape[0]):
+    fuzzy_on = fuzzy > 0.0 and assign2.shape[0] == X.shape[0]
+    if fuzzy_on:  # its own loop; the hard assignment's below then runs over no point
+        _fuzzy_points(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_reach, sphere,
+                      segment, reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist,
+                      H, g, stats, rows, fuzzy, assign2, share, work, y, maxp, oJ, row_kind, cost_only, count,
+                      M, g6, bufJ, bufWJ)
+    for o in range(0 if fuzzy_on else X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if cost_only:
             bp = assign[o]
@@ -659,7 +697,101 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         _twist_finish(H, g, stats, M, g6, terms, idx, geo, dofg, n_parts, n_prims)
 
 
+@njit(cache=True, nogil=True)
+def _fuzzy_points(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_reach, sphere, segment,
+                  reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
+                  rows, fuzzy, assign2, share, work, y, maxp, oJ, row_kind, cost_only, count, M, g6, bufJ,
+                  bufWJ):
+    """points_pass's loop with fuzzy segmentation (its docstring; the scratch arrays are
+    points_pass's): every point's row on its closest part, weighted by its share, and on the
+    second closest with the rest."""
+    n_prims = geo.shape[0]
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * n_prims
+    o_twist = o_nact + 2 * n_parts
+    part_prims = idx[o_prims:o_prims + n_prims]
+    store = rows.shape[0] == X.shape[0]
+    band = FUZZY_BAND * fuzzy
+    for o in range(X.shape[0]):
+        X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
+        if cost_only:
+            bp = assign[o]
+            if bp < 0:
+                resid[o] = 0.0
+                weight[o] = 0.0
+                geo_dist[o] = np.inf
+                continue
+            gm = share[o]
+            r = cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode)
+            resid[o] = r
+            weight[o] = _shared_cost(stats, bp, r, part_scale, gm)
+            geo_dist[o] = np.nan
+            b2 = assign2[o]
+            if b2 >= 0:
+                r2 = cost_residual(X0, X1, X2, b2, geo, idx, n_parts, mode)
+                _shared_cost(stats, b2, r2, part_scale, 1.0 - gm)
+            continue
+        if segment:
+            bp, dd, b2, d2 = two_closest_parts(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
+                                               X0, X1, X2, y, search, band)
+            dist[o] = dd
+            if dd > reject:
+                bp = -1
+            if bp < 0 or d2 > reject:
+                b2 = -1
+            gm = 1.0 if b2 < 0 else fuzzy_share(dd, d2, fuzzy)
+            assign2[o] = b2
+            share[o] = gm
+        else:
+            bp, b2, gm = assign[o], assign2[o], share[o]
+        assign[o] = bp
+        if bp < 0:
+            resid[o] = 0.0
+            weight[o] = 0.0
+            geo_dist[o] = np.inf
+            continue
+        r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
+                                work, maxp, row_kind, mode)
+        nact = idx[o_nact + bp]
+        wh, _rho = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight,
+                           geo_dist, H, g, stats, rows, gm, gm)
+        _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, weight[o], r,
+                 row_kind == 2 and idx[o_twist + bp] == 1, want)
+        if b2 >= 0:  # the second part's row, weighted by its share (not in `rows`)
+            r2, _gn2 = observation_row(X0, X1, X2, b2, geo, dofg, terms, idx, n_parts, n_prims, radii,
+                                       shape, work, maxp, row_kind, mode)
+            s2 = 1.0 - gm
+            rho2, wt2, wh2 = robust(r2, part_scale[b2])
+            stats[b2, 0] += s2
+            stats[b2, 1] += rho2 * s2
+            _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, b2, idx[o_nact + b2], work, oJ, wh2 * s2,
+                     wt2 * s2, r2, row_kind == 2 and idx[o_twist + b2] == 1, want)
+
+
 BLOCK = 8  # points_pass: rows per part added to H at a time
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, twist, want):
+    """Add the row in work[oJ:] (curvature weight wh, gradient weight wt, residual r) to part
+    bp's normal equations: in twist form (_twist_add), or buffered and added BLOCK rows at a
+    time (_flush_rows)."""
+    if twist:
+        _twist_add(M, g6, bp, work, oJ, wh, wt, r)
+    elif want:
+        k = count[bp]
+        s = 0.0
+        for a in range(nact):
+            ja = work[oJ + a]
+            s += ja * ja
+            g[bp, a] += wt * ja * r
+            bufJ[bp, a, k] = ja
+            bufWJ[bp, a, k] = wh * ja
+        stats[bp, 2] += wt * s
+        count[bp] = k + 1
+        if k + 1 == BLOCK:
+            _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
+            count[bp] = 0
 
 
 @njit(cache=True, nogil=True)
