@@ -42,6 +42,9 @@ GLTF_OPTIONS = dict(
     export_rest_position_armature=True, export_reset_pose_bones=True, export_anim_single_armature=True,
     export_leaf_bone=False, export_skins=True, export_morph=False, export_materials='NONE',
     export_cameras=False, export_lights=False, export_extras=False,
+    # only the active scene: else every scene's selected objects are written, each scene a
+    # glTF scene (a user's selection in another scene ended up in the results)
+    use_active_scene=True,
 )
 FBX_OPTIONS = dict(
     object_types={'ARMATURE', 'MESH'}, global_scale=1.0, apply_unit_scale=True,

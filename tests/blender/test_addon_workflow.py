@@ -23,6 +23,16 @@ def _user_object(bpy):
     return obj
 
 
+def _glb_json(path):
+    """The JSON chunk of a binary glTF file."""
+    import json
+    import struct
+
+    data = path.read_bytes()
+    (length,) = struct.unpack("<I", data[12:16])
+    return json.loads(data[20:20 + length])
+
+
 def _snapshot(bpy):
     from metaball_mocap.scene import collection
 
@@ -236,6 +246,7 @@ def test_save_results_writes_blend_glb_fbx(blender, sequence, tmp_path):
 
     bpy = blender
     user = _user_object(bpy)
+    user.select_set(True)  # selected in the user's scene: not part of the results
     scenes = set(bpy.data.scenes)
     result = pipeline.run(str(sequence), pipeline.Options(frames=f"0:{FRAMES}", fit=False))
     # as from `blender --background --command mocap track`: no window in the context
@@ -244,6 +255,10 @@ def test_save_results_writes_blend_glb_fbx(blender, sequence, tmp_path):
     assert sorted(paths) == ["result.blend", "result.fbx", "result.glb"]
     for p in paths.values():
         assert (tmp_path / "out" / p.split("/")[-1]).stat().st_size > 1000
+    gltf = _glb_json(tmp_path / "out" / "result.glb")  # the result's scene only
+    assert len(gltf["scenes"]) == 1
+    assert [m["name"] for m in gltf.get("meshes", [])] == ["Mocap Skin"]
+    assert "UserObject" not in [n.get("name") for n in gltf["nodes"]]
     assert set(bpy.data.scenes) == scenes and user.name in bpy.context.scene.objects
     assert not [o for o in bpy.data.objects if o.get("metaball_mocap_armature")]
 
