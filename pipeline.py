@@ -549,24 +549,46 @@ def joints3d(result, seen=None):
             "frames": frames}
 
 
+def package_version():
+    """The extension's version, from blender_manifest.toml (the one place it is written)."""
+    import tomllib
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "blender_manifest.toml")
+    try:
+        with open(path, "rb") as f:
+            return str(tomllib.load(f)["version"])
+    except (OSError, KeyError, tomllib.TOMLDecodeError):
+        return "unknown"
+
+
+def library_versions():
+    """Python's and the libraries' versions the results were computed with (Blender's only
+    if it is loaded: the pipeline itself never imports bpy)."""
+    import sys
+
+    versions = {"python": platform.python_version(), "numpy": np.__version__}
+    for name, module in (("numba", "numba"), ("scipy", "scipy"), ("opencv", "cv2")):
+        try:
+            versions[name] = __import__(module).__version__
+        except ImportError:
+            pass
+    if "bpy" in sys.modules:
+        versions["blender"] = sys.modules["bpy"].app.version_string
+    return versions
+
+
 def report(result, seen=None):
     """The report.json document; `seen` (joint_visibility) lists per frame the joints no camera
     sees."""
     from . import __name__ as package
     from .solver.visibility import SEEN
 
-    versions = {"python": platform.python_version(), "numpy": np.__version__}
-    try:
-        import numba
-
-        versions["numba"] = numba.__version__
-    except ImportError:
-        pass
     statuses = [t.status for t in result.tracks]
     rep = {
         "sequence": result.sequence,
         "package": package,
-        "versions": versions,
+        "version": package_version(),
+        "versions": library_versions(),
         "frames": len(result.frames),
         "timings": result.timings,
         "initialisation": result.initialisation,

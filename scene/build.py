@@ -534,6 +534,19 @@ def result_to_scene(result, scene=None, level=None):
     return arm
 
 
+def _save_copy(path):
+    """Save a copy of the file as `path`, replacing what is there without Blender's
+    `.blend1` backup of it (results are written again as a whole, and a stray backup beside
+    them is one more file for a pipeline to mistake)."""
+    paths = bpy.context.preferences.filepaths
+    versions = paths.save_version
+    paths.save_version = 0
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=path, copy=True, check_existing=False)
+    finally:
+        paths.save_version = versions
+
+
 def save_results(result, out_dir, skin=True):
     """Build the result in a fresh scene (armature, metaballs, keyframes and, with `skin`,
     the skinned mesh) and write OUT/result.blend, result.glb, result.fbx.
@@ -578,7 +591,7 @@ def save_results(result, out_dir, skin=True):
                     export.export_animation(path, arm, meshes, scene=scene)
                     paths[name] = path
                 blend = os.path.join(out_dir, "result.blend")
-                bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
+                _save_copy(blend)
                 paths["result.blend"] = blend
         finally:
             if window is not None and previous is not None:

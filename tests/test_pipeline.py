@@ -3,6 +3,7 @@ against its ground truth, bad input."""
 
 import json
 import subprocess
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,9 @@ def test_outputs_are_complete_and_consistent(demo_result):
         assert motion["pose"].shape[0] == 5 and list(motion["frames"]) == [0, 1, 2, 3, 4]
     report = json.loads(Path(paths["report.json"]).read_text())
     assert report["frames"] == 5 and len(report["per_frame"]) == 5
+    manifest = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+    assert report["version"] == manifest["version"]
+    assert {"python", "numpy", "numba", "scipy", "opencv"} <= set(report["versions"])
     for frame, row in zip(joints["frames"], report["per_frame"], strict=True):  # the same visibility
         assert row["hidden"] == [n for n, v in zip(joints["joint_names"], frame["visible"], strict=True)
                                  if v < 0.1]

@@ -247,6 +247,7 @@ def test_save_results_writes_blend_glb_fbx(blender, sequence, tmp_path):
     bpy = blender
     user = _user_object(bpy)
     user.select_set(True)  # selected in the user's scene: not part of the results
+    versions = bpy.context.preferences.filepaths.save_version
     scenes = set(bpy.data.scenes)
     result = pipeline.run(str(sequence), pipeline.Options(frames=f"0:{FRAMES}", fit=False))
     # as from `blender --background --command mocap track`: no window in the context
@@ -259,6 +260,10 @@ def test_save_results_writes_blend_glb_fbx(blender, sequence, tmp_path):
     assert len(gltf["scenes"]) == 1
     assert [m["name"] for m in gltf.get("meshes", [])] == ["Mocap Skin"]
     assert "UserObject" not in [n.get("name") for n in gltf["nodes"]]
+    with bpy.context.temp_override(window=None):  # again into the same folder: replaced, no backup
+        build.save_results(result, tmp_path / "out")
+    assert sorted(f.name for f in (tmp_path / "out").iterdir()) == sorted(paths)
+    assert bpy.context.preferences.filepaths.save_version == versions
     assert set(bpy.data.scenes) == scenes and user.name in bpy.context.scene.objects
     assert not [o for o in bpy.data.objects if o.get("metaball_mocap_armature")]
 
