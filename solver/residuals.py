@@ -666,7 +666,8 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
                        part_scale, visible[o, bp_old] if use_visible else 1.0)
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
-        # H, g: rows buffered per part and added BLOCK at a time (_flush_rows)
+        # H, g: rows buffered per part and added BLOCK at a time (_flush_rows); _add_row's
+        # body written out (called, even inlined, the pass takes 4-5 % longer: in-process A/B)
         wh, rho = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H,
                           g, stats, rows, vis)
         if speculative and bp_old == bp:  # the same part: _trial_add's rho is _finish's (the same r)
