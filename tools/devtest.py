@@ -1,7 +1,12 @@
 """`./mocap test`: ruff check, the whole pytest suite on bpy 5.0.1 (.venv), then the
 Blender tier (tests/blender) again on bpy 4.2 LTS (.venv-bpy42, made on first use from
 requirements-bpy42.txt), whose animation API differs.  MOCAP_SKIP_BPY42=1 skips that tier;
-extra arguments go to the first pytest run."""
+extra arguments go to the first pytest run (and replace its default of one worker per core,
+pytest-xdist, at most MAX_WORKERS).
+
+The whole suite on two cores with an empty numba cache: 9 min 22 s in one process, 5 min 11 s
+on two workers.  The 4.2 tier stays in one process: on two workers it took as long (2 min
+45 s; each worker compiles the kernels again)."""
 
 import hashlib
 import os
@@ -12,6 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 VENV42 = ROOT / ".venv-bpy42"
 REQUIREMENTS42 = ROOT / "requirements-bpy42.txt"
+MAX_WORKERS = 4  # pytest-xdist workers of the main run (each holds a Blender and compiles the kernels)
 
 
 def _env(cache):
@@ -44,7 +50,9 @@ def test_main(args):
         print("mocap test: ruff check failed", file=sys.stderr)
         return ruff.returncode
     extra = [a for a in (args.pytest_args or []) if a != "--"]
-    main = subprocess.run([sys.executable, "-m", "pytest", "-q", *extra], cwd=ROOT, env=_env("numba"))
+    workers = ["-n", str(max(1, min(MAX_WORKERS, os.cpu_count() or 1)))] if not extra else []
+    main = subprocess.run([sys.executable, "-m", "pytest", "-q", *workers, *extra], cwd=ROOT,
+                          env=_env("numba"))
     if main.returncode != 0 or os.environ.get("MOCAP_SKIP_BPY42") or extra:
         return main.returncode
     print("mocap test: the Blender tier on Blender 4.2 LTS (bpy 4.2)", file=sys.stderr)
