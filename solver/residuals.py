@@ -772,7 +772,7 @@ def _fuzzy_points(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, p
 BLOCK = 8  # points_pass: rows per part added to H at a time
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, twist, want):
     """Add the row in work[oJ:] (curvature weight wh, gradient weight wt, residual r) to part
     bp's normal equations: in twist form (_twist_add), or buffered and added BLOCK rows at a
