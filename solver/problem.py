@@ -18,7 +18,15 @@ from ..errors import InputError
 from . import visibility, weights
 from .field import SQRT_D_SKIN, part_distances
 from .kinematics import frames
-from .residuals import Terms, free_space_pass, pack_terms, points_pass, rays_pass, state_geometry
+from .residuals import (
+    Terms,
+    free_space_pass,
+    fuzzy_points_pass,
+    pack_terms,
+    points_pass,
+    rays_pass,
+    state_geometry,
+)
 from .state import StateLayout
 
 BACKGROUND_RAY_LENGTH = 50.0  # m: a background ray is free space this far from its camera
@@ -528,15 +536,18 @@ class Problem:
             n = Xm.shape[0]
             points_pass(Xm, *common, False, np.inf, np.inf, self.part_scale, want, self.mode, am.copy(),
                         np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), self._Hp, self._gp, sp,
-                        self._no_rows, self._no_vis, self._no_stats, 0.0, P["assign2"][:0], P["share"][:0])
+                        self._no_rows, self._no_vis, self._no_stats)
         if self.obs.points.shape[0] and points is None:
             # a speculative trial: a full pass at x that also judges the trial (points_pass)
             seg_p, want_p, judged = (segment, want, self._no_stats) if trial is None \
                 else (True, True, trial[0])
-            points_pass(self.obs.points, *common, seg_p, self.reject, self._search_bound(), self.part_scale,
-                        want_p, self.mode, P["assign"], P["resid"], P["weight"], P["dist"], P["geo"],
-                        self._Hp, self._gp, sp, self._no_rows if rows_p is None else rows_p, self._vis_p,
-                        judged, self.options.fuzzy_segmentation, P["assign2"], P["share"])
+            args = (self.obs.points, *common, seg_p, self.reject, self._search_bound(), self.part_scale,
+                    want_p, self.mode, P["assign"], P["resid"], P["weight"], P["dist"], P["geo"], self._Hp,
+                    self._gp, sp, self._no_rows if rows_p is None else rows_p)
+            if P["assign2"].size:  # Options.fuzzy_segmentation (never a speculative trial)
+                fuzzy_points_pass(*args, self.options.fuzzy_segmentation, P["assign2"], P["share"])
+            else:
+                points_pass(*args, self._vis_p, judged)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],

@@ -486,7 +486,7 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
     """Robust weights, per-part normal equations (upper triangle) and stats of one row;
     weight[o] is the IRLS weight (times `visible`, the observation's visibility weight for
     part bp, see visibility.py), stats[bp, 3] sums the geometric distances |r| / |grad r|;
-    the observation counts `count` in stats[bp, 0] (a fuzzy share, points_pass).
+    the observation counts `count` in stats[bp, 0] (a fuzzy share, fuzzy_points_pass).
     Returns the row's curvature weight and rho (both times `visible`)."""
     rho, wt, wh = robust(r, part_scale[bp])
     rho *= visible
@@ -563,7 +563,7 @@ def _trial_add(trial_stats, bp, r, part_scale, visible):
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g,
-                stats, rows, visible, trial_stats, fuzzy, assign2, share):
+                stats, rows, visible, trial_stats):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`;
     points farther than reject are rejected, and their distance dist[o] is exact up to
     `search` >= reject, inf beyond),
@@ -576,44 +576,20 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     the pass also accumulates there the (count, sum rho) that a cost-only pass with the
     incoming `assign` would (the trial's judgement under the previous segmentation, bit for
     bit), while it segments anew and computes everything else at this state, ready for the
-    evaluation that follows if the step is accepted.
-
-    fuzzy > 0 (a length sigma, with assign2 and share of n entries, else 0 entries; not with
-    `visible` rows or a speculative trial): the fuzzy assignment of §3.6 (fuzzy_share) over
-    the point's two closest parts (_fuzzy_points): its row enters part assign[o] with weight
-    share[o] and part assign2[o] (-1: none) with 1 - share[o]; counts (stats[:, 0]) are the
-    summed shares.  Without segmenting, the assignment and shares are the last ones."""
+    evaluation that follows if the step is accepted."""
     n_prims = geo.shape[0]
-    maxp = 1
-    for bp in range(n_parts):
-        maxp = max(maxp, idx[bp + 1] - idx[bp])
-    oJ = 7 * maxp + 3 * MAX_SLOTS
-    work = np.zeros(oJ + H.shape[1] + 3)
-    y = np.empty(3)
     o_prims = 2 * (n_parts + 1)
     o_nact = o_prims + 2 * n_prims
     o_twist = o_nact + 2 * n_parts
     part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == X.shape[0]
     use_visible = visible.shape[0] == X.shape[0]
-    # rows in twist form where the part allows (twist_parts) when only H and g are wanted
-    row_kind = 1 if store else (2 if want else 0)
+    maxp, oJ, work, y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, store, want)
     # a trial evaluation (no segmentation, no normal equations, no rows) needs the cost only:
     # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
     cost_only = not segment and row_kind == 0
     speculative = segment and trial_stats.shape[0] == n_parts
-    count = np.zeros(n_parts, np.int64)
-    M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
-    g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
-    bufJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
-    bufWJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
-    fuzzy_on = fuzzy > 0.0 and assign2.shape[0] == X.shape[0]
-    if fuzzy_on:  # its own loop; the hard assignment's below then runs over no point
-        _fuzzy_points(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_reach, sphere,
-                      segment, reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist,
-                      H, g, stats, rows, fuzzy, assign2, share, work, y, maxp, oJ, row_kind, cost_only, count,
-                      M, g6, bufJ, bufWJ)
-    for o in range(0 if fuzzy_on else X.shape[0]):
+    for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if cost_only:
             bp = assign[o]
@@ -667,7 +643,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
         # H, g: rows buffered per part and added BLOCK at a time (_flush_rows); _add_row's
-        # body written out (called, even inlined, the pass takes 4-5 % longer: in-process A/B)
+        # body written out (called, even inlined, the pass took 4-5 % longer: in-process A/B)
         wh, rho = _finish(o, bp, r, gn, part_scale, False, store, work, oJ, nact, resid, weight, geo_dist, H,
                           g, stats, rows, vis)
         if speculative and bp_old == bp:  # the same part: _trial_add's rho is _finish's (the same r)
@@ -690,6 +666,34 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             if k + 1 == BLOCK:
                 _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
                 count[bp] = 0
+    _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, want, row_kind)
+
+
+@njit(cache=True, nogil=True)
+def _pass_scratch(idx, n_parts, H, store, want):
+    """The scratch of a points pass: (maxp, oJ, work, y, row_kind, count, M, g6, bufJ, bufWJ);
+    row_kind 1 = compact rows stored, 2 = twist form where the part allows (twist_parts) when
+    only H and g are wanted, 0 = no rows."""
+    maxp = 1
+    for bp in range(n_parts):
+        maxp = max(maxp, idx[bp + 1] - idx[bp])
+    oJ = 7 * maxp + 3 * MAX_SLOTS
+    work = np.zeros(oJ + H.shape[1] + 3)
+    y = np.empty(3)
+    row_kind = 1 if store else (2 if want else 0)
+    count = np.zeros(n_parts, np.int64)
+    M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
+    g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
+    bufJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
+    bufWJ = np.empty((n_parts, H.shape[1], BLOCK) if want else (0, 0, 0))
+    return maxp, oJ, work, y, row_kind, count, M, g6, bufJ, bufWJ
+
+
+@njit(cache=True, nogil=True)
+def _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, want, row_kind):
+    """The end of a points pass: the buffered rows and the twist-form sums into H, g, stats."""
+    n_prims = geo.shape[0]
+    o_nact = 2 * (n_parts + 1) + 2 * n_prims
     if want:
         for bp in range(n_parts):
             if count[bp] > 0:
@@ -699,19 +703,23 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
 
 
 @njit(cache=True, nogil=True)
-def _fuzzy_points(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_reach, sphere, segment,
-                  reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
-                  rows, fuzzy, assign2, share, work, y, maxp, oJ, row_kind, cost_only, count, M, g6, bufJ,
-                  bufWJ):
-    """points_pass's loop with fuzzy segmentation (its docstring; the scratch arrays are
-    points_pass's): every point's row on its closest part, weighted by its share, and on the
-    second closest with the rest."""
+def fuzzy_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
+                      sphere, segment, reject, search, part_scale, want, mode, assign, resid, weight, dist,
+                      geo_dist, H, g, stats, rows, fuzzy, assign2, share):
+    """points_pass with the fuzzy assignment of §3.6 (fuzzy_share; Options.fuzzy_segmentation
+    = fuzzy > 0, a length sigma) over each point's two closest parts: its row enters part
+    assign[o] with weight share[o] and part assign2[o] (-1: none) with 1 - share[o] (rows
+    stores the first only); counts (stats[:, 0]) are the summed shares.  Without segmenting,
+    the assignment and shares are the last ones.  No visibility weights, no speculative
+    trial.  A kernel of its own, so that points_pass (and its compilation) stays as it is."""
     n_prims = geo.shape[0]
     o_prims = 2 * (n_parts + 1)
     o_nact = o_prims + 2 * n_prims
     o_twist = o_nact + 2 * n_parts
     part_prims = idx[o_prims:o_prims + n_prims]
     store = rows.shape[0] == X.shape[0]
+    maxp, oJ, work, y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, store, want)
+    cost_only = not segment and row_kind == 0
     band = FUZZY_BAND * fuzzy
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
@@ -767,6 +775,7 @@ def _fuzzy_points(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, p
             stats[b2, 1] += rho2 * s2
             _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, b2, idx[o_nact + b2], work, oJ, wh2 * s2,
                      wt2 * s2, r2, row_kind == 2 and idx[o_twist + b2] == 1, want)
+    _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, want, row_kind)
 
 
 BLOCK = 8  # points_pass: rows per part added to H at a time
