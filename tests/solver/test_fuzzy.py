@@ -68,8 +68,9 @@ def test_gradient_and_curvature_with_shared_points(tracking_model, known, pertur
     assert shared.sum() > 100
     # shares: every kept point counts 1 in all, split between its parts
     assert ev.point_counts.sum() == pytest.approx((ev.point_part >= 0).sum(), rel=1e-12)
-    assert problem.evaluate(x, want=False, segment=False).cost == pytest.approx(ev.cost, rel=1e-13)
-    assert problem.trial_cost(x) == pytest.approx(ev.cost, rel=1e-13)
+    # the cost-only pass gives the full pass's cost bit for bit (what a trial step is judged by)
+    assert problem.evaluate(x, want=False, segment=False).cost == ev.cost
+    assert problem.trial_cost(x) == ev.cost
     h = 1e-6
     num = np.empty(problem.n_free)
     for c, k in enumerate(problem.free):
