@@ -9,7 +9,8 @@ state (the previous result); the solution with the smaller residual is kept.
 Each frame gets a status:
 - ``tracked``: the kept solution explains the data as well as the sequence so far does;
 - ``recovered``: it did not, and a restart (from perturbed previous / predicted states)
-  found a solution that does;
+  found a solution that does; or a limb that the solution had lost (hidden, then seen
+  again, its points left unexplained) was put back on its points (`Tracker._reacquire`);
 - ``lost``: nothing explained the data; the best state found is kept (never NaN).  A frame
   with no observations at all is *bridged* by the prediction (status ``lost``, `bridged`).
 
@@ -29,15 +30,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..errors import Cancelled
+from ..errors import Cancelled, SolverError
 from ..progress import call
 from . import lm, parallel
 from .kinematics import dof_ancestors, frames
 from .prediction import HISTORY, constant_velocity
-from .problem import Options, tracking_options
+from .problem import Options, Problem, make_observations, tracking_options
 from .state import StateLayout
 
 TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
+# (base, middle, end) named joints of each limb (TrackOptions.reacquire_points)
+LIMB_CHAINS = (("l_shoulder", "l_elbow", "l_wrist"), ("r_shoulder", "r_elbow", "r_wrist"),
+               ("l_hip", "l_knee", "l_ankle"), ("r_hip", "r_knee", "r_ankle"))
 
 
 @dataclass
@@ -76,6 +80,20 @@ class TrackOptions:
     restarts: int = 6                     # recovery attempts of a lost frame
     restart_angle: float = 0.35           # rad: perturbation of the joint angles in a restart
     restart_translation: float = 0.05     # m: perturbation of the root position in a restart
+    # limb re-acquisition: a cluster of at least reacquire_points stereo points that the
+    # solution leaves unexplained (rejected, in voxels of reacquire_cell holding >= 3 of
+    # them) between reacquire_gap and reacquire_near from the body, within a limb's reach of its
+    # shoulder or hip, is tried as that limb: its wrist or ankle is put on the cluster's
+    # farthest point (fit_pose_to_joints over the limb's DoFs) and the frame solved again
+    # from there; kept if its frame score is lower, the limb then explains at least
+    # reacquire_share of those points and the rest of the frame is explained nearly as well
+    # (reacquire_rest; else an object held near the body takes an arm).  0: off
+    reacquire_points: int = 25
+    reacquire_cell: float = 0.08          # m
+    reacquire_gap: float = 0.1            # m: how far from every part the cluster must be ...
+    reacquire_near: float = 0.3           # m: ... and how near (farther: not this body)
+    reacquire_share: float = 0.8          # of the cluster's points within reach the limb must take
+    reacquire_rest: float = 0.05          # how much worse the rest of the frame may be explained
     # §4 "decide whether to let the data guide the fitting or ... where no data is
     # available": joint DoFs that move fewer than min_support observations keep their last
     # tracked value (a constant-velocity prediction runs away over a long occlusion)
@@ -134,18 +152,29 @@ def dof_support(model):
     return support
 
 
+def capped_distances(result, reject_distance):
+    """Per observation (stereo points, then rays) of an LM result: its geometric distance to
+    the model (m), capped at `reject_distance`, which rejected observations count as; None
+    without an evaluation."""
+    ev = result.evaluation
+    if ev is None:
+        return None
+    d = np.concatenate([ev.stats["point_distance"], ev.stats["ray_distance"]])
+    used = np.concatenate([ev.point_part, ev.ray_part]) >= 0
+    capped = np.minimum(np.abs(d), reject_distance)
+    capped[~used] = reject_distance
+    return capped
+
+
 def frame_score(result, reject_distance):
     """(score, median inlier distance, inlier ratio) of an LM result, comparable across start
     states: distances are geometric (metres), rejected observations count as `reject_distance`."""
+    capped = capped_distances(result, reject_distance)
+    if capped is None or capped.size == 0:
+        return np.inf, np.inf, 0.0
     ev = result.evaluation
-    if ev is None:
-        return np.inf, np.inf, 0.0
-    d = np.concatenate([ev.stats["point_distance"], ev.stats["ray_distance"]])
     used = np.concatenate([ev.point_part, ev.ray_part]) >= 0
-    if d.size == 0:
-        return np.inf, np.inf, 0.0
-    capped = np.minimum(np.abs(d), reject_distance)
-    capped[~used] = reject_distance
+    d = np.concatenate([ev.stats["point_distance"], ev.stats["ray_distance"]])
     inlier = np.abs(d[used])
     median = float(np.median(inlier)) if inlier.size else np.inf
     return float(np.mean(capped ** 2)), median, float(used.mean())
@@ -262,6 +291,80 @@ class Tracker:
         seen = self.support @ counts
         return np.flatnonzero((seen < self.options.min_support) & (np.arange(len(seen)) >= 6))
 
+    def _unexplained_far(self, observations, c):
+        """Indices of the stereo points that solution `c` rejects, that lie in voxels
+        (reacquire_cell) holding at least 3 of them, farther than reacquire_gap from every body
+        part (not a misfit of its skin) and within reacquire_near of one (not someone or
+        something else): a piece of this body that the model has left."""
+        none = np.zeros(0, np.int64)
+        ev = c["result"].evaluation
+        o = self.options
+        if ev is None or ev.point_part.size != observations.points.shape[0]:
+            return none
+        index = np.flatnonzero(ev.point_part < 0)
+        if index.size < o.reacquire_points:
+            return none
+        U = observations.points[index]
+        _, inverse, counts = np.unique(np.floor(U / o.reacquire_cell).astype(np.int64), axis=0,
+                                       return_inverse=True, return_counts=True)
+        index = index[counts[inverse.ravel()] >= 3]
+        if index.size < o.reacquire_points:
+            return none
+        probe = Problem(self.model, make_observations(observations.points[index]), "pose",
+                        replace(o.solver, restarts=1, restart_near=o.reacquire_near))
+        probe.mode = probe.fine_mode
+        probe.start(c["x"])
+        d = probe.evaluate(c["x"], want=False).stats["point_distance"]
+        return index[(d > o.reacquire_gap) & (d <= o.reacquire_near)]
+
+    def _reacquire(self, observations, best, predicted):
+        """Limb re-acquisition (TrackOptions.reacquire_points): a limb the tracking lost (e.g.
+        hidden, then seen again) whose points the solution leaves unexplained, away from the
+        body, is put on them and the frame solved again; kept if its frame score is lower and
+        the limb now explains most of those points."""
+        from .joint_fit import fit_pose_to_joints
+        from .kinematics import named_joint_positions
+
+        o = self.options
+        index = self._unexplained_far(observations, best)
+        if index.size < o.reacquire_points:
+            return best
+        names = list(self.model.named_joint_names)
+        for chain in LIMB_CHAINS:
+            U = observations.points[index]
+            x = best["x"]
+            base, middle, end = (named_joint_positions(self.model, x)[names.index(j)] for j in chain)
+            reach = 1.1 * (np.linalg.norm(middle - base) + np.linalg.norm(end - middle))
+            d = np.linalg.norm(U - base, axis=1)
+            near = d <= reach
+            if near.sum() < o.reacquire_points:
+                continue
+            far = U[near][np.argmax(d[near])]
+            dofs = [k for k, name in enumerate(self.layout.names[:self.model.n_dof])
+                    if name.split(".")[0] in chain]
+            parts = np.flatnonzero(self.support[dofs].max(axis=0) > 0)
+            try:
+                seed, _ = fit_pose_to_joints(self.model, x, {chain[2]: far}, free=dofs, init_root=False)
+            except (SolverError, ValueError, np.linalg.LinAlgError):  # a hypothesis less
+                continue
+            c = self._solve(observations, seed, f"reacquired {chain[2]}", predicted)
+            ev = c["result"].evaluation
+            if ev is None:
+                continue
+            taken = np.isin(ev.point_part[index[near]], parts).mean()
+            rest = np.ones(observations.n, bool)
+            rest[index[near]] = False
+            r = o.solver.reject_distance
+            before = np.mean(capped_distances(best["result"], r)[rest] ** 2)
+            after = np.mean(capped_distances(c["result"], r)[rest] ** 2)
+            if (c["score"] < best["score"] and taken >= o.reacquire_share
+                    and after <= (1.0 + o.reacquire_rest) * before):
+                best = c
+                index = index[ev.point_part[index] < 0]  # what the next limbs may still take
+                if index.size < o.reacquire_points:
+                    break
+        return best
+
     def _good(self, c):
         o = self.options
         ratio = np.median(self.inlier_ratios) if self.inlier_ratios else 1.0
@@ -317,6 +420,10 @@ class Tracker:
                 if self._good(best):
                     break
             status = RECOVERED if self._good(best) else LOST
+        if status != LOST and self.options.reacquire_points > 0:
+            again = self._reacquire(observations, best, predicted)
+            if again is not best:
+                best, status = again, RECOVERED
         result = best["result"]
         track = FrameTrack(index, best["x"], status, best["label"], distance=best["distance"],
                            inlier_ratio=best["ratio"], score=best["score"], cost=result.cost,

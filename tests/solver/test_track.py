@@ -307,3 +307,61 @@ def test_a_long_hidden_run_is_filled_from_the_rest_of_the_motion(model):
     others = np.setdiff1d(np.arange(layout.size), [*arm, wander])
     assert np.array_equal(filled[np.ix_(hidden, others)], tracked[np.ix_(hidden, others)])
     assert all(set(bridged[f].interpolated) == {layout.names[k] for k in (*arm, wander)} for f in held)
+
+
+def _arm_pose(model, **angles):
+    """The rest state with the right arm down and the given DoFs ("l_shoulder__rz" = 0.3)."""
+    layout = StateLayout(model)
+    x = layout.default_state()
+    x[layout.index("r_shoulder.ry")] = -1.3
+    for name, value in angles.items():
+        x[layout.index(name.replace("__", "."))] = value
+    return np.clip(x, layout.lower, layout.upper)
+
+
+def _joint_error(model, state, truth, joint):
+    i = list(model.named_joint_names).index(joint)
+    return float(np.linalg.norm(kinematics.named_joint_positions(model, state)[i]
+                                - kinematics.named_joint_positions(model, truth)[i]))
+
+
+def test_a_lost_limb_seen_again_is_reacquired(model):
+    """The tracker's last state has the left arm down at the hip (lost, as the fast capture's
+    hidden arm ends on the pelvis) while the data show it raised in front of the chest: the
+    solve from there stays in that minimum (the arm's points left unexplained, 10-30 cm from
+    the body), and the re-acquisition puts the wrist on them (TrackOptions.reacquire_points)."""
+    truth = _arm_pose(model, l_shoulder__rz=-0.9, l_shoulder__ry=-0.6, l_elbow__rz=-0.8)
+    lost = _arm_pose(model, l_shoulder__ry=1.4, l_shoulder__rz=-0.4, l_elbow__rz=-0.3)
+    obs = observations(model, truth, np.random.default_rng(1))
+    stuck = track.Tracker(model, lost, track.TrackOptions(reacquire_points=0)).step(0, obs)
+    assert stuck.status == track.TRACKED and _joint_error(model, stuck.state, truth, "l_wrist") > 0.3
+    again = track.Tracker(model, lost).step(0, obs)
+    assert again.status == track.RECOVERED and again.start == "reacquired l_wrist"
+    for joint in ("l_elbow", "l_wrist"):
+        assert _joint_error(model, again.state, truth, joint) < 0.01, joint
+    assert limb_error(model, again.state, truth) < 0.005
+
+
+@pytest.mark.parametrize("where", ["ball", "patch"])
+def test_an_object_near_the_body_does_not_take_a_limb(model, where):
+    """Points of something else 10-30 cm in front of the belly (a ball, a flat patch) are
+    left unexplained; an arm put on them would explain them but leave its own points to the
+    trunk, so the frame keeps its arms (TrackOptions.reacquire_rest)."""
+    truth = _arm_pose(model, l_shoulder__ry=1.3)
+    rng = np.random.default_rng(2)
+    obs = observations(model, truth, rng)
+    if where == "ball":
+        v = rng.normal(size=(250, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        thing = np.array([0.0, -0.28, 1.0]) + 0.08 * v[v[:, 1] < 0.2]  # its side facing the cameras
+    else:
+        thing = np.array([0.0, -0.3, 1.0]) + np.c_[rng.uniform(-0.1, 0.1, 150), np.zeros(150),
+                                                     rng.uniform(-0.1, 0.1, 150)]
+    thing += rng.normal(0.0, 0.003, thing.shape)
+    both = make_observations(points=np.vstack([obs.points, thing]))
+    result = track.Tracker(model, truth).step(0, both)
+    assert result.status == track.TRACKED and result.start == "previous"
+    assert limb_error(model, result.state, truth) < 0.005
+    # without the rest-of-the-frame test an arm would go (what reacquire_rest prevents)
+    taken = track.Tracker(model, truth, track.TrackOptions(reacquire_rest=np.inf)).step(0, both)
+    assert taken.start == "reacquired l_wrist" and limb_error(model, taken.state, truth) > 0.03
