@@ -126,7 +126,9 @@ class FrameTrack:
     index: int
     state: np.ndarray
     status: str
-    start: str = "previous"          # which start won: "previous", "predicted", "restart <k>", "bridged"
+    # which start won: "previous", "predicted", "recentred", "recentred wide", "restart <k>",
+    # "reacquired <wrist or ankle>" (Tracker._reacquire), "bridged"
+    start: str = "previous"
     bridged: bool = False            # no observations: the state is the prediction
     distance: float = 0.0            # m, median radial distance of the inliers to the model
     inlier_ratio: float = 0.0        # observations used / observations given
@@ -320,8 +322,9 @@ class Tracker:
     def _reacquire(self, observations, best, predicted):
         """Limb re-acquisition (TrackOptions.reacquire_points): a limb the tracking lost (e.g.
         hidden, then seen again) whose points the solution leaves unexplained, away from the
-        body, is put on them and the frame solved again; kept if its frame score is lower and
-        the limb now explains most of those points."""
+        body, is put on them and the frame solved again; kept if its frame score is lower, the
+        limb now explains most of those points (reacquire_share) and the rest of the frame
+        nearly as well as before (reacquire_rest).  Returns `best` itself when nothing won."""
         from .joint_fit import fit_pose_to_joints
         from .kinematics import named_joint_positions
 
