@@ -314,7 +314,6 @@ class Tracker:
             return none
         probe = Problem(self.model, make_observations(observations.points[index]), "pose",
                         replace(o.solver, restarts=1, restart_near=o.reacquire_near))
-        probe.mode = probe.fine_mode
         probe.start(c["x"])
         d = probe.evaluate(c["x"], want=False).stats["point_distance"]
         return index[(d > o.reacquire_gap) & (d <= o.reacquire_near)]
