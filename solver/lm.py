@@ -347,9 +347,15 @@ def unexplained_fraction(result, points, reject, near, cell=0.08, min_count=3):
     X = points[(ev.point_part < 0) & (d > reject) & (d < near)]
     if X.shape[0] < min_count:
         return 0.0
+    return float(clustered(X, cell, min_count).sum()) / points.shape[0]
+
+
+def clustered(X, cell=0.08, min_count=3):
+    """Which of the points X lie in a `cell`-sized voxel holding at least `min_count` of them
+    (scattered outliers rarely do)."""
     _, inverse, counts = np.unique(np.floor(X / cell).astype(np.int64), axis=0, return_inverse=True,
                                    return_counts=True)
-    return float((counts[inverse.ravel()] >= min_count).sum()) / points.shape[0]
+    return counts[inverse.ravel()] >= min_count
 
 
 def restart_quality(result, points, options):

@@ -154,10 +154,23 @@ def dof_support(model):
     return support
 
 
-def capped_distances(result, reject_distance):
-    """Per observation (stereo points, then rays) of an LM result: its geometric distance to
-    the model (m), capped at `reject_distance`, which rejected observations count as; None
-    without an evaluation."""
+def limb_tables(model, layout, support):
+    """Per limb of LIMB_CHAINS: (chain, its named joints' indices, its DoFs' state indices,
+    the body parts those DoFs move) -- what Tracker._reacquire needs of it."""
+    names = list(model.named_joint_names)
+    out = []
+    for chain in LIMB_CHAINS:
+        dofs = [k for k, name in enumerate(layout.names[:model.n_dof]) if name.split(".")[0] in chain]
+        out.append((chain, [names.index(j) for j in chain], dofs,
+                    np.flatnonzero(support[dofs].max(axis=0) > 0)))
+    return out
+
+
+def _distances(result, reject_distance):
+    """(capped, inlier distances) of an LM result's observations (stereo points, then rays):
+    each one's geometric distance to the model (m) capped at `reject_distance`, which rejected
+    observations count as, and the uncapped distances of those used; None without an
+    evaluation."""
     ev = result.evaluation
     if ev is None:
         return None
@@ -165,21 +178,26 @@ def capped_distances(result, reject_distance):
     used = np.concatenate([ev.point_part, ev.ray_part]) >= 0
     capped = np.minimum(np.abs(d), reject_distance)
     capped[~used] = reject_distance
-    return capped
+    return capped, np.abs(d[used])
+
+
+def capped_distances(result, reject_distance):
+    """Per observation (stereo points, then rays) of an LM result: its geometric distance to
+    the model (m), capped at `reject_distance`, which rejected observations count as; None
+    without an evaluation."""
+    both = _distances(result, reject_distance)
+    return None if both is None else both[0]
 
 
 def frame_score(result, reject_distance):
     """(score, median inlier distance, inlier ratio) of an LM result, comparable across start
     states: distances are geometric (metres), rejected observations count as `reject_distance`."""
-    capped = capped_distances(result, reject_distance)
-    if capped is None or capped.size == 0:
+    both = _distances(result, reject_distance)
+    if both is None or both[0].size == 0:
         return np.inf, np.inf, 0.0
-    ev = result.evaluation
-    used = np.concatenate([ev.point_part, ev.ray_part]) >= 0
-    d = np.concatenate([ev.stats["point_distance"], ev.stats["ray_distance"]])
-    inlier = np.abs(d[used])
+    capped, inlier = both
     median = float(np.median(inlier)) if inlier.size else np.inf
-    return float(np.mean(capped ** 2)), median, float(used.mean())
+    return float(np.mean(capped ** 2)), median, float(inlier.size / capped.size)
 
 
 def view_supported_rays(ray_part, origins, ray_points, n_parts, min_angle_deg):
@@ -218,6 +236,7 @@ class Tracker:
         self.options = options or TrackOptions()
         self.pose = self.layout.select("pose")
         self.support = dof_support(model)
+        self.limbs = limb_tables(model, self.layout, self.support)
         self.rng = np.random.default_rng(self.options.seed)
         self.reset(start_state)
 
@@ -306,10 +325,7 @@ class Tracker:
         index = np.flatnonzero(ev.point_part < 0)
         if index.size < o.reacquire_points:
             return none
-        U = observations.points[index]
-        _, inverse, counts = np.unique(np.floor(U / o.reacquire_cell).astype(np.int64), axis=0,
-                                       return_inverse=True, return_counts=True)
-        index = index[counts[inverse.ravel()] >= 3]
+        index = index[lm.clustered(observations.points[index], o.reacquire_cell)]
         if index.size < o.reacquire_points:
             return none
         probe = Problem(self.model, make_observations(observations.points[index]), "pose",
@@ -331,20 +347,16 @@ class Tracker:
         index = self._unexplained_far(observations, best)
         if index.size < o.reacquire_points:
             return best
-        names = list(self.model.named_joint_names)
-        for chain in LIMB_CHAINS:
+        for chain, joints, dofs, parts in self.limbs:
             U = observations.points[index]
             x = best["x"]
-            base, middle, end = (named_joint_positions(self.model, x)[names.index(j)] for j in chain)
+            base, middle, end = named_joint_positions(self.model, x)[joints]
             reach = 1.1 * (np.linalg.norm(middle - base) + np.linalg.norm(end - middle))
             d = np.linalg.norm(U - base, axis=1)
             near = d <= reach
             if near.sum() < o.reacquire_points:
                 continue
             far = U[near][np.argmax(d[near])]
-            dofs = [k for k, name in enumerate(self.layout.names[:self.model.n_dof])
-                    if name.split(".")[0] in chain]
-            parts = np.flatnonzero(self.support[dofs].max(axis=0) > 0)
             try:
                 seed, _ = fit_pose_to_joints(self.model, x, {chain[2]: far}, free=dofs, init_root=False)
             except (SolverError, ValueError, np.linalg.LinAlgError):  # a hypothesis less
