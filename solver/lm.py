@@ -429,12 +429,29 @@ def coarse_observations(observations, n):
     return observations.point_subset(np.arange(0, P.shape[0], -(-P.shape[0] // n)))
 
 
-def _solve_once(model, observations, state, free, options, progress):
-    """Coarse stages then the Eq. 15/16 stage from `state`."""
+@dataclass
+class Stages:
+    """A solve after its cheap stages (`subset_stages`): the coarse stages and the first
+    subset_iterations Eq. 15/16 iterations, on the coarse subset; `finish` runs the rest on
+    every observation.  `result` is the last cheap stage's (its evaluation is of the
+    subset), None if none ran; a NO_OBSERVATIONS result is final."""
+
+    problem: object  # problem.Problem over every observation (the full stage's)
+    state: np.ndarray
+    result: object
+    iterations: int
+    evaluations: int
+    max_iterations: int  # left for the full stage
+
+
+def subset_stages(model, observations, state, free, options):
+    """The coarse stages then the first subset_iterations of the Eq. 15/16 stage, on at most
+    coarse_points stereo points, from `state`: a Stages."""
     if not isinstance(observations, Observations):
         observations = make_observations(points=observations)
     problem = Problem(model, observations, free, options)
     iterations = evaluations = 0
+    last_result = None
     schedule = options.coarse_schedule if options.coarse_iterations > 0 else ()
     coarse_obs = coarse_observations(observations, options.coarse_points)
     stage_problems = []
@@ -453,10 +470,11 @@ def _solve_once(model, observations, state, free, options, progress):
         p.mode, p.coarse_sigma, p.reject = 1, sigma, reject
         coarse = levenberg_marquardt(p, state, None, options.coarse_iterations, options.coarse_ftol)
         if coarse.status == Status.NO_OBSERVATIONS:
-            return coarse
+            return Stages(problem, state, coarse, iterations, evaluations, 0)
         state = coarse.x
         iterations += coarse.iterations
         evaluations += coarse.evaluations
+        last_result = coarse
     max_iterations = options.max_iterations
     sub = min(options.subset_iterations, max_iterations - 1)
     if sub > 0 and coarse_obs is not observations:
@@ -472,8 +490,23 @@ def _solve_once(model, observations, state, free, options, progress):
             iterations += first.iterations
             evaluations += first.evaluations
             max_iterations -= first.iterations
-    problem.mode, problem.reject = problem.fine_mode, options.reject_distance
-    result = levenberg_marquardt(problem, state, progress, max(1, max_iterations))
-    result.iterations += iterations
-    result.evaluations += evaluations
+            last_result = first
+    return Stages(problem, state, last_result, iterations, evaluations, max_iterations)
+
+
+def finish(stages, progress=None):
+    """The Eq. 15/16 stage on every observation after `subset_stages`: the solve's Result
+    (iterations and evaluations of every stage)."""
+    if stages.result is not None and stages.result.status == Status.NO_OBSERVATIONS:
+        return stages.result
+    problem = stages.problem
+    problem.mode, problem.reject = problem.fine_mode, problem.options.reject_distance
+    result = levenberg_marquardt(problem, stages.state, progress, max(1, stages.max_iterations))
+    result.iterations += stages.iterations
+    result.evaluations += stages.evaluations
     return result
+
+
+def _solve_once(model, observations, state, free, options, progress):
+    """Coarse stages then the Eq. 15/16 stage from `state`."""
+    return finish(subset_stages(model, observations, state, free, options), progress)

@@ -4,7 +4,10 @@ At each frame the pose parameters (root + joint angles) are fitted to that frame
 observations, starting from the previous result.  Following §3.5 and the refinement the
 paper leaves as future work, the frame is solved twice: from the smoothed constant-velocity
 prediction over the previous n = 5 frames (solver/prediction.py) and from the unpredicted
-state (the previous result); the solution with the smaller residual is kept.
+state (the previous result); the solution with the smaller residual is kept.  Both go
+through the solver's cheap stages (coarse stages and the first Eq. 15 iterations on a
+1,000-point subset, lm.subset_stages); where they end there within TrackOptions.agreement
+of each other, only the better is solved on to the end (lm.finish), else both are.
 
 Each frame gets a status:
 - ``tracked``: the kept solution explains the data as well as the sequence so far does;
@@ -33,7 +36,7 @@ import numpy as np
 from ..errors import Cancelled, SolverError
 from ..progress import call
 from . import lm, parallel
-from .kinematics import dof_ancestors, frames
+from .kinematics import dof_ancestors, frames, named_joint_positions
 from .prediction import HISTORY, constant_velocity
 from .problem import Options, Problem, make_observations, tracking_options
 from .state import StateLayout
@@ -58,6 +61,16 @@ class TrackOptions:
         max_iterations=10, coarse_iterations=5, subset_iterations=5, part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
+    # ... but where both starts' cheap stages (lm.subset_stages: the coarse stage and the
+    # first subset_iterations on the 1,000-point subset) end with every named joint within
+    # `agreement` of each other, they are in one basin and only the one whose subset
+    # solution scores better (frame_score) is solved on every observation (lm.finish).
+    # Elsewhere both are, and the better final solution is kept.  On `bench track`'s walk
+    # (model-made, 4,000 points) the cheap stages end 9 mm apart (median; 22 mm at the 75th
+    # percentile) and 4,000-point passes drop from 11.3 to 7.4 per frame; on the captures
+    # 32 mm (walk) and 122 mm (fast) apart, so little changes there.  Always finishing only
+    # the better: fast sample 4's worst bone 3.5 % off (README "Results", session 17)
+    agreement: float = 0.02               # m
     # A frame is lost when its median inlier distance to the model exceeds both max_distance
     # and distance_factor times the sequence's typical one, or its inlier ratio falls below
     # min_inlier_ratio times the typical one ("typical" = median over the good frames so far).
@@ -276,7 +289,12 @@ class Tracker:
         return constant_velocity(self.history, o.history, self.layout.lower, self.layout.upper)
 
     def _solve(self, observations, start, label, predicted, solver=None):
-        result = lm.solve(self.model, observations, start, "pose", solver or self.options.solver)
+        stages = lm.subset_stages(self.model, observations, start, "pose", solver or self.options.solver)
+        return self._finish(observations, start, stages, label)
+
+    def _finish(self, observations, start, stages, label):
+        """_solve from `start` after its cheap stages `stages` (lm.subset_stages)."""
+        result = lm.finish(stages)
         held = self._unobserved(result, observations)
         if held.size:
             # unobserved joints keep their last value; the rest is re-fitted around them
@@ -290,10 +308,26 @@ class Tracker:
         return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label, held=held)
 
     def _solve_all(self, observations, jobs, predicted):
-        """_solve for every (start, label, solver options or None) of `jobs`, on several
-        cores (parallel.py; the same results as one after the other), in their order."""
-        return parallel.map_ordered(lambda job: self._solve(observations, job[0], job[1], predicted, job[2]),
-                                    jobs)
+        """_solve from every (start, label, solver options or None) of `jobs`, in their
+        order: the cheap stages from each start (lm.subset_stages; on several cores,
+        parallel.py, with the same results as one after the other), then the full stage
+        (lm.finish) from each, or, where the cheap stages agree (_agree), only from the one
+        whose subset solution scores best (frame_score), the one candidate returned."""
+        solver = self.options.solver
+        stages = parallel.map_ordered(
+            lambda job: lm.subset_stages(self.model, observations, job[0], "pose", job[2] or solver), jobs)
+        if len(jobs) > 1 and all(st.result is not None for st in stages) and self._agree(stages):
+            reject = self.options.solver.reject_distance
+            k = min(range(len(jobs)), key=lambda j: frame_score(stages[j].result, reject)[0])
+            return [self._finish(observations, jobs[k][0], stages[k], jobs[k][1])]
+        return parallel.map_ordered(lambda j: self._finish(observations, jobs[j][0], stages[j], jobs[j][1]),
+                                    range(len(jobs)))
+
+    def _agree(self, stages):
+        """Do the cheap stages' solutions (lm.Stages) put every named joint within
+        TrackOptions.agreement of each other?"""
+        joints = [named_joint_positions(self.model, st.state) for st in stages]
+        return all(np.linalg.norm(j - joints[0], axis=1).max() <= self.options.agreement for j in joints[1:])
 
     def _unobserved(self, result, observations):
         """Joint DoFs (not the root) whose moving parts carry fewer than min_support
@@ -341,7 +375,6 @@ class Tracker:
         limb now explains most of those points (reacquire_share) and the rest of the frame
         nearly as well as before (reacquire_rest).  Returns `best` itself when nothing won."""
         from .joint_fit import fit_pose_to_joints
-        from .kinematics import named_joint_positions
 
         o = self.options
         index = self._unexplained_far(observations, best)

@@ -63,6 +63,36 @@ def test_walk_is_tracked_within_a_centimetre_and_prediction_is_used(model):
     assert any(r.start == "predicted" for r in results)
 
 
+def test_starts_that_agree_after_the_cheap_stages_are_finished_once(model, monkeypatch):
+    """The previous and the predicted start go through the cheap stages (lm.subset_stages);
+    where those end within TrackOptions.agreement of each other only the better is finished
+    on every point, and the track is the one finishing both would give."""
+    from metaball_mocap.solver import lm
+
+    rng = np.random.default_rng(0)
+    truth = walk(model, 12)
+    frames = [(i, observations(model, x, rng)) for i, x in enumerate(truth)]
+    finished = []
+    real = lm.finish
+
+    def finish(stages, progress=None):
+        finished.append(1)
+        return real(stages, progress)
+
+    monkeypatch.setattr(lm, "finish", finish)
+    runs = {}
+    for agreement in (0.02, -1.0):  # -1: never agree, every start finished
+        finished.clear()
+        runs[agreement] = (track.track(model, frames, truth[0], track.TrackOptions(agreement=agreement)),
+                           len(finished))
+    (once, n_once), (both, n_both) = runs[0.02], runs[-1.0]
+    assert n_once <= n_both - 6, (n_once, n_both)  # half the frames or more finished once
+    for a, b, x in zip(once, both, truth, strict=True):
+        assert a.status == b.status == track.TRACKED
+        assert limb_error(model, a.state, b.state) < 0.002
+        assert limb_error(model, a.state, x) < 0.01
+
+
 def test_a_frame_without_data_is_bridged_by_the_prediction(model):
     rng = np.random.default_rng(1)
     truth = walk(model, 8)
