@@ -67,7 +67,7 @@ class TrackOptions:
     # solution scores better (frame_score) is solved on every observation (lm.finish).
     # Elsewhere both are, and the better final solution is kept.  On `bench track`'s walk
     # (model-made, 4,000 points) the cheap stages end 9 mm apart (median; 22 mm at the 75th
-    # percentile) and 4,000-point passes drop from 11.3 to 7.4 per frame; on the captures
+    # percentile) and its 4,000-point passes drop from 11.3 to 7.0 a frame; on the captures
     # 32 mm (walk) and 122 mm (fast) apart, so little changes there.  Always finishing only
     # the better: fast sample 4's worst bone 3.5 % off (README "Results", session 17)
     agreement: float = 0.02               # m
@@ -317,8 +317,7 @@ class Tracker:
         stages = parallel.map_ordered(
             lambda job: lm.subset_stages(self.model, observations, job[0], "pose", job[2] or solver), jobs)
         if len(jobs) > 1 and all(st.result is not None for st in stages) and self._agree(stages):
-            reject = self.options.solver.reject_distance
-            k = min(range(len(jobs)), key=lambda j: frame_score(stages[j].result, reject)[0])
+            k = min(range(len(jobs)), key=lambda j: frame_score(stages[j].result, solver.reject_distance)[0])
             return [self._finish(observations, jobs[k][0], stages[k], jobs[k][1])]
         return parallel.map_ordered(lambda j: self._finish(observations, jobs[j][0], stages[j], jobs[j][1]),
                                     range(len(jobs)))
