@@ -85,7 +85,8 @@ def _scipy_track(model, layout, obs, x0, options, max_nfev=None):
         y = np.einsum("npji,npj->npi", fr.prim_R[idx], d) / fr.prim_l[idx]
         f = (np.exp(-2.0 * (y * y).sum(axis=2)) * mask).sum(axis=1)  # Eq. 15
         if options.field_residual == "distance":  # residuals.field_distance
-            outside = -2.0 * SQRT_D_T * (np.sqrt(-0.5 * np.log(np.maximum(f, 1e-290))) - SQRT_D_T)
+            f_out = np.clip(f, 1e-290, 0.5)  # the branch np.where takes below the skin (no NaN above)
+            outside = -2.0 * SQRT_D_T * (np.sqrt(-0.5 * np.log(f_out)) - SQRT_D_T)
             return sw * np.where(f >= 0.5, 0.5 * np.log(2.0 * np.maximum(f, 0.5)), outside)
         return sw * (f - 0.5)
 
