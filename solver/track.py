@@ -288,8 +288,8 @@ class Tracker:
             return self.state.copy()
         return constant_velocity(self.history, o.history, self.layout.lower, self.layout.upper)
 
-    def _solve(self, observations, start, label, predicted, solver=None):
-        stages = lm.subset_stages(self.model, observations, start, "pose", solver or self.options.solver)
+    def _solve(self, observations, start, label):
+        stages = lm.subset_stages(self.model, observations, start, "pose", self.options.solver)
         return self._finish(observations, start, stages, label)
 
     def _finish(self, observations, start, stages, label):
@@ -307,7 +307,7 @@ class Tracker:
         score, distance, ratio = frame_score(result, self.options.solver.reject_distance)
         return dict(x=x, result=result, score=score, distance=distance, ratio=ratio, label=label, held=held)
 
-    def _solve_all(self, observations, jobs, predicted):
+    def _solve_all(self, observations, jobs):
         """_solve from every (start, label, solver options or None) of `jobs`, in their
         order: the cheap stages from each start (lm.subset_stages; on several cores,
         parallel.py, with the same results as one after the other), then the full stage
@@ -367,7 +367,7 @@ class Tracker:
         d = probe.evaluate(c["x"], want=False).stats["point_distance"]
         return index[(d > o.reacquire_gap) & (d <= o.reacquire_near)]
 
-    def _reacquire(self, observations, best, predicted):
+    def _reacquire(self, observations, best):
         """Limb re-acquisition (TrackOptions.reacquire_points): a limb the tracking lost (e.g.
         hidden, then seen again) whose points the solution leaves unexplained, away from the
         body, is put on them and the frame solved again; kept if its frame score is lower, the
@@ -393,7 +393,7 @@ class Tracker:
                 seed, _ = fit_pose_to_joints(self.model, x, {chain[2]: far}, free=dofs, init_root=False)
             except (SolverError, ValueError, np.linalg.LinAlgError):  # a hypothesis less
                 continue
-            c = self._solve(observations, seed, f"reacquired {chain[2]}", predicted)
+            c = self._solve(observations, seed, f"reacquired {chain[2]}")
             ev = c["result"].evaluation
             if ev is None:
                 continue
@@ -440,7 +440,7 @@ class Tracker:
         jobs = [(self.state, "previous", None)]
         if self.options.use_prediction and len(self.history) >= 2:
             jobs.append((predicted, "predicted", None))
-        best = min(self._solve_all(observations, jobs, predicted), key=lambda c: c["score"])
+        best = min(self._solve_all(observations, jobs), key=lambda c: c["score"])
         if self.inlier_ratios and best["ratio"] < self.options.recentre_ratio * np.median(self.inlier_ratios):
             start = self._recentred(observations, predicted)
             if start is not None:
@@ -449,7 +449,7 @@ class Tracker:
                     schedule, hold = self.options.recentre_coarse
                     jobs.append((start, "recentred wide",
                                  replace(self.options.solver, coarse_schedule=schedule, coarse_hold=hold)))
-                for c in self._solve_all(observations, jobs, predicted):
+                for c in self._solve_all(observations, jobs):
                     if c["score"] < best["score"]:
                         best = c
         status = TRACKED
@@ -460,14 +460,14 @@ class Tracker:
                               seconds=time.perf_counter() - t0)
         if not self._good(best):
             for start, label in self._restart_states(predicted):
-                c = self._solve(observations, start, label, predicted)
+                c = self._solve(observations, start, label)
                 if c["score"] < best["score"]:
                     best = c
                 if self._good(best):
                     break
             status = RECOVERED if self._good(best) else LOST
         if status != LOST and self.options.reacquire_points > 0:
-            again = self._reacquire(observations, best, predicted)
+            again = self._reacquire(observations, best)
             if again is not best:
                 best, status = again, RECOVERED
         result = best["result"]
