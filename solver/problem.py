@@ -51,6 +51,13 @@ class Options:
     lambda_free_space: float = 1.0
     free_space_margin: float = 0.03  # m
     free_space_rays: int = 1000
+    # ... also for the point's own body part (the closest, §3.6), shortened by
+    # free_space_own more: a part cannot hold points that it would itself hide from their
+    # camera (a hidden arm lying on the torso's points, claiming them through its back).
+    # < 0: the own part is exempt (before session 18).  Fitted MPJPE over capture samples
+    # against exempt (README "Results", session 18): fast 44.76 -> 43.13 mm (16 samples),
+    # walk 19.21 -> 18.77 (12)
+    free_space_own: float = 0.04  # m
     # background rays: "auto" = only in frames without stereo points (with points, the free
     # space in front of them suffices, and background rays next to the silhouette fight the
     # tracking model's coarser shape: demo MPJPE 62 -> 154 mm with them), "on", "off"
@@ -140,6 +147,10 @@ class Options:
     # instead; tests/solver/test_collision.py)
     neutral_prior: float = 0.0
     neutral_joints: tuple = ("spine1", "spine2", "l_clavicle", "r_clavicle")
+    # ... towards these angles instead of 0: a pose (the first n_dof entries of a state, as a
+    # tuple; only neutral_joints' are read), e.g. the posture the user's initialisation
+    # gives (pipeline.neutral_posture: a subject who stoops keeps stooping).  None: 0
+    neutral_posture: tuple = None
     # self-penetration (collision.py): a hinge row per arm primitive whose centre is less than
     # collision_margin of its own skin radius outside the trunk's skin (and per leg primitive
     # less than half that outside the other leg's skin: collision.PAIRS), weighted by
@@ -445,6 +456,8 @@ class Problem:
         self._rotation_cols, self._neutral_cols = _free_tables(model, self.layout, self.free,
                                                                self.options.neutral_joints)
         self._neutral_state = self.free[self._neutral_cols]  # their state indices
+        posture = self.options.neutral_posture  # and their target values (None: 0)
+        self._neutral_target = None if posture is None else np.asarray(posture, float)[self._neutral_state]
         self._neutral_weight = 0.0
         self._collision_weight = 0.0
         self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
@@ -562,7 +575,7 @@ class Problem:
                             sphere, segment, self.part_scale, self._skin_gradient, self.mode, want,
                             F["assign"], F["t"],
                             F["resid"],
-                            F["weight"], F["geo"], self._Hf, self._gf, sf)
+                            F["weight"], F["geo"], self._Hf, self._gf, sf, float(self.options.free_space_own))
         self._sf = sf
         return sp, sr
 
@@ -692,9 +705,12 @@ class Problem:
             r, J = self._collision_rows[1:]
             if r.size:
                 terms.append((self._collision_weight, None, r, J))
-        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0
+        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0 or neutral_posture
             cols = self._neutral_cols
-            terms.append((self._neutral_weight, cols, x[self._neutral_state], None))
+            r = x[self._neutral_state]
+            if self._neutral_target is not None:
+                r = r - self._neutral_target
+            terms.append((self._neutral_weight, cols, r, None))
         for w, cols, r, J in terms:
             cost += 0.5 * w * float(r @ r)
             if not want:

@@ -1024,12 +1024,14 @@ def _segment_entry(Rw, cw, lw, part_prims, lo, hi, O, U, t_max, coef):
 @njit(cache=True, nogil=True)
 def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw,
                     sphere, segment, part_scale, skin_gradient, mode, want, assign, tray, resid, weight,
-                    geo_dist, H, g, stats):
+                    geo_dist, H, g, stats, own_margin):
     """Free space in front of the observed surface (beyond the paper, cf. §4 and the
     free-space terms of depth trackers): a stereo point X seen from camera centre O means the
     segment O -> X (shortened by a margin: `length`) crosses no skin.  For each such segment
-    the body part (other than `own`, the point's own part) whose field peaks highest on it is
-    found; where the peak exceeds the skin (f > 1/2) the part's skin lies in front of the
+    the body part whose field peaks highest on it is found -- `own`, the point's own part,
+    on the segment shortened by own_margin more (its skin is at X: a part may not hide its
+    own points from their camera; own_margin < 0: the own part is exempt) -- and where the
+    peak exceeds the skin (f > 1/2) the part's skin lies in front of the
     observed surface, by d = length - t_e along the ray, t_e where the ray enters that skin
     (f = 1/2): the row is r = d in the metric coarse stages (mode 1) and r = k_bp d in the
     field units of Eq. 15 (mode 0; k_bp = skin_gradient[bp], the part's field gradient at
@@ -1070,23 +1072,27 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
             candidates = n_parts
         else:
             candidates = 1
+        best_L = L
         for k in range(candidates):
             bp = k if segment else assign[o]
-            if bp < 0 or bp == own[o] or L <= 0.0:
+            Lb = L
+            if bp == own[o]:
+                Lb = L - own_margin if own_margin >= 0.0 else 0.0
+            if bp < 0 or Lb <= 0.0:
                 continue
             if segment:
-                hit, t0 = _segment_hits_sphere(O[o], U[o], L, sphere, bp)
+                hit, t0 = _segment_hits_sphere(O[o], U[o], Lb, sphere, bp)
                 if not hit or _segment_field_bound(cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o],
-                                                   L) <= best_f:
+                                                   Lb) <= best_f:
                     continue  # its field cannot peak above the skin, nor above the best part's
             else:
                 t0 = tray[o]
             t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
-            t = min(max(t, 0.0), L)
+            t = min(max(t, 0.0), Lb)
             f = _part_field(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o, 0] + t * U[o, 0],
                             O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2], y)
             if f > best_f or not segment:
-                best_f, best_bp, best_t = f, bp, t
+                best_f, best_bp, best_t, best_L = f, bp, t, Lb
         if segment:
             assign[o] = best_bp
         if best_bp < 0 or best_f <= 0.5:
@@ -1132,7 +1138,7 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
             geo_dist[o] = 0.0
             continue
         unit = 1.0 if mode == 1 else k_bp
-        r = unit * (L - te)
+        r = unit * (best_L - te)  # the depth by which the part's skin lies in front of the point
         if want:
             for c in range(idx[o_nact + best_bp]):  # dr/dS = unit * (df/dS) / (grad f . U)
                 work[oJ + c] *= unit / along

@@ -60,3 +60,24 @@ def perturb(model, x, rng, degrees, metres):
 def perturbed():
     """The `perturb` helper, as a fixture (tests cannot import conftest)."""
     return perturb
+
+
+def cost_gradient_error(problem, x, g, h=1e-6):
+    """Largest |central difference of problem's cost - g| over its free parameters, relative
+    to max |g|, with the segmentation (and violating parts) of x held."""
+    worst = 0.0
+    for c, i in enumerate(problem.free):
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        problem.evaluate(x)
+        fd = (problem.evaluate(xp, want=False, segment=False).cost
+              - problem.evaluate(xm, want=False, segment=False).cost) / (2 * h)
+        worst = max(worst, abs(fd - g[c]) / max(np.abs(g).max(), 1e-12))
+    return worst
+
+
+@pytest.fixture(scope="session")
+def gradient_error():
+    """The `cost_gradient_error` helper, as a fixture."""
+    return cost_gradient_error

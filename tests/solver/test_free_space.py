@@ -5,7 +5,9 @@ to the point crosses no skin, so a limb in front of the observed surface is push
 - a limb with no data of its own, started in front of observed surfaces, is moved out of
   the free space with the term and stays there without it;
 - with every point's viewpoint known, recovering a known pose from visible points is as
-  accurate as without the term (it adds no bias where the model is right).
+  accurate as without the term (it adds no bias where the model is right);
+- a part may not hold points it would itself hide from their camera (Options.free_space_own):
+  the points a camera sees of a limb cost nothing, those on its far side do.
 """
 
 import numpy as np
@@ -68,42 +70,40 @@ def torso_view(tracking_model, known):
     return observations(visible_points(tracking_model, known, 2500, rng, parts=parts))
 
 
-def test_free_space_gradient(tracking_model, known, torso_view):
+def test_free_space_gradient(tracking_model, known, torso_view, gradient_error):
     x, n_violations = arm_in_front(tracking_model, known, torso_view)
     assert n_violations > 20
     problem = Problem(tracking_model, torso_view, "pose", OPTIONS)
     problem.start(x)
     ev = problem.evaluate(x)
     assert ev.free_space_counts.sum() == n_violations
-    g_all = ev.g
-    h = 1e-6
-    worst = 0.0
-    for c, i in enumerate(problem.free):
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        problem.evaluate(x)  # the segmentation and the violating parts of x
-        fd = (problem.evaluate(xp, want=False, segment=False).cost
-              - problem.evaluate(xm, want=False, segment=False).cost) / (2 * h)
-        worst = max(worst, abs(fd - g_all[c]) / max(np.abs(g_all).max(), 1e-12))
-    assert worst < 1e-5
+    assert gradient_error(problem, x, ev.g) < 1e-5
 
 
-def test_hidden_limb_pushed_out_of_free_space(tracking_model, known, torso_view):
+@pytest.mark.parametrize("own", [-1.0, OPTIONS.free_space_own])
+def test_hidden_limb_pushed_out_of_free_space(tracking_model, known, torso_view, own):
+    """The arm, with no data of its own, swung in front of the trunk's points.  With its own
+    part exempt (own < 0) the term pushes it out of the others' free space; with the own
+    part counted (the default) also out of the free space of the trunk points it claims, and
+    its rows then move the spine more (34 mm against 16, measured): the price of
+    Options.free_space_own in this scene (on the captures it lowers the error, README
+    "Results", session 18)."""
+    options = Options(free_space_rays=10000, free_space_own=own)
     x0, n0 = arm_in_front(tracking_model, known, torso_view)
-    with_term = lm.solve(tracking_model, torso_view, x0, options=OPTIONS)
+    with_term = lm.solve(tracking_model, torso_view, x0, options=options)
     without = lm.solve(tracking_model, torso_view, x0, options=Options(lambda_free_space=0.0))
-    after_with = violations(tracking_model, torso_view, with_term.x, OPTIONS)
-    after_without = violations(tracking_model, torso_view, without.x, OPTIONS)
+    after_with = violations(tracking_model, torso_view, with_term.x, options)
+    after_without = violations(tracking_model, torso_view, without.x, options)
     print(f"free-space violations: start {n0}, solved with the term {after_with}, without {after_without}")
-    assert after_with <= 0.2 * n0  # measured 231 -> 33
-    assert after_with <= 0.4 * after_without  # measured 113 without the term
+    assert after_with <= 0.2 * n0  # measured 243 -> 34 (own part exempt), 22 (counted)
+    assert after_with <= 0.4 * after_without  # measured 113 / 199 without the term
     # the observed parts are recovered (the unobserved arm's clavicle may move with it)
     arm = ("l_shoulder", "l_elbow", "l_wrist")
     keep = [k for k, n in enumerate(tracking_model.named_joint_names) if n not in arm]
     err = np.linalg.norm(named_joint_positions(tracking_model, with_term.x)[keep]
                          - named_joint_positions(tracking_model, known)[keep], axis=1)
-    assert err.max() < 0.02  # measured 16 mm (the spine: the arm's rows move its whole chain)
+    # measured 16 / 34 mm (the spine: the arm's rows move its whole chain)
+    assert err.max() < (0.02 if own < 0 else 0.04)
 
 
 def test_no_bias_when_the_model_is_right(tracking_model, known, perturbed):
@@ -123,7 +123,7 @@ def test_no_bias_when_the_model_is_right(tracking_model, known, perturbed):
 
 
 @pytest.mark.parametrize("mode", [0, 1])
-def test_background_ray_gradient(tracking_model, known, mode):
+def test_background_ray_gradient(tracking_model, known, mode, gradient_error):
     """Rays through background pixels (kind 1 segments): analytic gradient = central differences,
     in the Eq. 15 stage (mode 0) and the metric coarse stages (mode 1); with points, background
     rays are used only when asked for (Options.background_rays)."""
@@ -144,13 +144,39 @@ def test_background_ray_gradient(tracking_model, known, mode):
     auto = Problem(tracking_model, obs, "pose", Options())
     auto.start(known)
     assert auto.evaluate(known).free_space_counts.sum() == 0
-    h, worst = 1e-6, 0.0
-    for c, i in enumerate(problem.free):
-        xp, xm = known.copy(), known.copy()
-        xp[i] += h
-        xm[i] -= h
-        problem.evaluate(known)
-        fd = (problem.evaluate(xp, want=False, segment=False).cost
-              - problem.evaluate(xm, want=False, segment=False).cost) / (2 * h)
-        worst = max(worst, abs(fd - ev.g[c]) / np.abs(ev.g).max())
-    assert worst < 1e-5
+    assert gradient_error(problem, known, ev.g) < 1e-5
+
+
+def test_a_part_does_not_hold_points_it_hides(tracking_model, known):
+    """Points on the left arm at the true pose, seen from CAMERA (its near side) and hidden
+    from it by the arm itself (its far side), all held by the arm (§3.6): with the own part
+    exempt, only other parts in front of the far-side points count; with it, most far-side
+    points (those more than free_space_margin + free_space_own behind the arm's near skin)
+    are violations, and the near side still costs nothing."""
+    rng = np.random.default_rng(3)
+    everywhere = synthetic.surface_points(tracking_model, known, 3000, rng, parts=list(ARM))
+    near = visible_points(tracking_model, known, 600, np.random.default_rng(4), parts=list(ARM))
+    seen = {tuple(p) for p in near}
+    D = everywhere - CAMERA
+    L = np.linalg.norm(D, axis=1)
+    t = np.linspace(0.0, 1.0, 60)[None, :, None]
+    S = CAMERA + t * (D * ((L - 0.01) / L)[:, None])[:, None, :]
+    f = field.field(tracking_model, known, S.reshape(-1, 3)).reshape(len(everywhere), -1)
+    far = np.array([p for p, hidden in zip(everywhere, f.max(axis=1) >= 0.5, strict=True)
+                    if hidden and tuple(p) not in seen])
+    arm = [tracking_model.part_names.index(p) for p in ARM]
+    counts = {}
+    for own in (-1.0, OPTIONS.free_space_own):
+        options = Options(free_space_rays=10000, free_space_own=own)
+        for name, points in (("near", near), ("far", far)):
+            problem = Problem(tracking_model, observations(points), "pose", options)
+            problem.start(known)
+            ev = problem.evaluate(known)
+            assert np.isin(ev.point_part, arm).all()  # every point is the arm's
+            counts[own, name] = int(ev.free_space_counts.sum())
+    print(f"violations of {len(near)} near-side / {len(far)} far-side arm points: own part exempt "
+          f"{counts[-1.0, 'near']} / {counts[-1.0, 'far']}, not exempt "
+          f"{counts[OPTIONS.free_space_own, 'near']} / {counts[OPTIONS.free_space_own, 'far']}")
+    assert counts[-1.0, "near"] == counts[OPTIONS.free_space_own, "near"] == 0
+    assert counts[-1.0, "far"] < 0.1 * len(far)  # measured 94 of 1,792 (the trunk in front)
+    assert counts[OPTIONS.free_space_own, "far"] > 0.35 * len(far)  # measured 763
