@@ -349,8 +349,7 @@ def run(sequence_dir, options=None, progress=None):
             f"{init_path}: the initialisation is of frame {init_info['frame']}, outside the "
             f"tracked frames {frames[0]}..{frames[-1]}; used for frame {frames[0]}"
         )
-    posture = neutral_posture(tracking_model, start) if init_info["method"] == "file" else None
-    tracker_options = track_options(o.tracking, posture)
+    tracker_options = track_options(o.tracking)
     refine = refined_cameras(seq, o.refine_silhouettes)
     kept = None
     if refine:  # every frame's silhouettes refined from the predicted body, then tracked
@@ -387,7 +386,7 @@ def run(sequence_dir, options=None, progress=None):
         states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in tracks]
         rng = np.random.default_rng(0)
         subsampled = [_subsample(obs, o.fit_points, rng) for obs in observations]
-        result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames), posture),
+        result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
                                       progress=stage("fit"))
         result.model, result.states = shape_model, result.fit.states
         timings["fitting_s"] = time.perf_counter() - t2
@@ -395,33 +394,12 @@ def run(sequence_dir, options=None, progress=None):
     return result
 
 
-def neutral_posture(model, state):
-    """The posture the tracker's neutral prior pulls spine and clavicles towards
-    (problem.Options.neutral_posture) for a subject initialised at `state` (of `model`) from
-    an init file: the initialisation's (the clicks fix pelvis, spine, neck, head and
-    shoulders; a subject who stoops keeps stooping).  fit_options sets the clavicles' to 0.
-    Fitted MPJPE over capture samples against upright (README "Results", session 18): fast
-    43.13 -> ... mm (16 samples), walk 18.77 -> ... (12)."""
-    return tuple(float(v) for v in state[:model.n_dof])
-
-
-def fit_options(o, n_frames, posture=None):
+def fit_options(o, n_frames):
     """solver.fit.FitOptions of the global fit for pipeline Options `o` and `n_frames` frames
-    (`./mocap track` and the Blender fit operator); `posture`: neutral_posture's, or None
-    (upright).  The fit's prior keeps its spine angles and takes the clavicles' as 0: the
-    initialisation's clavicle angles make up for the subject's shoulder width differing from
-    the default body's, which the fit estimates (towards them in the fit too: walk 16.4 ->
-    18.4 mm, fast 42.0 -> 40.5; the clavicles at 0 in the tracker too: walk 16.4 -> ...)."""
-    from .solver import body, fit
-    from .solver.problem import fitting_options
-
-    if posture is not None:
-        names = body.default_body("shape").dof_names
-        posture = tuple(0.0 if name.split(".")[0] in ("l_clavicle", "r_clavicle") else float(v)
-                        for name, v in zip(names, posture, strict=True))
+    (`./mocap track` and the Blender fit operator)."""
+    from .solver import fit
 
     return fit.FitOptions(
-        solver=fitting_options(neutral_posture=posture),
         max_iterations=o.fit_iterations,
         velocity=o.smoothness,
         acceleration=o.smoothness,
@@ -432,14 +410,12 @@ def fit_options(o, n_frames, posture=None):
     )
 
 
-def track_options(overrides, posture=None):
-    """solver.track.TrackOptions whose solver options have `overrides` (a dict or None; an
-    unknown name is an InputError) and the neutral prior's `posture` (neutral_posture's, or
-    None: upright)."""
+def track_options(overrides):
+    """solver.track.TrackOptions whose solver options have `overrides` (a dict or None);
+    an unknown name is an InputError."""
     from .solver import track
 
     options = track.TrackOptions()
-    options.solver = dataclasses.replace(options.solver, neutral_posture=posture)
     if overrides:
         known = {f.name for f in dataclasses.fields(options.solver)}
         unknown = sorted(set(overrides) - known)

@@ -37,10 +37,9 @@ AUTOMATIC_FRAMES = 6   # first frames the automatic initialisation looks at (fro
 
 
 def initial_state(model, scene, init_file, warnings):
-    """(state of `model`, sequence frame it belongs to, description, the neutral prior's
-    posture or None) at the initialisation: `init_file` ("auto": automatic), else the
-    sequence's init.json, else automatic from the first frames' points
-    (pipeline.initial_state; the posture as pipeline.run takes it: from an init file only)."""
+    """(state of `model`, sequence frame it belongs to, description) at the initialisation:
+    `init_file` ("auto": automatic), else the sequence's init.json, else automatic from the
+    first frames' points (pipeline.initial_state)."""
     import os
 
     import numpy as np
@@ -55,7 +54,7 @@ def initial_state(model, scene, init_file, warnings):
     if not directory:
         if init_path:
             raise MocapError("an init file needs the sequence's calibration: import the sequence first")
-        return StateLayout(model).default_state(), 0, "rest pose (no sequence)", None
+        return StateLayout(model).default_state(), 0, "rest pose (no sequence)"
     seq = open_sequence(directory)
     if init_path and not os.path.isfile(init_path):
         raise MocapError(f"init file not found: {init_path}")
@@ -65,7 +64,6 @@ def initial_state(model, scene, init_file, warnings):
     obs = LazyObservations(seq, range(min(AUTOMATIC_FRAMES, seq.n_frames)))
     x, info = pipeline.initial_state(tracking, seq, obs, init_path, warnings)
     x = np.asarray(x, float)
-    posture = pipeline.neutral_posture(tracking, x) if info.get("method") == "file" else None
     if model is not tracking:
         x = fit.transfer_state(tracking, model, x)
     frame = info.get("frame")
@@ -74,7 +72,7 @@ def initial_state(model, scene, init_file, warnings):
         how = f"file {os.path.basename(info.get('path', ''))}, frame {frame}"
     else:
         how = f"{info.get('method', 'automatic')} (frame {frame}'s points)"
-    return x, frame, how, posture
+    return x, frame, how
 
 
 class MOCAP_OT_create_body(bpy.types.Operator):
@@ -105,16 +103,12 @@ class MOCAP_OT_create_body(bpy.types.Operator):
         warnings = []
         try:
             model = build.load_model(self.model)
-            x, frame, how, posture = initial_state(model, scene, self.init_file, warnings)
+            x, frame, how = initial_state(model, scene, self.init_file, warnings)
             arm = build.build_armature(model, x, scene=scene, level=model.level)
             build.build_body(arm, model, x, scene=scene)
             build.set_pose(arm, model, x)
             arm["mocap_init_state"] = [float(v) for v in x]
             arm["mocap_init_frame"] = frame
-            if posture is not None:  # what the tracker's and the fit's neutral prior pull towards
-                arm["mocap_neutral_posture"] = [float(v) for v in posture]
-            elif "mocap_neutral_posture" in arm:
-                del arm["mocap_neutral_posture"]
             if scene.mocap.sequence.directory:
                 scene.frame_set(build.scene_frame(frame))
             build.set_markers(scene, [], [])

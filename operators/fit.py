@@ -56,10 +56,8 @@ class MOCAP_OT_fit(bpy.types.Operator):
             wm.progress_begin(0.0, 1.0)
             try:
                 # as ./mocap track fits (body prior, pose anchor, informative frames)
-                posture = arm.get("mocap_neutral_posture")  # Create Body's, from an init file
                 options = pipeline.fit_options(pipeline.Options(fit_iterations=settings.iterations,
-                                                                smoothness=settings.smoothness), len(indices),
-                                               None if posture is None else tuple(float(v) for v in posture))
+                                                                smoothness=settings.smoothness), len(indices))
                 result = fit.fit_sequence(shape, obs, states, options,
                                           progress=lambda f, msg="": wm.progress_update(f))
             finally:

@@ -90,10 +90,8 @@ class TrackSession:
         settings = scene.mocap.track
         # the tracker of ./mocap track, with the panel's weights of the two observation types
         # (lambda_type of Eq. 13)
-        posture = self.arm.get("mocap_neutral_posture")  # Create Body's, from an init file
         options = pipeline.track_options({"lambda_points": settings.stereo_weight,
-                                          "lambda_rays": settings.silhouette_weight},
-                                         None if posture is None else tuple(float(v) for v in posture))
+                                          "lambda_rays": settings.silhouette_weight})
         # the earlier run's good frames before this range, in order: the prediction history
         # (§3.5) and the typical distance / inlier ratio the lost-frame test compares with, so
         # that a re-tracked sub-range continues exactly as the earlier run did

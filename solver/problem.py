@@ -147,10 +147,6 @@ class Options:
     # instead; tests/solver/test_collision.py)
     neutral_prior: float = 0.0
     neutral_joints: tuple = ("spine1", "spine2", "l_clavicle", "r_clavicle")
-    # ... towards these angles instead of 0: a pose (the first n_dof entries of a state, as a
-    # tuple; only neutral_joints' are read), e.g. the posture the user's initialisation
-    # gives (pipeline.neutral_posture: a subject who stoops keeps stooping).  None: 0
-    neutral_posture: tuple = None
     # self-penetration (collision.py): a hinge row per arm primitive whose centre is less than
     # collision_margin of its own skin radius outside the trunk's skin (and per leg primitive
     # less than half that outside the other leg's skin: collision.PAIRS), weighted by
@@ -456,8 +452,6 @@ class Problem:
         self._rotation_cols, self._neutral_cols = _free_tables(model, self.layout, self.free,
                                                                self.options.neutral_joints)
         self._neutral_state = self.free[self._neutral_cols]  # their state indices
-        posture = self.options.neutral_posture  # and their target values (None: 0)
-        self._neutral_target = None if posture is None else np.asarray(posture, float)[self._neutral_state]
         self._neutral_weight = 0.0
         self._collision_weight = 0.0
         self._collisions = _collisions(model, self.layout, self.options.collision_margin) \
@@ -705,12 +699,9 @@ class Problem:
             r, J = self._collision_rows[1:]
             if r.size:
                 terms.append((self._collision_weight, None, r, J))
-        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0 or neutral_posture
+        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0
             cols = self._neutral_cols
-            r = x[self._neutral_state]
-            if self._neutral_target is not None:
-                r = r - self._neutral_target
-            terms.append((self._neutral_weight, cols, r, None))
+            terms.append((self._neutral_weight, cols, x[self._neutral_state], None))
         for w, cols, r, J in terms:
             cost += 0.5 * w * float(r @ r)
             if not want:

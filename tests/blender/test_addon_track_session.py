@@ -382,27 +382,23 @@ def test_a_lost_frame_becomes_a_timeline_marker(blender, sequence, monkeypatch):
 
 def test_the_session_tracks_like_the_command_line(blender, sequence):
     """The operator's tracker is ./mocap track's (TrackOptions' own solver options: the
-    distance form, one coarse stage, 10 iterations, the subset first, no §3.7 weights, the
-    neutral prior towards the init file's posture, which Create Body keeps), with only the
-    panel's two observation-type weights (lambda_type of Eq. 13) taken from the scene; a
-    frame it tracks is the frame the command line's tracker gives from the same start."""
+    distance form, one coarse stage, 10 iterations, the subset first, no §3.7 weights), with
+    only the panel's two observation-type weights (lambda_type of Eq. 13) taken from the
+    scene; a frame it tracks is the frame the command line's tracker gives from the same
+    start."""
     import dataclasses
 
     from metaball_mocap import pipeline
     from metaball_mocap.capture import observations
     from metaball_mocap.operators.track import TrackSession
-    from metaball_mocap.solver import body, track
+    from metaball_mocap.solver import track
 
     bpy = blender
-    arm = _setup(bpy, sequence)
-    tracking = body.default_body("tracking")
-    posture = tuple(arm["mocap_neutral_posture"])  # the sequence's init.json
-    assert posture == pipeline.neutral_posture(tracking, np.array(arm["mocap_init_state"], float))
+    _setup(bpy, sequence)
     settings = bpy.context.scene.mocap.track
     settings.stereo_weight, settings.silhouette_weight = 0.75, 0.5
     session = TrackSession.start(bpy.context, 1, FRAMES)
-    want = dataclasses.replace(track.TrackOptions().solver, lambda_points=0.75, lambda_rays=0.5,
-                               neutral_posture=posture)
+    want = dataclasses.replace(track.TrackOptions().solver, lambda_points=0.75, lambda_rays=0.5)
     assert session.tracker.options.solver == want
     start = session.tracker.state.copy()
     got = session.step()

@@ -139,35 +139,3 @@ def test_priors_and_collisions_are_off_by_default(tracking_model, known, recover
     problem = Problem(tracking_model, make_observations(recovery_data), "pose", Options())
     problem.start(known)
     assert problem._neutral_weight == problem._collision_weight == 0.0
-
-
-def test_neutral_posture_keeps_a_stooped_subject_stooped(tracking_model, known, gradient_error):
-    """Options.neutral_posture: the prior pulls towards a given posture (the one the user's
-    initialisation gives, pipeline.run) instead of upright.  A subject stooping 20 deg at
-    the chest with a 23 deg twist between pelvis and chest, seen all round: towards 0 the
-    pelvis tilts and turns instead and the hips move (the fast capture's hips sat 30 mm
-    behind the truth so, README "Results", session 18); towards the posture the prior is
-    satisfied where the data are, and the solution is the truth's.  The prior's gradient
-    matches central differences of its cost."""
-    model = tracking_model
-    layout = StateLayout(model)
-    rng = np.random.default_rng(6)
-    truth = _with(model, known, {"spine2.rx": 0.35, "spine1.rz": 0.2, "spine2.rz": 0.2})
-    full = make_observations(synthetic.surface_points(model, truth, 3000, rng, noise=0.003))
-    spine = [layout.index(n) for n in ("spine2.rx", "spine1.rz", "spine2.rz")]
-    truth_joints = named_joint_positions(model, truth)
-    errors = {}
-    for label, posture in (("upright", None), ("posture", tuple(truth[:model.n_dof]))):
-        options = tracking_options(neutral_prior=0.03, neutral_posture=posture)
-        res = lm.solve(model, full, known, options=options)
-        err = np.linalg.norm(named_joint_positions(model, res.x) - truth_joints, axis=1)
-        errors[label] = (1e3 * err.max(), np.rad2deg(np.abs(res.x[spine] - truth[spine]).max()))
-    print("largest named-joint error (mm), spine angle error (deg):", errors)
-    assert errors["posture"][0] < 5.0 and errors["posture"][1] < 1.5
-    assert errors["upright"][0] > 3 * errors["posture"][0]
-    # gradient of the prior towards a posture (the data terms as in test_free_space)
-    options = tracking_options(neutral_prior=0.03, neutral_posture=tuple(truth[:model.n_dof]),
-                               lambda_collision=0.0)
-    problem = Problem(model, full, "pose", options)
-    problem.start(known)
-    assert gradient_error(problem, known, problem.evaluate(known).g) < 1e-5
