@@ -23,15 +23,19 @@ ARM = ("l_upper_arm", "l_lower_arm", "l_hand")
 OPTIONS = Options(free_space_rays=10000)
 
 
-def visible_points(model, x, n, rng, parts=None, camera=CAMERA, noise=0.0):
-    """Points on the skin that `camera` sees: no skin on the segment camera -> point (1 cm short)."""
-    X = synthetic.surface_points(model, x, 3 * n, rng, parts=parts, camera=camera)
+def seen_from(model, x, X, camera=CAMERA):
+    """Which of the points X `camera` sees: no skin on the segment camera -> point (1 cm short)."""
     D = X - camera
     L = np.linalg.norm(D, axis=1)
     t = np.linspace(0.0, 1.0, 60)[None, :, None]
     S = camera + t * (D * ((L - 0.01) / L)[:, None])[:, None, :]
-    f = field.field(model, x, S.reshape(-1, 3)).reshape(len(X), -1)
-    seen = X[f.max(axis=1) < 0.5][:n]
+    return field.field(model, x, S.reshape(-1, 3)).reshape(len(X), -1).max(axis=1) < 0.5
+
+
+def visible_points(model, x, n, rng, parts=None, camera=CAMERA, noise=0.0):
+    """Points on the skin that `camera` sees."""
+    X = synthetic.surface_points(model, x, 3 * n, rng, parts=parts, camera=camera)
+    seen = X[seen_from(model, x, X, camera)][:n]
     if noise > 0:
         seen = seen + rng.normal(0.0, noise, seen.shape)
     return seen
@@ -156,14 +160,7 @@ def test_a_part_does_not_hold_points_it_hides(tracking_model, known):
     rng = np.random.default_rng(3)
     everywhere = synthetic.surface_points(tracking_model, known, 3000, rng, parts=list(ARM))
     near = visible_points(tracking_model, known, 600, np.random.default_rng(4), parts=list(ARM))
-    seen = {tuple(p) for p in near}
-    D = everywhere - CAMERA
-    L = np.linalg.norm(D, axis=1)
-    t = np.linspace(0.0, 1.0, 60)[None, :, None]
-    S = CAMERA + t * (D * ((L - 0.01) / L)[:, None])[:, None, :]
-    f = field.field(tracking_model, known, S.reshape(-1, 3)).reshape(len(everywhere), -1)
-    far = np.array([p for p, hidden in zip(everywhere, f.max(axis=1) >= 0.5, strict=True)
-                    if hidden and tuple(p) not in seen])
+    far = everywhere[~seen_from(tracking_model, known, everywhere)]
     arm = [tracking_model.part_names.index(p) for p in ARM]
     counts = {}
     for own in (-1.0, OPTIONS.free_space_own):
