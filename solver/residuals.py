@@ -1072,7 +1072,6 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
             candidates = n_parts
         else:
             candidates = 1
-        best_L = L
         for k in range(candidates):
             bp = k if segment else assign[o]
             Lb = L
@@ -1092,7 +1091,7 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
             f = _part_field(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o, 0] + t * U[o, 0],
                             O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2], y)
             if f > best_f or not segment:
-                best_f, best_bp, best_t, best_L = f, bp, t, Lb
+                best_f, best_bp, best_t = f, bp, t
         if segment:
             assign[o] = best_bp
         if best_bp < 0 or best_f <= 0.5:
@@ -1138,7 +1137,9 @@ def free_space_pass(O, U, length, own, kind, geo, dofg, terms, idx, n_parts, rad
             geo_dist[o] = 0.0
             continue
         unit = 1.0 if mode == 1 else k_bp
-        r = unit * (best_L - te)  # the depth by which the part's skin lies in front of the point
+        if best_bp == own[o]:  # the own part's segment (shortened by own_margin more)
+            L -= own_margin
+        r = unit * (L - te)  # the depth by which the part's skin lies in front of the point
         if want:
             for c in range(idx[o_nact + best_bp]):  # dr/dS = unit * (df/dS) / (grad f . U)
                 work[oJ + c] *= unit / along
