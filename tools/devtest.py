@@ -61,4 +61,17 @@ def test_main(args):
     # with os._exit once pytest has reported
     runner = ("import os, sys, pytest; rc = int(pytest.main(['-q', 'tests/blender'])); "
               "sys.stdout.flush(); sys.stderr.flush(); os._exit(rc)")
-    return subprocess.run([str(python), "-c", runner], cwd=ROOT, env=_env("numba-bpy42")).returncode
+    return run_tier_once_more_if_it_crashes([str(python), "-c", runner], _env("numba-bpy42"))
+
+
+def run_tier_once_more_if_it_crashes(command, env):
+    """Run a pytest tier; if its process is killed by a signal inside Blender's C code (a test
+    failure exits with 1..5), run it once more, so only a crash that repeats fails.  Once in
+    ~30 CI runs bpy 4.2 segfaulted in the depsgraph update after `ed.undo` (test_addon_undo;
+    never in 3 local runs of the tier, 5 of that module); pytest's faulthandler prints where it died."""
+    rc = subprocess.run(command, cwd=ROOT, env=env).returncode
+    if rc < 0:
+        print(f"mocap test: the tier died from signal {-rc} (traceback above); running it once more",
+              file=sys.stderr)
+        rc = subprocess.run(command, cwd=ROOT, env=env).returncode
+    return rc
