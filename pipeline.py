@@ -48,7 +48,21 @@ class Options:
     init_file: str = ""  # "": SEQ/init.json when present, else automatic; "auto": automatic
     fit: bool = True  # the global fit after tracking
     fit_iterations: int = 20
-    fit_points: int = 1500  # points per frame used by the fit (subsampled)
+    # stereo points per frame the fit uses (a random subset; every silhouette ray is kept).
+    # Eq. 13's coefficient lambda / G, G = sqrt(sum |grad f|^2) / n, lets a type's weight
+    # grow with its count (as n^1.5): fewer points give the rays more say against the stereo
+    # depth, centimetres off in low-texture regions (one disparity pixel is 4.3 cm at 3.5 m
+    # for the bench's 0.4 m pair).  Fitted MPJPE against 1500, means over capture samples, per-sample
+    # difference and its standard error (session 19):
+    #   400: fast 43.13 -> 38.99 (-4.14, 0.28; 16 of 16 better), walk 18.77 -> 17.78 (-1.00,
+    #     0.19; 12 of 12), arms 12.25 -> 11.26 (2), ring 6.93 -> 4.77 and without masks
+    #     10.38 -> 6.70 (2 each), the demo (seeds 0-4) 27.43 -> 24.98 (5 of 5); with
+    #     background-subtraction masks instead of the true ones: walk 18.61 -> 18.49 (-0.12,
+    #     0.44; 6), fast 46.86 -> 43.34 (4 of 4); worst bone 2.1 % (the demo's 3.9 % either
+    #     way), no fit above its tracking
+    #   200: fast 38.86, walk 17.62, arms 11.51 (as 400, within the spread)
+    #   800: fast 40.67, walk 18.28, arms 11.48;  3000: fast 44.79, walk 19.37 (all worse)
+    fit_points: int = 400
     informative_frames: int = 40  # longer sequences estimate the body from that many frames
     # relative weight of velocity + acceleration terms in the fit (balanced at the start
     # against the data, so a fast motion gets proportionally less: solver/fit.py)

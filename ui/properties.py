@@ -3,6 +3,8 @@
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
+from ..pipeline import Options as PipelineOptions  # the fit's defaults are ./mocap track's
+
 
 class MOCAP_PG_sequence(bpy.types.PropertyGroup):
     directory: StringProperty(name="Sequence", subtype="DIR_PATH",
@@ -44,10 +46,11 @@ class MOCAP_PG_track(bpy.types.PropertyGroup):
 
 
 class MOCAP_PG_fit(bpy.types.PropertyGroup):
-    iterations: IntProperty(name="Iterations", default=20, min=1, max=200)
-    smoothness: FloatProperty(name="Smoothness", default=0.5, min=0.0, max=10.0,
+    iterations: IntProperty(name="Iterations", default=PipelineOptions.fit_iterations, min=1, max=200)
+    smoothness: FloatProperty(name="Smoothness", default=PipelineOptions.smoothness, min=0.0, max=10.0,
                               description="Relative weight of the velocity and acceleration terms")
-    points_per_frame: IntProperty(name="Points per Frame", default=1500, min=100)
+    points_per_frame: IntProperty(name="Points per Frame", default=PipelineOptions.fit_points, min=100,
+                                  description="Stereo points per frame the fit uses (every silhouette ray)")
     # status (set by mocap.fit)
     fitted: BoolProperty(name="Fitted", default=False)
     status: StringProperty(name="Status", default="")
