@@ -52,8 +52,8 @@ class Options:
     # Eq. 13's coefficient lambda / G, G = sqrt(sum |grad f|^2) / n, lets a type's weight
     # grow with its count (as n^1.5): fewer points give the rays more say against the stereo
     # depth, centimetres off in low-texture regions (one disparity pixel is 4.3 cm at 3.5 m
-    # for the bench's 0.4 m pair).  Fitted MPJPE against 1500, means over capture samples, per-sample
-    # difference and its standard error (session 19):
+    # for the bench's 0.4 m pair).  Fitted MPJPE against 1500, means over capture samples,
+    # per-sample difference and its standard error (session 19):
     #   400: fast 43.13 -> 38.99 (-4.14, 0.28; 16 of 16 better), walk 18.77 -> 17.78 (-1.00,
     #     0.19; 12 of 12), arms 12.25 -> 11.26 (2), ring 6.93 -> 4.77 and without masks
     #     10.38 -> 6.70 (2 each), the demo (seeds 0-4) 27.43 -> 24.98 (5 of 5); with

@@ -66,9 +66,10 @@ def test_main(args):
 
 def run_tier_once_more_if_it_crashes(command, env):
     """Run a pytest tier; if its process is killed by a signal inside Blender's C code (a test
-    failure exits with 1..5), run it once more, so only a crash that repeats fails.  Once in
-    ~30 CI runs bpy 4.2 segfaulted in the depsgraph update after `ed.undo` (test_addon_undo;
-    never in 3 local runs of the tier, 5 of that module); pytest's faulthandler prints where it died."""
+    failure exits with 1..5), run it once more, so only a crash that repeats fails.  bpy 4.2
+    segfaulted once on CI (stop 27) in the depsgraph update after `ed.undo` (test_addon_undo),
+    never in 3 local runs of the tier and 45 of that module; pytest's faulthandler prints
+    where it died."""
     rc = subprocess.run(command, cwd=ROOT, env=env).returncode
     if rc < 0:
         print(f"mocap test: the tier died from signal {-rc} (traceback above); running it once more",
