@@ -52,7 +52,8 @@ def test_two_closest_parts_against_every_distance(tracking_model, known):
 
 
 @pytest.mark.parametrize("residual", ["field", "distance"])
-def test_gradient_and_curvature_with_shared_points(tracking_model, known, perturbed, residual):
+def test_gradient_and_curvature_with_shared_points(tracking_model, known, perturbed, residual,
+                                                   gradient_error):
     """With the assignment and shares held, g is the cost's exact gradient and H its
     Gauss-Newton curvature (points shared between two parts enter both)."""
     model = tracking_model
@@ -71,15 +72,7 @@ def test_gradient_and_curvature_with_shared_points(tracking_model, known, pertur
     # the cost-only pass gives the full pass's cost bit for bit (what a trial step is judged by)
     assert problem.evaluate(x, want=False, segment=False).cost == ev.cost
     assert problem.trial_cost(x) == ev.cost
-    h = 1e-6
-    num = np.empty(problem.n_free)
-    for c, k in enumerate(problem.free):
-        xp, xm = x.copy(), x.copy()
-        xp[k] += h
-        xm[k] -= h
-        num[c] = (problem.evaluate(xp, want=False, segment=False).cost
-                  - problem.evaluate(xm, want=False, segment=False).cost) / (2 * h)
-    assert np.abs(num - ev.g).max() <= 1e-5 * np.abs(ev.g).max()
+    assert gradient_error(problem, x, ev.g) <= 1e-5
     # H: the Gauss-Newton curvature, symmetric positive semi-definite
     assert np.allclose(ev.H, ev.H.T)
     assert np.linalg.eigvalsh(ev.H).min() > -1e-9 * np.abs(ev.H).max()
