@@ -79,6 +79,12 @@ class Options:
     # in its distance form (residuals.field_distance: same skin, same slope there, linear in
     # the distance outside it)
     field_residual: str = "field"
+    # the skin is Eq. 7's blend of every primitive, but Eq. 15/16 sum the assigned part's
+    # primitives only, whose own skin lies inside the blend where parts meet (pelvis, hips,
+    # shoulders): with blend_field the other parts' field at the observation is added to
+    # the sum (a fixed offset in its row: residuals.rest_field), so that points on the
+    # true skin have zero residual
+    blend_field: bool = False
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13
     reject_distance: float = 0.06  # m: observations farther than this from every part are rejected
@@ -183,8 +189,11 @@ def fitting_options(**overrides):
     (the paper's f - 1/2 with §3.7 weights), fitted MPJPE over capture samples: walk 23.9 ->
     21.3 mm (12), fast 53.2 -> 50.3 (16), arms 19.8 -> 14.0 (2; the paper's terms made the
     fit worse than the tracking, 14.1, moving the shoulders 2-3 cm up and back), the ring
-    11.6 -> 6.9 (2)."""
-    kw = dict(SEQUENCE_TERMS, part_weighting=False)
+    11.6 -> 6.9 (2).  And blend_field (the skin's blended field in Eq. 15/16), session 20:
+    fast 38.99 -> 38.14 (-0.85, standard error 0.30; 13 of 16 better), walk 17.78 -> 17.66
+    (-0.12, 0.17), arms 11.26 -> 10.86 (README "Results"); in the tracking too it cost the
+    walk 3.4 mm (its tracking body's blend is not the subject's)."""
+    kw = dict(SEQUENCE_TERMS, part_weighting=False, blend_field=True)
     kw.update(overrides)
     return Options(**kw)
 
@@ -554,12 +563,12 @@ class Problem:
             if P["assign2"].size:  # Options.fuzzy_segmentation (never a speculative trial)
                 fuzzy_points_pass(*args, self.options.fuzzy_segmentation, P["assign2"], P["share"])
             else:
-                points_pass(*args, self._vis_p, judged)
+                points_pass(*args, self._vis_p, judged, self._blend)
         if self.obs.ray_origins.shape[0]:
             rays_pass(self.obs.ray_origins, self.obs.ray_directions, *common, segment, self.reject,
                       self.part_scale, want, self.mode, R["assign"], R["t"], R["resid"], R["weight"],
                       R["dist"], R["geo"], self._Hr, self._gr, sr,
-                      self._no_rows if rows_r is None else rows_r, self._vis_r)
+                      self._no_rows if rows_r is None else rows_r, self._vis_r, self._blend)
         if self._fs_O.shape[0] and rows_p is None:
             F = self._fs
             n_background = self._fs_O.shape[0] - self._fs_index.size
@@ -572,6 +581,11 @@ class Problem:
                             F["weight"], F["geo"], self._Hf, self._gf, sf, float(self.options.free_space_own))
         self._sf = sf
         return sp, sr
+
+    @property
+    def _blend(self):
+        """Options.blend_field where the residual is Eq. 15/16's (not the coarse distance)."""
+        return bool(self.options.blend_field) and self.mode != 1
 
     def _search_bound(self):
         """How far the points' segmentation needs exact distances: the rejection distance,

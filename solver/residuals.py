@@ -249,14 +249,18 @@ def twist_parts(t, nslots):
 
 @njit(cache=True, nogil=True)
 def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work, maxp,
-                    want_row, mode):
+                    want_row, mode, f0=0.0):
     """Residual r (Eq. 15/16) and |grad_X r| at X for part bp; with want_row 1 the compact
     row J (work[J0:J0 + nact]); with want_row 2 the same, except for the parts taken in twist
     form (twist_parts), whose work[J0:J0 + 6] receives Phi (J = Xi^T Phi).
 
     mode 1 (coarse stage, see lm.solve) replaces Eq. 15 by the radial distance to the part's
     closest primitive, a metric residual with a long reach; mode 2 is Eq. 15 in its distance
-    form (field_distance: r and the row scaled by dr/df)."""
+    form (field_distance: r and the row scaled by dr/df).
+
+    f0: the field of every other part at X (rest_field; Options.blend_field), added to the
+    part's own sum so that r is Eq. 7's blended field's; it is held fixed in the row (the
+    row differentiates the part's own primitives only)."""
     lo, hi = idx[bp], idx[bp + 1]
     o_prims = 2 * (n_parts + 1)
     o_slot = o_prims + n_prims
@@ -273,7 +277,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
     one = n_slots == 1  # then W is summed in registers (the same sums in the same order)
     for s in range(3 * n_slots):
         work[oW + s] = 0.0
-    f = 0.0
+    f = f0
     Ws0 = Ws1 = Ws2 = 0.0
     for q in range(hi - lo):
         i = idx[o_prims + lo + q]
@@ -434,12 +438,12 @@ def _coarse_distance(X0, X1, X2, lo, hi, geo, idx, o_prims, o_slot, work, maxp, 
 
 
 @njit(cache=True, nogil=True)
-def cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode):
+def cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode, f0=0.0):
     """The residual of observation_row alone (Eq. 15, or the coarse radial distance in mode
     1), computed in the same order (bit for bit the same r) without gradients or rows: what a
     trial evaluation (cost only) needs."""
     o_prims = 2 * (n_parts + 1)
-    f = 0.0
+    f = f0
     best = np.inf
     for q in range(idx[bp], idx[bp + 1]):
         i = idx[o_prims + q]
@@ -460,6 +464,49 @@ def cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode):
     if mode == 2:
         return field_distance(f)[0]
     return f - 0.5
+
+
+# rest_field: beyond REST_REACH lone-skin radii (reach_i = the largest radius times sqrt(d_T))
+# of its centre a primitive's exp(-2 d) is below 6e-6 (d >= (distance / largest radius)^2)
+REST_REACH = 4.16
+
+
+@njit(cache=True, nogil=True)
+def part_reaches(prim_reach, idx, n_parts):
+    """Per part, the largest reach of its primitives (rest_field's bound for whole parts)."""
+    o_prims = 2 * (n_parts + 1)
+    out = np.zeros(n_parts)
+    for k in range(n_parts):
+        for q in range(idx[k], idx[k + 1]):
+            out[k] = max(out[k], prim_reach[idx[o_prims + q]])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def rest_field(X0, X1, X2, bp, geo, idx, n_parts, sphere, prim_reach, part_reach):
+    """The field of Eq. 7 at X of every part but bp: what Eq. 15's sum over bp's primitives
+    leaves out of the skin's blend (Options.blend_field).  Primitives farther than REST_REACH
+    reaches (field < 6e-6) are skipped, whole parts too when their sphere is."""
+    o_prims = 2 * (n_parts + 1)
+    f = 0.0
+    for k in range(n_parts):
+        if k == bp:
+            continue
+        dx, dy, dz = X0 - sphere[k, 0], X1 - sphere[k, 1], X2 - sphere[k, 2]
+        t = sphere[k, 3] + (REST_REACH - 1.0) * part_reach[k]
+        if dx * dx + dy * dy + dz * dz >= t * t:
+            continue
+        for q in range(idx[k], idx[k + 1]):
+            i = idx[o_prims + q]
+            dx, dy, dz = X0 - geo[i, 9], X1 - geo[i, 10], X2 - geo[i, 11]
+            t = REST_REACH * prim_reach[i]
+            if dx * dx + dy * dy + dz * dz >= t * t:
+                continue
+            y0 = (geo[i, 0] * dx + geo[i, 3] * dy + geo[i, 6] * dz) / geo[i, 12]
+            y1 = (geo[i, 1] * dx + geo[i, 4] * dy + geo[i, 7] * dz) / geo[i, 13]
+            y2 = (geo[i, 2] * dx + geo[i, 5] * dy + geo[i, 8] * dz) / geo[i, 14]
+            f += math.exp(-2.0 * (y0 * y0 + y1 * y1 + y2 * y2))
+    return f
 
 
 @njit(cache=True, nogil=True)
@@ -563,7 +610,7 @@ def _trial_add(trial_stats, bp, r, part_scale, visible):
 @njit(cache=True, nogil=True)
 def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
                 segment, reject, search, part_scale, want, mode, assign, resid, weight, dist, geo_dist, H, g,
-                stats, rows, visible, trial_stats):
+                stats, rows, visible, trial_stats, blend=False):
     """One pass over stereo points: §3.6 segmentation (if `segment`, else use `assign`;
     points farther than reject are rejected, and their distance dist[o] is exact up to
     `search` >= reject, inf beyond),
@@ -576,7 +623,10 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     the pass also accumulates there the (count, sum rho) that a cost-only pass with the
     incoming `assign` would (the trial's judgement under the previous segmentation, bit for
     bit), while it segments anew and computes everything else at this state, ready for the
-    evaluation that follows if the step is accepted."""
+    evaluation that follows if the step is accepted.
+
+    blend (Options.blend_field; not in mode 1): each residual is of the blended field, the
+    point's part's own sum plus rest_field (held fixed in its row)."""
     n_prims = geo.shape[0]
     o_prims = 2 * (n_parts + 1)
     o_nact = o_prims + 2 * n_prims
@@ -589,6 +639,8 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
     # residuals without gradients; its distances to the skin (geo_dist) are not computed (NaN)
     cost_only = not segment and row_kind == 0
     speculative = segment and trial_stats.shape[0] == n_parts
+    part_reach = part_reaches(prim_reach, idx, n_parts) if blend else prim_reach[:0]
+    f0 = f0_old = 0.0
     for o in range(X.shape[0]):
         X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
         if cost_only:
@@ -598,7 +650,9 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
                 weight[o] = 0.0
                 geo_dist[o] = np.inf
                 continue
-            _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode), part_scale,
+            if blend:
+                f0 = rest_field(X0, X1, X2, bp, geo, idx, n_parts, sphere, prim_reach, part_reach)
+            _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode, f0), part_scale,
                          visible[o, bp] if use_visible else 1.0, resid, weight, geo_dist, stats)
             continue
         bp_old = assign[o]
@@ -607,8 +661,10 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
         pre = segment and bp_old >= 0
         r, gn = 0.0, 0.0
         if pre:
+            if blend:
+                f0_old = rest_field(X0, X1, X2, bp_old, geo, idx, n_parts, sphere, prim_reach, part_reach)
             r, gn = observation_row(X0, X1, X2, bp_old, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
-                                    work, maxp, row_kind, mode)
+                                    work, maxp, row_kind, mode, f0_old)
             bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, bp_old,
                                           X0, X1, X2, y, search, work, 4 * maxp)
         elif segment:
@@ -626,8 +682,8 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             bp = assign[o]
         if bp < 0:
             if speculative and bp_old >= 0:
-                _trial_add(trial_stats, bp_old, cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
-                           part_scale, visible[o, bp_old] if use_visible else 1.0)
+                r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, f0_old)
+                _trial_add(trial_stats, bp_old, r_old, part_scale, visible[o, bp_old] if use_visible else 1.0)
             assign[o] = -1
             resid[o] = 0.0
             weight[o] = 0.0
@@ -635,11 +691,13 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             continue
         assign[o] = bp
         if not (pre and bp == bp_old):
+            if blend:
+                f0 = rest_field(X0, X1, X2, bp, geo, idx, n_parts, sphere, prim_reach, part_reach)
             r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
-                                    work, maxp, row_kind, mode)
+                                    work, maxp, row_kind, mode, f0)
         if speculative and bp_old >= 0 and bp_old != bp:
-            _trial_add(trial_stats, bp_old, cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode),
-                       part_scale, visible[o, bp_old] if use_visible else 1.0)
+            r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, f0_old)
+            _trial_add(trial_stats, bp_old, r_old, part_scale, visible[o, bp_old] if use_visible else 1.0)
         nact = idx[o_nact + bp]
         vis = visible[o, bp] if use_visible else 1.0
         # H, g: rows buffered per part and added BLOCK at a time (_flush_rows); _add_row's
@@ -892,9 +950,10 @@ def _flush_rows(H, bufJ, bufWJ, bp, nact, k):
 @njit(cache=True, nogil=True)
 def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach, sphere,
               segment, reject, part_scale, want, mode, assign, tray, resid, weight, dist, geo_dist, H, g,
-              stats, rows, visible):
+              stats, rows, visible, blend=False):
     """As points_pass for silhouette rays (Eq. 16): X* = O + t* U is re-estimated at every
-    call (the field maximum along the ray, started from tray / the closest primitive)."""
+    call (the field maximum along the ray, started from tray / the closest primitive); with
+    `blend` the residual at X* is of the blended field (points_pass)."""
     n_prims = geo.shape[0]
     maxp = 1
     for bp in range(n_parts):
@@ -912,6 +971,8 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
     cost_only = not segment and row_kind == 0
     M = np.zeros((n_parts, 2, 6, 6) if row_kind == 2 else (0, 2, 6, 6))
     g6 = np.zeros((n_parts, 6) if row_kind == 2 else (0, 6))
+    part_reach = part_reaches(prim_reach, idx, n_parts) if blend else prim_reach[:0]
+    f0 = 0.0
     for o in range(O.shape[0]):
         if segment:
             bp, dd, t0 = ray_closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
@@ -936,12 +997,14 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
         t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
         tray[o] = t
         X0, X1, X2 = O[o, 0] + t * U[o, 0], O[o, 1] + t * U[o, 1], O[o, 2] + t * U[o, 2]
+        if blend:
+            f0 = rest_field(X0, X1, X2, bp, geo, idx, n_parts, sphere, prim_reach, part_reach)
         if cost_only:  # as points_pass: the residual alone, bit for bit observation_row's
-            _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode), part_scale,
+            _finish_cost(o, bp, cost_residual(X0, X1, X2, bp, geo, idx, n_parts, mode, f0), part_scale,
                          visible[o, bp] if use_visible else 1.0, resid, weight, geo_dist, stats)
             continue
         r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape, work,
-                                maxp, row_kind, mode)
+                                maxp, row_kind, mode, f0)
         twist = row_kind == 2 and idx[o_twist + bp] == 1
         wh, _rho = _finish(o, bp, r, gn, part_scale, want and not twist, store, work, oJ, idx[o_nact + bp],
                            resid, weight, geo_dist, H, g, stats, rows, visible[o, bp] if use_visible else 1.0)

@@ -3,6 +3,8 @@
 - `surface_points`: points on the model's skin (each body part's level set f_bp = 1/2,
   Eq. 15, keeping only points outside every other part), optionally only the side facing a
   camera, with Gaussian noise.
+- `blended_surface_points`: points on the skin of Eq. 7's blended field (every primitive's
+  sum = 1/2), as a renderer of the model shows it.
 - `outliers`: uniform points in a working volume (background, stereo blunders).
 - `silhouette_rays`: camera rays tangent to a body part's skin (Eq. 16 residual zero).
 """
@@ -12,8 +14,9 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import THRESHOLD, ray_closest_part, ray_field_maximum
+from .field import THRESHOLD, field, ray_closest_part, ray_field_maximum
 from .kinematics import frames
+from .skin import project
 from .state import StateLayout
 
 
@@ -111,6 +114,33 @@ def surface_points(model, x, n, rng, noise=0.0, parts=None, camera=None, return_
     if noise > 0:
         X = X + rng.normal(0.0, noise, X.shape)
     return (X, P) if return_parts else X
+
+
+def blended_surface_points(model, x, n, rng, noise=0.0, camera=None):
+    """`n` points on the skin f = 1/2 of the whole field (Eq. 7: every primitive's sum), the
+    surface a renderer of the model shows (synth/isosurface.py): surface_points projected
+    onto it (Newton steps, skin.project); only those facing `camera` (a 3-D centre) if
+    given; plus isotropic Gaussian `noise` (m).  Where parts meet this skin lies outside
+    each part's own (surface_points'), by centimetres at the hips."""
+    layout = StateLayout(model)
+    x = layout.check(x)
+    fr = frames(model, x, layout)
+    out, have = [], 0
+    for _ in range(20):
+        X = project(fr, surface_points(model, x, max(2 * (n - have), 256), rng, noise=0.01), iterations=30)
+        X = X[np.abs(field(model, x, X) - THRESHOLD) < 1e-6]
+        if camera is not None and X.shape[0]:
+            h = 1e-6  # -grad f points out of the skin
+            grad = np.stack([field(model, x, X + h * e) - field(model, x, X - h * e) for e in np.eye(3)], 1)
+            X = X[np.einsum("ij,ij->i", -grad, np.asarray(camera, float) - X) > 0.0]
+        out.append(X)
+        have += X.shape[0]
+        if have >= n:
+            break
+    X = np.concatenate(out)[:n]
+    if noise > 0:
+        X = X + rng.normal(0.0, noise, X.shape)
+    return X
 
 
 def outliers(n, rng, center, size=(2.0, 2.0, 2.2)):

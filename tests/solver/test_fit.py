@@ -6,7 +6,7 @@ import pytest
 
 from metaball_mocap.errors import SolverError
 from metaball_mocap.solver import body, fit, kinematics, lm, synthetic
-from metaball_mocap.solver.problem import make_observations
+from metaball_mocap.solver.problem import Options, make_observations
 from metaball_mocap.solver.state import StateLayout
 
 LIMBS = ("upper_arm_length", "lower_arm_length", "thigh_length", "shin_length")
@@ -39,8 +39,9 @@ def test_block_arrow_schur_solve_matches_a_dense_solve_with_frame_couplings():
 @pytest.fixture(scope="module")
 def sequence():
     """A person with skeleton lengths 4-6 % off the default model, 8 frames of arm and leg
-    motion seen by two cameras (5 mm noise); the start, as tracking gives it: the default
-    skeleton, each frame's pose fitted to its own data (from a noisy guess)."""
+    motion seen by two cameras (points on the blended skin, 5 mm noise); the start, as tracking
+    gives it: the default skeleton, each frame's pose fitted to its own data (from a noisy
+    guess; test_blend_field.py has the skeleton recovered from the true poses)."""
     model = body.default_body("shape")
     layout = StateLayout(model)
     rng = np.random.default_rng(0)
@@ -59,7 +60,7 @@ def sequence():
     observations = []
     for x in truth:
         cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-1.5, 1.5)]
-        P = np.concatenate([synthetic.surface_points(model, x, 900, rng, noise=0.005, camera=c)
+        P = np.concatenate([synthetic.blended_surface_points(model, x, 900, rng, noise=0.005, camera=c)
                             for c in cams])
         observations.append(make_observations(points=P))
     start = []
@@ -68,7 +69,8 @@ def sequence():
         s[sk] = layout.default_state()[sk]
         s[:layout.n_pose] += rng.normal(0, 0.02, layout.n_pose)
         start.append(np.clip(s, layout.lower, layout.upper))
-    start = [lm.solve(model, o, s, "pose").x for o, s in zip(observations, start, strict=True)]
+    start = [lm.solve(model, o, s, "pose", Options(blend_field=True)).x
+             for o, s in zip(observations, start, strict=True)]
     return model, layout, truth, observations, start
 
 

@@ -48,7 +48,8 @@ def make_sequence(lift=0.0, seed=0):
                      if name.split(".")[0][2:] in ("hip", "knee", "ankle")])
     for x in truth:
         cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-1.0, 1.0)]
-        P = np.concatenate([synthetic.surface_points(model, x, 350, rng, noise=0.01, camera=c) for c in cams])
+        P = np.concatenate([synthetic.blended_surface_points(model, x, 350, rng, noise=0.01, camera=c)
+                            for c in cams])
         observations.append(make_observations(points=P))
         s = x.copy()
         s[:3] += rng.normal(0, 0.015, 3)
@@ -86,8 +87,8 @@ def test_floor_contact_keeps_a_planted_foot_on_the_floor_and_still(planted):
     hs, ss = planted_errors(model, start, truth, ankle)
     print(f"start: height {1000 * hs:.1f} mm, sliding {1000 * ss:.1f} mm/frame; without floor "
           f"{1000 * h0:.1f}, {1000 * s0:.1f}; with floor {1000 * h1:.1f}, {1000 * s1:.1f}")
-    # measured (the fit's data terms of problem.fitting_options): height 3.5 -> 2.5 mm,
-    # sliding 9.5 -> 2.4 mm per frame (start 13.8 mm, 62 mm)
+    # measured (the fit's data terms of problem.fitting_options; points on the blended skin):
+    # height 1.2 -> 0.7 mm, sliding 10.7 -> 1.1 mm per frame (start 9.0 mm, 55 mm)
     assert s0 > 0.006                      # without the term the planted foot does slide
     assert s1 < min(s0 / 3, 0.003), (s0, s1)
     assert h1 < 0.8 * h0, (h0, h1)
