@@ -47,7 +47,13 @@ class Options:
     frames: str = ""  # "A:B" (B exclusive); empty: all
     init_file: str = ""  # "": SEQ/init.json when present, else automatic; "auto": automatic
     fit: bool = True  # the global fit after tracking
-    fit_iterations: int = 20
+    # LM iterations of the global fit.  Its blended-field rows (problem.fitting_options) leave
+    # out the neighbouring parts' motion and take more iterations: fitted MPJPE against 20,
+    # means over capture samples (per-sample difference, standard error; session 20):
+    #   30: fast 38.14 -> 36.90 (-1.24, 0.19; all 16 better), walk 17.66 -> 17.41 (-0.24, 0.08)
+    #   40: fast 36.35 (-1.79), walk 17.22 (-0.44), arms 10.86 (unchanged: converged before)
+    # (without the blend, session 19: 40 iterations walk -0.20, fast +0.48)
+    fit_iterations: int = 40
     # stereo points per frame the fit uses (a random subset; every silhouette ray is kept).
     # Eq. 13's coefficient lambda / G, G = sqrt(sum |grad f|^2) / n, lets a type's weight
     # grow with its count (as n^1.5): fewer points give the rays more say against the stereo

@@ -4,7 +4,8 @@
   frame from the model's own skin (5 mm noise, 10 % outliers), a walk at 25 frames/s,
   prediction on (both starts solved, on two threads: solver/parallel.py), and the same on
   one thread (target >= 100 frames/s);
-- fitting 100 frames with the detailed model (target <= 30 s), timed without tracemalloc
+- fitting 100 frames with the detailed model (target <= 30 s; the pipeline's iteration
+  count), timed without tracemalloc
   (which traces every numpy allocation and slowed this fit ~2.5x), with its CPU time
   (time.process_time) and the load average next to the wall time: the machine is shared;
 - fitting 1,000 frames, with the peak memory of 100 and 1,000 frames (tracemalloc) to show
@@ -129,7 +130,11 @@ def run(quick=False):
     out["tracking_frames_per_s"] = out["tracking"]["frames_per_s"]
     out["tracking_one_thread"] = tracking(20 if quick else 100, 4000, threads=1)
     fitting(3, 300, 1, trace=False)  # JIT and caches warm
-    out["fit_100"] = fitting(10 if quick else 100, 1500, 3 if quick else 20, trace=False)
+    from ..pipeline import Options
+
+    # the fit's own iteration count (./mocap track's, pipeline.Options.fit_iterations)
+    iterations = 3 if quick else Options().fit_iterations
+    out["fit_100"] = fitting(10 if quick else 100, 1500, iterations, trace=False)
     out["fit_100_frames_s"] = out["fit_100"]["seconds"]
     big = fitting(40 if quick else 1000, 500, 2)
     small = fitting(4 if quick else 100, 500, 2)
