@@ -81,3 +81,31 @@ def cost_gradient_error(problem, x, g, h=1e-6):
 def gradient_error():
     """The `cost_gradient_error` helper, as a fixture."""
     return cost_gradient_error
+
+
+def limb_motion_sequence(n_frames, seed=0):
+    """A person with skeleton lengths 4-6 % off the default detailed body and n_frames of arm
+    and leg motion: (model, layout, person state, true states, the rng that drew them, to
+    draw the observations on)."""
+    model = body.default_body("shape")
+    layout = StateLayout(model)
+    rng = np.random.default_rng(seed)
+    sk = layout.slices["skeleton"]
+    person = layout.default_state()
+    person[sk] *= 1 + rng.choice([-1, 1], sk.stop - sk.start) * rng.uniform(0.04, 0.06, sk.stop - sk.start)
+    truth = []
+    for f in range(n_frames):
+        x, t = person.copy(), 0.9 * f
+        for side, phase, sign in (("l", 0.0, -1), ("r", np.pi, 1)):
+            x[layout.index(f"{side}_hip.rx")] = 0.5 * np.sin(t + phase)
+            x[layout.index(f"{side}_knee.rx")] = 0.6 * (1 - np.cos(t + phase))
+            x[layout.index(f"{side}_shoulder.rx")] = 0.6 * np.sin(1.3 * t + phase)
+            x[layout.index(f"{side}_elbow.rz")] = sign * 0.8 * (1 + np.sin(1.1 * t))
+        truth.append(np.clip(x, layout.lower, layout.upper))
+    return model, layout, person, truth, rng
+
+
+@pytest.fixture(scope="session")
+def limb_sequence():
+    """The `limb_motion_sequence` helper, as a fixture."""
+    return limb_motion_sequence

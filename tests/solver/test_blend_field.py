@@ -4,7 +4,7 @@ assigned part's primitives alone, so that points on the true skin have zero resi
 import numpy as np
 import pytest
 
-from metaball_mocap.solver import body, fit, lm, synthetic
+from metaball_mocap.solver import fit, lm, synthetic
 from metaball_mocap.solver.kinematics import named_joint_positions
 from metaball_mocap.solver.problem import Options, fitting_options, make_observations
 from metaball_mocap.solver.residuals import Terms, pack_terms, part_reaches, rest_field, state_geometry
@@ -52,33 +52,21 @@ def test_points_on_the_blended_skin_are_fitted_without_bias(tracking_model, know
     assert errors[True].max() < 1.0
 
 
-def test_the_fit_recovers_the_skeleton_from_the_blended_skin():
+def test_the_fit_recovers_the_skeleton_from_the_blended_skin(limb_sequence):
     """The global fit (fit.fit_sequence, its default data terms: blend_field) on points of
     the blended skin seen all round, from the true poses with the default skeleton (limbs 4-6 %
     off): every limb within 3 % (the sequences' criterion, README) and the poses within 4 mm;
     the paper's per-part residual leaves the upper arm > 5 % off (each part's own skin lies
     inside the blend where the arm meets the chest)."""
-    model = body.default_body("shape")
-    layout = StateLayout(model)
-    rng = np.random.default_rng(0)
+    model, layout, person, truth, rng = limb_sequence(8)
     sk = layout.slices["skeleton"]
-    person = layout.default_state()
-    person[sk] *= 1 + rng.choice([-1, 1], sk.stop - sk.start) * rng.uniform(0.04, 0.06, sk.stop - sk.start)
-    truth, observations, start = [], [], []
-    for f in range(8):
-        x, t = person.copy(), 0.9 * f
-        for side, phase, sign in (("l", 0.0, -1), ("r", np.pi, 1)):
-            x[layout.index(f"{side}_hip.rx")] = 0.5 * np.sin(t + phase)
-            x[layout.index(f"{side}_knee.rx")] = 0.6 * (1 - np.cos(t + phase))
-            x[layout.index(f"{side}_shoulder.rx")] = 0.6 * np.sin(1.3 * t + phase)
-            x[layout.index(f"{side}_elbow.rz")] = sign * 0.8 * (1 + np.sin(1.1 * t))
-        x = np.clip(x, layout.lower, layout.upper)
+    observations, start = [], []
+    for x in truth:
         cams = [x[:3] + np.array([dx, dy, 0.2]) for dx in (-1.5, 1.5) for dy in (-3.5, 3.5)]
         P = np.concatenate([synthetic.blended_surface_points(model, x, 900, rng, noise=0.005, camera=c)
                             for c in cams])
         s = x.copy()
         s[sk] = layout.default_state()[sk]
-        truth.append(x)
         observations.append(make_observations(points=P))
         start.append(s)
 

@@ -37,26 +37,14 @@ def test_block_arrow_schur_solve_matches_a_dense_solve_with_frame_couplings():
 
 
 @pytest.fixture(scope="module")
-def sequence():
+def sequence(limb_sequence):
     """A person with skeleton lengths 4-6 % off the default model, 8 frames of arm and leg
-    motion seen by two cameras (points on the blended skin, 5 mm noise); the start, as tracking
-    gives it: the default skeleton, each frame's pose fitted to its own data (from a noisy
-    guess; test_blend_field.py has the skeleton recovered from the true poses)."""
-    model = body.default_body("shape")
-    layout = StateLayout(model)
-    rng = np.random.default_rng(0)
+    motion (conftest.limb_motion_sequence) seen by two cameras (points on the blended skin,
+    5 mm noise); the start, as tracking gives it: the default skeleton, each frame's pose
+    fitted to its own data (from a noisy guess; test_blend_field.py has the skeleton
+    recovered from the true poses)."""
+    model, layout, _person, truth, rng = limb_sequence(8)
     sk = layout.slices["skeleton"]
-    person = layout.default_state()
-    person[sk] *= 1 + rng.choice([-1, 1], sk.stop - sk.start) * rng.uniform(0.04, 0.06, sk.stop - sk.start)
-    truth = []
-    for f in range(8):
-        x, t = person.copy(), 0.9 * f
-        for side, phase, sign in (("l", 0.0, -1), ("r", np.pi, 1)):
-            x[layout.index(f"{side}_hip.rx")] = 0.5 * np.sin(t + phase)
-            x[layout.index(f"{side}_knee.rx")] = 0.6 * (1 - np.cos(t + phase))
-            x[layout.index(f"{side}_shoulder.rx")] = 0.6 * np.sin(1.3 * t + phase)
-            x[layout.index(f"{side}_elbow.rz")] = sign * 0.8 * (1 + np.sin(1.1 * t))
-        truth.append(np.clip(x, layout.lower, layout.upper))
     observations = []
     for x in truth:
         cams = [x[:3] + np.array([dx, -3.5, 0.2]) for dx in (-1.5, 1.5)]
