@@ -83,7 +83,9 @@ class Options:
     # primitives only, whose own skin lies inside the blend where parts meet (pelvis, hips,
     # shoulders): with blend_field the other parts' field at the observation is added to
     # the sum (a fixed offset in its row: residuals.rest_field), so that points on the
-    # true skin have zero residual
+    # true skin have zero residual.  On in the global fit (fitting_options), not in the
+    # tracker (its body is not the subject's); fuzzy_segmentation's points keep their
+    # parts' own sums
     blend_field: bool = False
     part_weighting: bool = True  # §3.7 dynamic weights
     type_normalisation: bool = True  # Eq. 13

@@ -121,7 +121,7 @@ def blended_surface_points(model, x, n, rng, noise=0.0, camera=None):
     surface a renderer of the model shows (synth/isosurface.py): surface_points projected
     onto it (Newton steps, skin.project); only those facing `camera` (a 3-D centre) if
     given; plus isotropic Gaussian `noise` (m).  Where parts meet this skin lies outside
-    each part's own (surface_points'), by centimetres at the hips."""
+    each part's own (surface_points'), by a centimetre or more at the hips."""
     layout = StateLayout(model)
     x = layout.check(x)
     fr = frames(model, x, layout)
