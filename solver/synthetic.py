@@ -14,9 +14,9 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import THRESHOLD, field, ray_closest_part, ray_field_maximum
+from .field import THRESHOLD, ray_closest_part, ray_field_maximum
 from .kinematics import frames
-from .skin import project
+from .skin import field_and_gradient, project
 from .state import StateLayout
 
 
@@ -128,11 +128,11 @@ def blended_surface_points(model, x, n, rng, noise=0.0, camera=None):
     out, have = [], 0
     for _ in range(20):
         X = project(fr, surface_points(model, x, max(2 * (n - have), 256), rng, noise=0.01), iterations=30)
-        X = X[np.abs(field(model, x, X) - THRESHOLD) < 1e-6]
-        if camera is not None and X.shape[0]:
-            h = 1e-6  # -grad f points out of the skin
-            grad = np.stack([field(model, x, X + h * e) - field(model, x, X - h * e) for e in np.eye(3)], 1)
-            X = X[np.einsum("ij,ij->i", -grad, np.asarray(camera, float) - X) > 0.0]
+        f, grad = field_and_gradient(fr, X)
+        on = np.abs(f - THRESHOLD) < 1e-6
+        if camera is not None:  # -grad f points out of the skin
+            on &= np.einsum("ij,ij->i", -grad, np.asarray(camera, float) - X) > 0.0
+        X = X[on]
         out.append(X)
         have += X.shape[0]
         if have >= n:
