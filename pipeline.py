@@ -52,8 +52,12 @@ class Options:
     # means over capture samples (per-sample difference, standard error; session 20):
     #   30: fast 38.14 -> 36.90 (-1.24, 0.19; all 16 better), walk 17.66 -> 17.41 (-0.24, 0.08)
     #   40: fast 36.35 (-1.79), walk 17.22 (-0.44), arms 10.86 (unchanged: converged before)
+    #   60 (session 21): fast 36.11 (-0.24 against 40, 0.08; 12 of 16 better), walk 17.07
+    #     (-0.16, 0.08), the demo (seeds 0-4) 22.34, the arms and the ring unchanged, with
+    #     background-subtraction masks walk 18.70, fast 41.43; fit time up to x1.5 (walk with
+    #     those masks 4.7 -> 6.7 s, the demo 4.7 s either way: converged before 40)
     # (without the blend, session 19: 40 iterations walk -0.20, fast +0.48)
-    fit_iterations: int = 40
+    fit_iterations: int = 60
     # stereo points per frame the fit uses (a random subset; every silhouette ray is kept).
     # Eq. 13's coefficient lambda / G, G = sqrt(sum |grad f|^2) / n, lets a type's weight
     # grow with its count (as n^1.5): fewer points give the rays more say against the stereo
