@@ -21,6 +21,10 @@ from .progress import TerminalProgress
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 DEMO_SEQUENCE = os.path.join(ROOT, "demo")
+# Options.second_pass on sequences of at least this many frames: fewer determine the body
+# too poorly to track with (on the demo's first 5 frames the second pass's data cost is
+# lower, its MPJPE 17.7 -> 22.1 mm)
+SECOND_PASS_FRAMES = 10
 REFINE_PASSES = 2  # model-refined silhouettes: masks from the prediction, then from the body fitted to them
 # The skeleton drawn in overlays: pairs of named joints.
 BONES = (
@@ -73,6 +77,20 @@ class Options:
     #   200: fast 38.86, walk 17.62, arms 11.51 (as 400, within the spread)
     #   800: fast 40.67, walk 18.28, arms 11.48;  3000: fast 44.79, walk 19.37 (all worse)
     fit_points: int = 400
+    # after the fit, the sequence tracked again with the fitted body (its skeleton and shape
+    # on the tracking model) and fitted again (§3.1's two steps once more), kept if it
+    # explains the data better (data_costs; on SECOND_PASS_FRAMES frames or more).  The
+    # tracking body's trunk does not reach the skin where the trunk's parts blend, and a
+    # hidden arm takes those points (the fast's, frames 15-21: README "Results", session 21);
+    # the fitted body leaves it fewer.  Fitted MPJPE over capture samples, one pass -> always
+    # the second -> the one chosen by its data cost (session 21):
+    #   fast 36.11 -> 33.29 (16; 12 better) -> CHOSEN_FAST, walk 17.19 -> 15.65 (8 of 8) ->
+    #   CHOSEN_WALK, the demo (seeds 0-4) 22.34 -> 26.00 (4 of 5 worse) -> 22.24, ring
+    #   without masks 6.80 -> 8.76 -> 6.80, arms 10.86 -> 10.64, ring 4.34 -> 4.16,
+    #   background-subtraction masks walk 18.46 -> 16.75 (4), fast 41.43 -> 39.01 (4); the
+    #   cost chose the better pass in CHOSEN_RIGHT.  With the blended field in the second
+    #   tracking too (problem.Options.blend_field): fast 33.96, walk 19.98 (8 of 8 worse)
+    second_pass: bool = True
     informative_frames: int = 40  # longer sequences estimate the body from that many frames
     # relative weight of velocity + acceleration terms in the fit (balanced at the start
     # against the data, so a fast motion gets proportionally less: solver/fit.py)
@@ -135,6 +153,11 @@ class Result:
     states: list  # full state per frame
     tracks: list  # solver.track.FrameTrack per frame
     fit: object = None  # solver.fit.FitResult or None
+    # with Options.second_pass: the first tracking and fit, and which pass `tracks` and `fit`
+    # are ({"kept": bool, "first_data_cost", "second_data_cost"}: run() says how it chooses)
+    first_tracks: list = None
+    first_fit: object = None
+    second_pass: dict = None
     initialisation: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
@@ -338,12 +361,13 @@ def run(sequence_dir, options=None, progress=None):
     t0 = time.perf_counter()
     seq = sequence.open(sequence_dir)
     frames = frame_range(o.frames, seq.n_frames)
-    stage = _stages(
-        progress,
-        {"capture": 0.45, "track": 0.25, "fit": 0.30}
-        if o.fit
-        else {"capture": 0.6, "track": 0.4, "fit": 0.0},
-    )
+    if not o.fit:
+        weights = {"capture": 0.6, "track": 0.4}
+    elif o.second_pass and len(frames) >= SECOND_PASS_FRAMES:
+        weights = {"capture": 0.35, "track": 0.15, "fit": 0.2, "track again": 0.1, "fit again": 0.2}
+    else:
+        weights = {"capture": 0.45, "track": 0.25, "fit": 0.30}
+    stage = _stages(progress, weights)
     params = capture_observations.params_for(seq)
     if o.capture:
         params = capture_observations.Params.from_dict({**dataclasses.asdict(params), **o.capture},
@@ -414,8 +438,46 @@ def run(sequence_dir, options=None, progress=None):
                                       progress=stage("fit"))
         result.model, result.states = shape_model, result.fit.states
         timings["fitting_s"] = time.perf_counter() - t2
+        if o.second_pass and len(frames) >= SECOND_PASS_FRAMES:
+            # §3.1 once more: the sequence tracked again with the fitted body (its skeleton and
+            # shape parameters on the tracking model) from the fitted initial frame, then fitted
+            # again from that tracking (Options.second_pass)
+            t3 = time.perf_counter()
+            start = fit.transfer_state(shape_model, tracking_model, result.states[at])
+            again = _track_sequence(tracking_model, list(zip(frames, observations, strict=True)), start, at,
+                                    stage("track again"), tracker_options)
+            again = bridge_held(again, StateLayout(tracking_model))
+            timings["second_tracking_ms_per_frame"] = 1000 * (time.perf_counter() - t3) / len(frames)
+            t4 = time.perf_counter()
+            states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in again]
+            second = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
+                                      progress=stage("fit again"))
+            timings["second_fitting_s"] = time.perf_counter() - t4
+            # kept if it explains the data better (the paper's choice by residual, §3.5, for a
+            # whole pass): both fits' data costs with the first's weights (data_costs)
+            costs = data_costs(shape_model, subsampled, result.fit.states, second.states)
+            result.second_pass = {"kept": costs[1] < costs[0], "first_data_cost": costs[0],
+                                  "second_data_cost": costs[1]}
+            result.first_fit, result.first_tracks = result.fit, result.tracks
+            if result.second_pass["kept"]:
+                result.fit, result.tracks, result.states = second, again, second.states
     timings["total_s"] = time.perf_counter() - t0
     return result
+
+
+def data_costs(model, observations, first, second):
+    """The global fit's data cost (problem.fitting_options) of two sets of per-frame states
+    of `model`, each frame's Eq. 13 coefficients and regulariser weights fixed at `first`:
+    the two fits judged by the same measure."""
+    from .solver.problem import Problem, fitting_options
+
+    options = fitting_options()
+    costs = np.zeros(2)
+    for obs, a, b in zip(observations, first, second, strict=True):
+        problem = Problem(model, obs, "pose", options)
+        problem.start(a)
+        costs += [problem.evaluate(a, want=False).cost, problem.evaluate(b, want=False).cost]
+    return float(costs[0]), float(costs[1])
 
 
 def fit_options(o, n_frames):
@@ -650,6 +712,8 @@ def report(result, seen=None):
             "cost": f.cost,
             "informative_frames": [int(result.frames[k]) for k in f.informative_frames],
         }
+        if result.second_pass is not None:
+            rep["fit"]["second_pass"] = result.second_pass
     return rep
 
 
