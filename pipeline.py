@@ -82,14 +82,15 @@ class Options:
     # explains the data better (data_costs; on SECOND_PASS_FRAMES frames or more).  The
     # tracking body's trunk does not reach the skin where the trunk's parts blend, and a
     # hidden arm takes those points (the fast's, frames 15-21: README "Results", session 21);
-    # the fitted body leaves it fewer.  Fitted MPJPE over capture samples, one pass -> always
-    # the second -> the one chosen by its data cost (session 21):
-    #   fast 36.11 -> 33.29 (16; 12 better) -> CHOSEN_FAST, walk 17.19 -> 15.65 (8 of 8) ->
-    #   CHOSEN_WALK, the demo (seeds 0-4) 22.34 -> 26.00 (4 of 5 worse) -> 22.24, ring
-    #   without masks 6.80 -> 8.76 -> 6.80, arms 10.86 -> 10.64, ring 4.34 -> 4.16,
-    #   background-subtraction masks walk 18.46 -> 16.75 (4), fast 41.43 -> 39.01 (4); the
-    #   cost chose the better pass in CHOSEN_RIGHT.  With the blended field in the second
-    #   tracking too (problem.Options.blend_field): fast 33.96, walk 19.98 (8 of 8 worse)
+    # the fitted body leaves it fewer.  Fitted MPJPE over capture samples, one pass -> the
+    # pass chosen by its data cost (per-sample difference, standard error; session 21):
+    #   fast 35.85 -> 32.72 (-3.13, 0.86; 8 of 12 better, none worse), walk 17.47 -> 15.59
+    #   (-1.88, 0.47; 6 of 6), the demo (seeds 0-4) 22.34 -> 22.24, ring without masks 6.80
+    #   -> 6.82 (2), arms 10.70 (1; kept the first).  Always the second instead: fast 36.11
+    #   -> 33.29 (16), walk 17.19 -> 15.65 (8), but the demo 26.00 (4 of 5 worse) and ring
+    #   without masks 8.76; the cost chose the better pass in 21 of 26 samples, the worse by
+    #   at most 0.35 mm.  With the blended field in the second tracking too
+    #   (problem.Options.blend_field): fast 33.96, walk 19.98 (8 of 8 worse)
     second_pass: bool = True
     informative_frames: int = 40  # longer sequences estimate the body from that many frames
     # relative weight of velocity + acceleration terms in the fit (balanced at the start
