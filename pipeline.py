@@ -362,9 +362,10 @@ def run(sequence_dir, options=None, progress=None):
     t0 = time.perf_counter()
     seq = sequence.open(sequence_dir)
     frames = frame_range(o.frames, seq.n_frames)
+    second_pass = o.fit and o.second_pass and len(frames) >= SECOND_PASS_FRAMES
     if not o.fit:
         weights = {"capture": 0.6, "track": 0.4}
-    elif o.second_pass and len(frames) >= SECOND_PASS_FRAMES:
+    elif second_pass:
         weights = {"capture": 0.35, "track": 0.15, "fit": 0.2, "track again": 0.1, "fit again": 0.2}
     else:
         weights = {"capture": 0.45, "track": 0.25, "fit": 0.30}
@@ -439,7 +440,7 @@ def run(sequence_dir, options=None, progress=None):
                                       progress=stage("fit"))
         result.model, result.states = shape_model, result.fit.states
         timings["fitting_s"] = time.perf_counter() - t2
-        if o.second_pass and len(frames) >= SECOND_PASS_FRAMES:
+        if second_pass:
             # §3.1 once more: the sequence tracked again with the fitted body (its skeleton and
             # shape parameters on the tracking model) from the fitted initial frame, then fitted
             # again from that tracking (Options.second_pass)
