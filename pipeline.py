@@ -84,12 +84,13 @@ class Options:
     # hidden arm takes those points (the fast's, frames 15-21: README "Results", session 21);
     # the fitted body leaves it fewer.  Fitted MPJPE over capture samples, one pass -> the
     # pass chosen by its data cost (per-sample difference, standard error; session 21):
-    #   fast 35.85 -> 32.72 (-3.13, 0.86; 8 of 12 better, none worse), walk 17.47 -> 15.59
-    #   (-1.88, 0.47; 6 of 6), the demo (seeds 0-4) 22.34 -> 22.24, ring without masks 6.80
-    #   -> 6.82 (2), arms 10.70 (1; kept the first).  Always the second instead: fast 36.11
-    #   -> 33.29 (16), walk 17.19 -> 15.65 (8), but the demo 26.00 (4 of 5 worse) and ring
-    #   without masks 8.76; the cost chose the better pass in 21 of 26 samples, the worse by
-    #   at most 0.35 mm.  With the blended field in the second tracking too
+    #   fast 36.11 -> 33.84 (-2.27, 0.78; 9 of 16 better, 2 worse), walk 17.07 -> 15.71
+    #   (-1.36, 0.36; 11 of 12 better), the demo (seeds 0-4) 22.34 -> 22.24, ring without
+    #   masks 6.80 -> 6.82 (2), arms 10.70 (1; kept the first).  Always the second instead:
+    #   fast 33.29, walk 15.71, but the demo 26.00 (4 of 5 worse) and ring without masks
+    #   8.76; the cost chose the better pass in 27 of 36 samples (where it chose the worse:
+    #   at most +1.98 mm against the other, fast sample 12; it missed fast sample 14's -11.5).
+    #   With the blended field in the second tracking too
     #   (problem.Options.blend_field): fast 33.96, walk 19.98 (8 of 8 worse)
     second_pass: bool = True
     informative_frames: int = 40  # longer sequences estimate the body from that many frames
