@@ -478,8 +478,8 @@ def data_costs(model, observations, first, second):
     costs = np.zeros(2)
     for obs, a, b in zip(observations, first, second, strict=True):
         problem = Problem(model, obs, "pose", options)
-        problem.start(a)
-        costs += [problem.evaluate(a, want=False).cost, problem.evaluate(b, want=False).cost]
+        problem.start(a)  # its pass at `a` is the one evaluate(a) takes (Problem.start)
+        costs += [problem.evaluate(a).cost, problem.evaluate(b, want=False).cost]
     return float(costs[0]), float(costs[1])
 
 
