@@ -18,6 +18,10 @@ worst-frame error, bone-length error of the fitted body, lost frames and stage t
 for tracking alone and after the fit.  seed_spread: the stereo sequences and the ring again
 with other capture samples (single runs depend strongly on the sample).
 
+Per run also the fit started at the truth (fit_from_truth: the true poses and body, the
+run's own observations and fit options): the floor of the fitted MPJPE, what the capture
+and the fit's terms allow with a perfect tracking.
+
 Automatic initialisation (no init.json, pipeline.automatic_state): on every sequence, from
 several start frames, the state it finds for the start frame is scored against the truth
 (mean error of the 12 limb joints, and the facing direction); a trial succeeds when the
@@ -286,6 +290,49 @@ def evaluate(folder, options=None, capture=None):
     return out, fitted
 
 
+def fit_from_truth(folder, result, options=None):
+    """The global fit started at the truth: every frame's true pose and the true body
+    (SEQ/ground_truth/), fitted to the observations of pipeline result `result` (the same
+    per-frame subsample the pipeline's fit draws) with the pipeline's fit options (`options`:
+    pipeline.Options fields).  The tracking can at best hand the fit the truth, so its MPJPE
+    is the floor of the fitted MPJPE: what the capture and the fit's terms allow (README
+    "Results", session 22).  {"mpjpe_mm", "seen_mpjpe_mm", "unseen_mpjpe_mm",
+    "start_mpjpe_mm" (the truth itself: 0), "per_joint_mm", "seconds"}."""
+    import dataclasses
+
+    from ..solver import fit
+
+    t = time.perf_counter()
+    o = pipeline.Options(**{k: v for k, v in (options or {}).items() if k != "capture"})
+    model = body.load_body(os.path.join(folder, "ground_truth", "body.json"))
+    data = np.load(os.path.join(folder, "ground_truth", "motion.npz"))
+    row = {int(i): k for k, i in enumerate(data["frames"])}
+    start = [np.asarray(data["states"][row[i]], float) for i in result.frames]
+    rng = np.random.default_rng(0)  # as pipeline.run draws the fit's points
+    observations = [pipeline._subsample(obs, o.fit_points, rng) for obs in result.observations]
+    fitted = fit.fit_sequence(model, observations, start, pipeline.fit_options(o, len(result.frames)))
+    seen = truth_seen(folder, result.rig)
+    truth = os.path.join(folder, "ground_truth", "joints3d.json")
+    scores = {}
+    for stage, states in (("start", start), ("fitted", fitted.states)):
+        scored = dataclasses.replace(result, model=model, states=states, fit=None)
+        with tempfile.TemporaryDirectory() as tmp:
+            paths = pipeline.write(scored, tmp, overlays=False)
+            scores[stage] = accuracy.compare_joints(paths["joints3d.json"], truth, seen=seen)
+    from ..solver.kinematics import named_joint_positions
+
+    joints, names = truth_joints(folder)
+    own = list(model.named_joint_names)
+    ip, it = [own.index(j) for j in accuracy.LIMB_JOINTS], [names.index(j) for j in accuracy.LIMB_JOINTS]
+    per_joint = np.mean([np.linalg.norm(named_joint_positions(model, x)[ip] - joints[i][it], axis=1)
+                         for i, x in zip(result.frames, fitted.states, strict=True)], axis=0)
+    s = scores["fitted"]
+    return {"mpjpe_mm": 1000 * s["mpjpe"], "seen_mpjpe_mm": _mm(s.get("mpjpe_seen")),
+            "unseen_mpjpe_mm": _mm(s.get("mpjpe_unseen")), "start_mpjpe_mm": 1000 * scores["start"]["mpjpe"],
+            "per_joint_mm": {j: round(1000 * float(e), 1) for j, e in zip(accuracy.LIMB_JOINTS, per_joint)},
+            "seconds": time.perf_counter() - t}
+
+
 def seed_spread(results, labels=("walk", "arms", "fast", "ring4_true_masks", "ring4", "ring4_hd")):
     """Fitted MPJPE of runs (RUNS labels) with the default sample (seed 0, from `results`)
     and with each of SPREAD_SEEDS: {label: {"seeds", "fitted_mm", "mean", "min", "max"}}."""
@@ -309,7 +356,10 @@ def run(quick=False):
     results, auto = {}, {}
     for label, name, options, bare in RUNS[:1] if quick else RUNS:
         folder = sequence(name, quick)
-        results[label], fitted = evaluate(without_masks(folder) if bare else folder, options)
+        used = without_masks(folder) if bare else folder
+        results[label], fitted = evaluate(used, options)
+        # the same observations fitted from the truth: the floor of the fitted MPJPE
+        results[label]["fit_from_truth"] = fit_from_truth(used, fitted, options)
         if label in ("walk", "arms", "fast"):  # the stereo sequences: automatic initialisation
             auto[label] = auto_init_trials(fitted, folder)
     results["summary"] = {
@@ -320,6 +370,8 @@ def run(quick=False):
             "seen_mpjpe_mm_fitted": r["fitted"]["seen_mpjpe_mm"],
             "seen_fraction": r["fitted"]["seen_fraction"],
             "lost_frames": r["fitted"]["lost_frames"],
+            # the fit started at the true poses and body (fit_from_truth): what the data allow
+            "mpjpe_mm_fit_from_truth": r["fit_from_truth"]["mpjpe_mm"],
         }
         for name, r in results.items()
     }

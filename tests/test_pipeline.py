@@ -96,6 +96,23 @@ def test_the_second_pass_is_kept_only_where_it_explains_the_data_better(demo_res
     assert fitted < tracked
 
 
+def test_the_fit_from_the_truth_is_the_floor_of_the_fitted_error(demo_result):
+    """bench.accuracy_bench.fit_from_truth: the global fit started at the true poses and body,
+    on the pipeline's own observations and fit options.  It starts at the truth and ends near
+    it (the demo's first 5 frames: 13.8 mm, the left wrist, which no camera sees in some of
+    them, 49 mm off), below what the pipeline reaches from its tracking (17.7 mm)."""
+    from metaball_mocap.bench import accuracy_bench
+
+    result, _out, paths = demo_result
+    reached = accuracy.compare_joints(paths["joints3d.json"], DEMO / "ground_truth" / "joints3d.json")
+    floor = accuracy_bench.fit_from_truth(str(DEMO), result, {"fit_iterations": 8})
+    assert floor["start_mpjpe_mm"] < 0.01           # the truth itself (joints3d.json rounds to 10 um)
+    assert 5.0 < floor["mpjpe_mm"] < 1000 * reached["mpjpe"], (floor, reached["mpjpe"])
+    assert floor["seen_mpjpe_mm"] < floor["unseen_mpjpe_mm"]
+    assert set(floor["per_joint_mm"]) == set(accuracy.LIMB_JOINTS)
+    assert floor["per_joint_mm"]["l_wrist"] == max(floor["per_joint_mm"].values())
+
+
 def test_frames_outside_the_sequence_are_an_error():
     with pytest.raises(InputError, match="outside the sequence"):
         pipeline.run(DEMO, pipeline.Options(frames="0:100000"))
