@@ -327,10 +327,10 @@ def fit_from_truth(folder, result, options=None):
     per_joint = np.mean([np.linalg.norm(named_joint_positions(model, x)[ip] - joints[i][it], axis=1)
                          for i, x in zip(result.frames, fitted.states, strict=True)], axis=0)
     s = scores["fitted"]
+    by_joint = dict(zip(accuracy.LIMB_JOINTS, np.round(1000 * per_joint, 1).tolist(), strict=True))
     return {"mpjpe_mm": 1000 * s["mpjpe"], "seen_mpjpe_mm": _mm(s.get("mpjpe_seen")),
             "unseen_mpjpe_mm": _mm(s.get("mpjpe_unseen")), "start_mpjpe_mm": 1000 * scores["start"]["mpjpe"],
-            "per_joint_mm": {j: round(1000 * float(e), 1) for j, e in zip(accuracy.LIMB_JOINTS, per_joint)},
-            "seconds": time.perf_counter() - t}
+            "per_joint_mm": by_joint, "seconds": time.perf_counter() - t}
 
 
 def seed_spread(results, labels=("walk", "arms", "fast", "ring4_true_masks", "ring4", "ring4_hd")):
