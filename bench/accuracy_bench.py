@@ -301,9 +301,10 @@ def fit_from_truth(folder, result, options=None):
     import dataclasses
 
     from ..solver import fit
+    from ..solver.kinematics import named_joint_positions
 
     t = time.perf_counter()
-    o = pipeline.Options(**{k: v for k, v in (options or {}).items() if k != "capture"})
+    o = pipeline.Options(**(options or {}))
     model = body.load_body(os.path.join(folder, "ground_truth", "body.json"))
     data = np.load(os.path.join(folder, "ground_truth", "motion.npz"))
     row = {int(i): k for k, i in enumerate(data["frames"])}
@@ -319,8 +320,6 @@ def fit_from_truth(folder, result, options=None):
         with tempfile.TemporaryDirectory() as tmp:
             paths = pipeline.write(scored, tmp, overlays=False)
             scores[stage] = accuracy.compare_joints(paths["joints3d.json"], truth, seen=seen)
-    from ..solver.kinematics import named_joint_positions
-
     joints, names = truth_joints(folder)
     own = list(model.named_joint_names)
     ip, it = [own.index(j) for j in accuracy.LIMB_JOINTS], [names.index(j) for j in accuracy.LIMB_JOINTS]
