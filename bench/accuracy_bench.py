@@ -260,10 +260,7 @@ def evaluate(folder, options=None, capture=None):
     out = {}
     seen = truth_seen(folder, fitted.rig)
     for stage, result in (("tracking", tracked), ("fitted", fitted)):
-        with tempfile.TemporaryDirectory() as tmp:
-            paths = pipeline.write(result, tmp, overlays=False)
-            truth = os.path.join(folder, "ground_truth", "joints3d.json")
-            scores = accuracy.compare_joints(paths["joints3d.json"], truth, seen=seen)
+        scores = joint_scores(result, folder, seen)
         bones = bone_errors(result, os.path.join(folder, "ground_truth", "body.json"))
         out[stage] = {
             "mpjpe_mm": 1000 * scores["mpjpe"],
@@ -290,6 +287,15 @@ def evaluate(folder, options=None, capture=None):
     return out, fitted
 
 
+def joint_scores(result, folder, seen):
+    """accuracy.compare_joints of pipeline result `result`'s joints3d.json against the
+    sequence's ground truth (`seen`: truth_seen)."""
+    truth = os.path.join(folder, "ground_truth", "joints3d.json")
+    with tempfile.TemporaryDirectory() as tmp:
+        return accuracy.compare_joints(pipeline.write(result, tmp, overlays=False)["joints3d.json"], truth,
+                                       seen=seen)
+
+
 def fit_from_truth(folder, result, options=None):
     """The global fit started at the truth: every frame's true pose and the true body
     (SEQ/ground_truth/), fitted to the observations of pipeline result `result` (the same
@@ -312,23 +318,20 @@ def fit_from_truth(folder, result, options=None):
     rng = np.random.default_rng(0)  # as pipeline.run draws the fit's points
     observations = [pipeline._subsample(obs, o.fit_points, rng) for obs in result.observations]
     fitted = fit.fit_sequence(model, observations, start, pipeline.fit_options(o, len(result.frames)))
-    seen = truth_seen(folder, result.rig)
-    truth = os.path.join(folder, "ground_truth", "joints3d.json")
-    scores = {}
-    for stage, states in (("start", start), ("fitted", fitted.states)):
-        scored = dataclasses.replace(result, model=model, states=states, fit=None)
-        with tempfile.TemporaryDirectory() as tmp:
-            paths = pipeline.write(scored, tmp, overlays=False)
-            scores[stage] = accuracy.compare_joints(paths["joints3d.json"], truth, seen=seen)
+    s = joint_scores(dataclasses.replace(result, model=model, states=fitted.states, fit=None), folder,
+                     truth_seen(folder, result.rig))
     joints, names = truth_joints(folder)
     own = list(model.named_joint_names)
     ip, it = [own.index(j) for j in accuracy.LIMB_JOINTS], [names.index(j) for j in accuracy.LIMB_JOINTS]
-    per_joint = np.mean([np.linalg.norm(named_joint_positions(model, x)[ip] - joints[i][it], axis=1)
-                         for i, x in zip(result.frames, fitted.states, strict=True)], axis=0)
-    s = scores["fitted"]
-    by_joint = dict(zip(accuracy.LIMB_JOINTS, np.round(1000 * per_joint, 1).tolist(), strict=True))
+
+    def errors(states):  # [frames, limb joints], metres
+        return np.array([np.linalg.norm(named_joint_positions(model, x)[ip] - joints[i][it], axis=1)
+                         for i, x in zip(result.frames, states, strict=True)])
+
+    by_joint = dict(zip(accuracy.LIMB_JOINTS, np.round(1000 * errors(fitted.states).mean(axis=0), 1).tolist(),
+                        strict=True))
     return {"mpjpe_mm": 1000 * s["mpjpe"], "seen_mpjpe_mm": _mm(s.get("mpjpe_seen")),
-            "unseen_mpjpe_mm": _mm(s.get("mpjpe_unseen")), "start_mpjpe_mm": 1000 * scores["start"]["mpjpe"],
+            "unseen_mpjpe_mm": _mm(s.get("mpjpe_unseen")), "start_mpjpe_mm": 1000 * errors(start).mean(),
             "per_joint_mm": by_joint, "seconds": time.perf_counter() - t}
 
 

@@ -106,7 +106,7 @@ def test_the_fit_from_the_truth_is_the_floor_of_the_fitted_error(demo_result):
     result, _out, paths = demo_result
     reached = accuracy.compare_joints(paths["joints3d.json"], DEMO / "ground_truth" / "joints3d.json")
     floor = accuracy_bench.fit_from_truth(str(DEMO), result, {"fit_iterations": 8})
-    assert floor["start_mpjpe_mm"] < 0.01           # the truth itself (joints3d.json rounds to 10 um)
+    assert floor["start_mpjpe_mm"] < 0.01           # the truth itself
     assert 5.0 < floor["mpjpe_mm"] < 1000 * reached["mpjpe"], (floor, reached["mpjpe"])
     assert floor["seen_mpjpe_mm"] < floor["unseen_mpjpe_mm"]
     assert set(floor["per_joint_mm"]) == set(accuracy.LIMB_JOINTS)
