@@ -241,6 +241,15 @@ def point_viewpoints(obs, rig):
     return V
 
 
+def fit_observations(observations, n):
+    """The global fit's observations (Options.fit_points): each frame's stereo points
+    subsampled to at most `n` by one seeded draw over the frames in order, so every caller
+    (run, the Blender fit operator, bench.accuracy_bench.fit_from_truth) fits the same
+    points; every silhouette ray is kept."""
+    rng = np.random.default_rng(0)
+    return [_subsample(obs, n, rng) for obs in observations]
+
+
 def _subsample(observations, n, rng):
     if observations.points.shape[0] <= n:
         return observations
@@ -435,8 +444,7 @@ def run(sequence_dir, options=None, progress=None):
         t2 = time.perf_counter()
         shape_model = body.default_body("shape")
         states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in tracks]
-        rng = np.random.default_rng(0)
-        subsampled = [_subsample(obs, o.fit_points, rng) for obs in observations]
+        subsampled = fit_observations(observations, o.fit_points)
         result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
                                       progress=stage("fit"))
         result.model, result.states = shape_model, result.fit.states

@@ -315,8 +315,7 @@ def fit_from_truth(folder, result, options=None):
     data = np.load(os.path.join(folder, "ground_truth", "motion.npz"))
     row = {int(i): k for k, i in enumerate(data["frames"])}
     start = [np.asarray(data["states"][row[i]], float) for i in result.frames]
-    rng = np.random.default_rng(0)  # as pipeline.run draws the fit's points
-    observations = [pipeline._subsample(obs, o.fit_points, rng) for obs in result.observations]
+    observations = pipeline.fit_observations(result.observations, o.fit_points)  # the pipeline's own
     fitted = fit.fit_sequence(model, observations, start, pipeline.fit_options(o, len(result.frames)))
     s = joint_scores(dataclasses.replace(result, model=model, states=fitted.states, fit=None), folder,
                      truth_seen(folder, result.rig))

@@ -48,10 +48,9 @@ class MOCAP_OT_fit(bpy.types.Operator):
             source = body.default_body(level)
             shape = body.default_body("shape")
             states = [x if source is shape else fit.transfer_state(source, shape, x) for x in S]
-            rng = np.random.default_rng(0)
             frame_obs = (observations.frame_observations(seq, i) for i in indices)
-            n = settings.points_per_frame
-            obs = [pipeline._subsample(pipeline.solver_observations(f, seq.rig), n, rng) for f in frame_obs]
+            obs = pipeline.fit_observations((pipeline.solver_observations(f, seq.rig) for f in frame_obs),
+                                            settings.points_per_frame)
             wm = context.window_manager
             wm.progress_begin(0.0, 1.0)
             try:
