@@ -3,7 +3,8 @@
 - tracking frames/s, solver only: the simple (54-primitive) model, ~4,000 stereo points per
   frame from the model's own skin (5 mm noise, 10 % outliers), a walk at 25 frames/s,
   prediction on (both starts solved, on two threads: solver/parallel.py), and the same on
-  one thread (target >= 100 frames/s);
+  one thread (target >= 100 frames/s), with the tracked named joints' error against the
+  walk's (mpjpe_mm);
 - fitting 100 frames with the detailed model (target <= 30 s; the pipeline's iteration
   count), timed without tracemalloc
   (which traces every numpy allocation and slowed this fit ~2.5x), with its CPU time
@@ -75,6 +76,9 @@ def tracking(n_frames, n_points, threads=None):
         "frames_per_s": n_frames / seconds,
         "ms_per_frame_median": 1000 * float(np.median([r.seconds for r in results])),
         "lost": sum(r.status == track.LOST for r in results),
+        # what the speed buys: the tracked named joints against the walk's own (a faster
+        # schedule must not trade this away; 1.6 mm with session 23's code)
+        "mpjpe_mm": 1000 * _mpjpe(model, [r.state for r in results], truth),
     }
 
 
