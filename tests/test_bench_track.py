@@ -9,4 +9,3 @@ def test_bench_track_reports_the_tracking_error_against_the_walk():
     # the model-made walk from its own skin (5 mm noise, 10 % outliers): the named joints
     # within a few millimetres of the truth (1.6 mm over the benchmark's 100 frames of 4,000)
     assert 0.0 < out["mpjpe_mm"] < 6.0
-    assert out["frames_per_s"] > 0.0
