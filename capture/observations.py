@@ -46,8 +46,9 @@ class Params:
     # per-sample difference (standard error): walk 15.71 -> 14.73 (-0.98, 0.45; 12), over the
     # seen joints 9.95 -> 9.03 (all 12 better), fast 33.84 -> 33.93 (+0.09, 1.14; 16), the
     # demo 22.24 -> 22.71 (+0.47, 0.80; 5 seeds: seen joints 12.01 -> 11.07, all better, its
-    # hidden arm +17 mm), arms 10.86 -> 10.80, ring 4.16 -> 4.12 (2 each); the tracking
-    # better on all of them (ring 11.6 -> 8.0, walk 23.1 -> 21.3, fast 41.1 -> 39.9)
+    # hidden arm +17 mm), arms 10.86 -> 10.80, ring 4.16 -> 4.12, without masks 6.82 -> 7.29
+    # (2 each); the tracking better on all of them (ring 11.6 -> 8.0, without masks 15.7 ->
+    # 11.0, walk 23.1 -> 21.3, fast 41.1 -> 39.9)
     rays_per_camera: int = 400
     background_rays_per_camera: int = 300  # rays through background pixels next to the silhouette
     background_band: list = (3, 150)   # pixels: [min, max] distance of those pixels from the mask
