@@ -99,8 +99,8 @@ def test_the_second_pass_is_kept_only_where_it_explains_the_data_better(demo_res
 def test_the_fit_from_the_truth_is_the_floor_of_the_fitted_error(demo_result):
     """bench.accuracy_bench.fit_from_truth: the global fit started at the true poses and body,
     on the pipeline's own observations and fit options.  It starts at the truth and ends near
-    it (the demo's first 5 frames: 13.8 mm, the left wrist, which no camera sees in some of
-    them, 49 mm off), below what the pipeline reaches from its tracking (17.7 mm)."""
+    it (the demo's first 5 frames: 15.5 mm, the left wrist, which no camera sees in some of
+    them, 65 mm off), below what the pipeline reaches from its tracking (17.9 mm)."""
     from metaball_mocap.bench import accuracy_bench
 
     result, _out, paths = demo_result
