@@ -34,8 +34,8 @@ def ensure_bpy42():
     if not python.exists() or not stamp.exists() or stamp.read_text().strip() != want:
         print(f"mocap test: setting up {VENV42} (Blender 4.2 LTS as a Python module) ...", file=sys.stderr)
         subprocess.run([sys.executable, "-m", "venv", str(VENV42)], check=True)
-        subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r",
-                        str(REQUIREMENTS42)], check=True)
+        subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--no-cache-dir",
+                        "--disable-pip-version-check", "-r", str(REQUIREMENTS42)], check=True)
         stamp.write_text(want)
     # the repo root is importable as `metaball_mocap`, as in .venv (./mocap links it)
     site = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
