@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from ..errors import InputError
-from . import visibility, weights
+from . import grouped, visibility, weights
 from .field import SQRT_D_SKIN, part_distances
 from .kinematics import frames
 from .residuals import (
@@ -28,6 +28,8 @@ from .residuals import (
     state_geometry,
 )
 from .state import StateLayout
+
+GROUPED = True  # grouped.grouped_points_pass where it applies (False: points_pass everywhere)
 
 BACKGROUND_RAY_LENGTH = 50.0  # m: a background ray is free space this far from its camera
 TWISTS = ("l_shoulder.rx", "r_shoulder.rx", "l_hip.rz", "r_hip.rz")
@@ -415,6 +417,7 @@ class Problem:
         self.layout = _layout(model)
         self.free = _selection(self.layout, free)
         self.terms, self._terms, self._idx = _terms(model, self.layout, self.free)
+        self._grouped_terms = grouped.applies_to_terms(self._terms)
         self.coef_points = 1.0
         self.coef_rays = 1.0
         self.part_scale = np.zeros(model.n_parts)
@@ -564,6 +567,9 @@ class Problem:
                     self._gp, sp, self._no_rows if rows_p is None else rows_p)
             if P["assign2"].size:  # Options.fuzzy_segmentation (never a speculative trial)
                 fuzzy_points_pass(*args, self.options.fuzzy_segmentation, P["assign2"], P["share"])
+            elif GROUPED and grouped.applies(self._grouped_terms, seg_p, want_p, rows_p is not None,
+                                             self.mode, self._vis_p, self._blend):
+                grouped.grouped_points_pass(*args[:14], *args[15:18], args[19], *args[20:28], judged)
             else:
                 points_pass(*args, self._vis_p, judged, self._blend)
         if self.obs.ray_origins.shape[0]:

@@ -491,3 +491,56 @@ def test_segmentation_with_the_rows_y_equals_the_plain_search(tracking_model, kn
             assert reused == plain
         n_same += plain[0] == first
     assert n_same > 50
+
+
+@pytest.mark.parametrize("mode", [0, 2])
+def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_data, perturbed, mode,
+                                                monkeypatch):
+    """grouped.grouped_points_pass (the points evaluated part by part) gives points_pass's
+    residuals, weights, segmentation, distances and cost bit for bit, and its normal
+    equations to rounding -- in a plain pass and in a speculative trial whose step moves
+    points to other parts."""
+    from metaball_mocap.solver import grouped
+    from metaball_mocap.solver import problem as problem_module
+
+    model = tracking_model
+    layout = StateLayout(model)
+    O, U = synthetic.silhouette_rays(model, known, "l_thigh", [0.5, -3.0, 0.5], 10, spread=0.6)
+    obs = make_observations(recovery_data, O, U)
+    x = perturbed(model, known, np.random.default_rng(9), 3.0, 0.01)
+    y = x.copy()
+    y[layout.index("l_shoulder.rz")] += 0.3
+    y[layout.index("r_knee.rx")] -= 0.4
+    y[layout.index("pelvis.tx")] += 0.01
+    calls = []
+    real = grouped.grouped_points_pass
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(grouped, "grouped_points_pass", counted)
+    out = {}
+    for on in (False, True):
+        monkeypatch.setattr(problem_module, "GROUPED", on)
+        p = Problem(model, obs, "pose", Options())
+        p.mode = mode
+        p.start(x)
+        a = p.evaluate(x)
+        parts_x = a.point_part.copy()
+        trial = p.trial_cost(y, speculate=True)
+        b = p.evaluate(y)
+        out[on] = (a, trial, b, parts_x)
+    assert len(calls) >= 2  # the grouped pass ran at x and in the speculative trial at y
+    (a0, t0, b0, _), (a1, t1, b1, s1) = out[False], out[True]
+    assert t0 == t1
+    assert ((b1.point_part != s1) & (s1 >= 0)).sum() > 20  # points that changed part at y
+    for e0, e1 in ((a0, a1), (b0, b1)):
+        assert e0.cost == e1.cost
+        for k in ("point_part", "point_residual"):
+            np.testing.assert_array_equal(getattr(e0, k), getattr(e1, k))
+        for k in ("point_weight", "point_skin_distance"):
+            np.testing.assert_array_equal(e0.stats[k], e1.stats[k])
+        scale = np.abs(e0.H).max()
+        np.testing.assert_allclose(e1.H, e0.H, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(e1.g, e0.g, rtol=0, atol=1e-13 * np.abs(e0.g).max())

@@ -1,0 +1,385 @@
+"""The points pass of a tracking step, part by part (residuals.points_pass's common case).
+
+A tracking solve spends most of its time in points passes over every stereo point (README,
+session 23), and nearly every point keeps its body part from one pass to the next.  So the
+points that had a part are evaluated part by part: for each primitive of the part, one loop
+over the part's points (Eq. 6 and 7 for a whole column of points, which the compiler keeps in
+registers and pipelines), instead of one short loop over a point's primitives per point.
+
+The numbers are points_pass's: every point's field, residual (Eq. 15), gradient W and
+radial distances are computed by the same arithmetic in the same order, so the residuals,
+weights, segmentation (§3.6) and stats[:, :2] (count, sum rho; and a speculative trial's)
+are bit for bit the same; only the order in which rows are summed into H, g and stats[:, 2]
+differs (rounding).  Points that change part or had none go through points_pass's own
+per-point code.
+
+It applies when the pass segments, wants the normal equations in twist form (no stored rows),
+evaluates Eq. 15 as f - 1/2 or in its distance form (mode 0 or 2, not the coarse distance),
+without visibility weights or the blended field, and every column is a DoF or skeleton
+parameter of D_ini (pose or skeleton, no primitive terms): `applies`.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .field import SQRT_D_SKIN, closest_part_grouped
+from .residuals import (
+    BLOCK,
+    D_CUTOFF,
+    MAX_SLOTS,
+    PRISMATIC,
+    REVOLUTE,
+    SKEL_DOF,
+    _flush_rows,
+    _pass_finish,
+    _pass_scratch,
+    _trial_add,
+    _twist_add,
+    cost_residual,
+    field_distance,
+    observation_row,
+    robust,
+)
+
+
+def applies_to_terms(terms):
+    """Whether every column of a terms table is one grouped_points_pass computes (see the
+    module doc): a DoF or a skeleton parameter of D_ini."""
+    return bool(np.all(terms[:, 0] <= SKEL_DOF))
+
+
+def applies(terms_apply, segment, want, rows_stored, mode, visible, blend):
+    """Whether grouped_points_pass computes this pass (see the module doc); terms_apply:
+    applies_to_terms of the pass's terms."""
+    return (terms_apply and segment and want and not rows_stored and mode in (0, 2) and visible.shape[0] == 0
+            and not blend)
+
+
+@njit(cache=True, nogil=True)
+def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
+                        sphere, reject, search, part_scale, mode, assign, resid, weight, dist, geo_dist, H, g,
+                        stats, trial_stats):
+    """residuals.points_pass(X, ..., segment=True, reject, search, part_scale, want=True, mode,
+    assign, resid, weight, dist, geo_dist, H, g, stats, rows=none, visible=none, trial_stats)
+    where `applies`; trial_stats with n_parts rows makes it a speculative trial's pass."""
+    n = X.shape[0]
+    n_prims = geo.shape[0]
+    o_prims = 2 * (n_parts + 1)
+    o_slot = o_prims + n_prims
+    o_nact = o_slot + n_prims
+    o_twist = o_nact + 2 * n_parts
+    part_prims = idx[o_prims:o_prims + n_prims]
+    speculative = trial_stats.shape[0] == n_parts
+    maxp, oJ, work, y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
+    # the points that had a part, grouped by it (in point order within a part)
+    start = np.zeros(n_parts + 1, np.int64)
+    for o in range(n):
+        if assign[o] >= 0:
+            start[assign[o] + 1] += 1
+    for bp in range(n_parts):
+        start[bp + 1] += start[bp]
+    m = start[n_parts]
+    order = np.empty(m, np.int64)
+    fill = start[:n_parts].copy()
+    for o in range(n):
+        bp = assign[o]
+        if bp >= 0:
+            order[fill[bp]] = o
+            fill[bp] += 1
+    max_slots = 1
+    for bp in range(n_parts):
+        max_slots = max(max_slots, idx[o_nact + n_parts + bp])
+    P = np.empty((3, m))  # the grouped points
+    f = np.zeros(m)  # Eq. 7: each point's field of its part
+    Wslot = np.zeros((3 * max_slots, m))  # sum e_i G_i per bone of the part
+    own = np.full(m, search)  # radial distance to the part's skin (closest_part_grouped's)
+    for j in range(m):
+        o = order[j]
+        P[0, j], P[1, j], P[2, j] = X[o, 0], X[o, 1], X[o, 2]
+    most = 0
+    for bp in range(n_parts):
+        most = max(most, start[bp + 1] - start[bp])
+    D, E, G = np.empty(most), np.empty(most), np.empty((3, most))
+    for bp in range(n_parts):
+        _part_field(bp, start[bp], start[bp + 1], P, geo, idx, o_prims, o_slot, idx[o_nact + n_parts + bp], f,
+                    Wslot, own, D, E, G)
+    # §3.6 at this state: the part is kept unless another is closer (or none is within reject)
+    new_part = np.empty(n, np.int64)
+    slot_of = np.full(n, -1, np.int64)  # the point's column in the grouped arrays
+    for j in range(m):
+        slot_of[order[j]] = j
+    for o in range(n):
+        j = slot_of[o]
+        if j >= 0:
+            bp, dd = _closest_given_own(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
+                                        own[j], X[o, 0], X[o, 1], X[o, 2], y, search)
+        else:
+            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, -1,
+                                          X[o, 0], X[o, 1], X[o, 2], y, search)
+        dist[o] = dd
+        new_part[o] = -1 if dd > reject else bp
+    # residuals, weights and stats in point order (bit for bit points_pass's); rows of the
+    # points that changed part at once, the kept points' after, part by part
+    kept = np.zeros((4, m))  # the kept points' r, gradient weight, curvature weight, dr/df
+    for o in range(n):
+        bp_old = assign[o]
+        bp = new_part[o]
+        j = slot_of[o]
+        X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
+        if bp < 0:
+            if speculative and bp_old >= 0:
+                r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, 0.0)
+                _trial_add(trial_stats, bp_old, r_old, part_scale, 1.0)
+            assign[o] = -1
+            resid[o] = 0.0
+            weight[o] = 0.0
+            geo_dist[o] = np.inf
+            continue
+        assign[o] = bp
+        if bp == bp_old:
+            r, kf, gn = _residual(f[j], Wslot, j, idx[o_nact + n_parts + bp], mode)
+        else:
+            r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
+                                    work, maxp, row_kind, mode, 0.0)
+            if speculative and bp_old >= 0:
+                r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, 0.0)
+                _trial_add(trial_stats, bp_old, r_old, part_scale, 1.0)
+        rho, wt, wh = robust(r, part_scale[bp])
+        resid[o] = r
+        weight[o] = wt
+        geo_dist[o] = abs(r) / gn if gn > 0.0 else np.inf
+        stats[bp, 0] += 1.0
+        stats[bp, 1] += rho
+        if speculative and bp == bp_old:
+            trial_stats[bp, 0] += 1.0
+            trial_stats[bp, 1] += rho
+        if bp == bp_old:  # its row is added below, with its part's
+            kept[0, j], kept[1, j], kept[2, j], kept[3, j] = r, wt, wh, kf
+            continue
+        nact = idx[o_nact + bp]
+        if idx[o_twist + bp] == 1:
+            _twist_add(M, g6, bp, work, oJ, wh, wt, r)
+        else:
+            k = count[bp]
+            s = 0.0
+            for a in range(nact):
+                ja = work[oJ + a]
+                s += ja * ja
+                g[bp, a] += wt * ja * r
+                bufJ[bp, a, k] = ja
+                bufWJ[bp, a, k] = wh * ja
+            stats[bp, 2] += wt * s
+            count[bp] = k + 1
+            if k + 1 == BLOCK:
+                _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
+                count[bp] = 0
+    # the kept points' rows, part by part
+    for bp in range(n_parts):
+        j0, j1 = start[bp], start[bp + 1]
+        if idx[o_twist + bp] == 1:
+            _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, geo, idx, o_prims, M, g6)
+        else:
+            _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, terms, dofg, idx, n_parts, o_nact, H, g,
+                      stats, bufJ, bufWJ, count, work, oJ)
+    _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # no zero-division branches: the loops vectorise
+def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G):
+    """Eq. 6-7 of part bp's primitives at the grouped points j0..j1: f, W per bone slot (as
+    observation_row sums them: primitive by primitive, from 0) and the radial distance to the
+    part's closest lone skin (closest_part_grouped's, min over the primitives).  D, E, G:
+    scratch of j1 - j0 entries (3 rows for G).  Per primitive, three loops: Eq. 6 and the
+    gradients (vectorised), the exponentials, the sums (vectorised)."""
+    nj = j1 - j0
+    for q in range(idx[bp], idx[bp + 1]):
+        i = idx[o_prims + q]
+        s = 3 * idx[o_slot + i] if n_slots > 1 else 0
+        R0, R1, R2 = geo[i, 0], geo[i, 1], geo[i, 2]
+        R3, R4, R5 = geo[i, 3], geo[i, 4], geo[i, 5]
+        R6, R7, R8 = geo[i, 6], geo[i, 7], geo[i, 8]
+        c0, c1, c2 = geo[i, 9], geo[i, 10], geo[i, 11]
+        l0, l1, l2 = geo[i, 12], geo[i, 13], geo[i, 14]
+        Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
+        ownj = own[j0:j1]
+        G0, G1, G2 = G[0], G[1], G[2]
+        for j in range(nj):
+            dx, dy, dz = Px[j] - c0, Py[j] - c1, Pz[j] - c2
+            y0 = (R0 * dx + R3 * dy + R6 * dz) / l0  # R^T (X - c) / L   (Eq. 6)
+            y1 = (R1 * dx + R4 * dy + R7 * dz) / l1
+            y2 = (R2 * dx + R5 * dy + R8 * dz) / l2
+            g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
+            d = y0 * y0 + y1 * y1 + y2 * y2
+            D[j] = d
+            G0[j] = R0 * g0 + R1 * g1 + R2 * g2  # G_i = grad_X d_i
+            G1[j] = R3 * g0 + R4 * g1 + R5 * g2
+            G2[j] = R6 * g0 + R7 * g1 + R8 * g2
+            rd = math.sqrt(dx * dx + dy * dy + dz * dz) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+            ownj[j] = rd if rd < ownj[j] else ownj[j]
+        for j in range(nj):
+            E[j] = math.exp(-2.0 * D[j]) if D[j] < D_CUTOFF else 0.0  # Eq. 7
+        fj = f[j0:j1]
+        w0, w1, w2 = Wslot[s, j0:j1], Wslot[s + 1, j0:j1], Wslot[s + 2, j0:j1]
+        for j in range(nj):
+            ei = E[j]
+            fj[j] += ei
+            w0[j] += ei * G0[j]
+            w1[j] += ei * G1[j]
+            w2[j] += ei * G2[j]
+
+
+@njit(cache=True, nogil=True)
+def _closest_given_own(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, own, X0, X1, X2, y,
+                       bound):
+    """closest_part_grouped(..., first, X, y, bound) given `own`, the radial distance to part
+    first's closest primitive: the other parts are visited as there."""
+    best = bound
+    part = -1
+    if own < best:
+        best = own
+        part = first
+    for bp in range(sphere.shape[0]):
+        if bp == first:
+            continue
+        dx, dy, dz = X0 - sphere[bp, 0], X1 - sphere[bp, 1], X2 - sphere[bp, 2]
+        t = best + sphere[bp, 3]
+        if t <= 0.0 or dx * dx + dy * dy + dz * dz >= t * t:
+            continue
+        for q in range(part_ptr[bp], part_ptr[bp + 1]):
+            i = part_prims[q]
+            dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+            n2 = dx * dx + dy * dy + dz * dz
+            t = best + prim_reach[i]
+            if t <= 0.0 or n2 >= t * t:
+                continue
+            y[0] = (Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz) / lw[i, 0]
+            y[1] = (Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz) / lw[i, 1]
+            y[2] = (Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz) / lw[i, 2]
+            d = y[0] * y[0] + y[1] * y[1] + y[2] * y[2]
+            rd = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+            if rd < best:
+                best = rd
+                part = bp
+    if part < 0:
+        return -1, np.inf
+    return part, best
+
+
+@njit(cache=True, nogil=True)
+def _residual(f, Wslot, j, n_slots, mode):
+    """Eq. 15 (mode 0) or its distance form (mode 2) of field f, dr/df and |grad_X r|, as
+    observation_row computes them."""
+    if mode == 2:
+        r, kf = field_distance(f)
+    else:
+        r, kf = f - 0.5, 1.0
+    W0 = W1 = W2 = 0.0
+    for s in range(n_slots):
+        W0 += Wslot[3 * s, j]
+        W1 += Wslot[3 * s + 1, j]
+        W2 += Wslot[3 * s + 2, j]
+    return r, kf, 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)
+
+
+@njit(cache=True, nogil=True)
+def _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, geo, idx, o_prims, M, g6):
+    """The kept points of a twist-form part: M[bp] += sum wh Phi Phi^T (and wt), g6 += sum wt
+    r Phi, Phi = 2 kf ((X - c_0) x W, W) (observation_row, want_row 2)."""
+    i0 = idx[o_prims + idx[bp]]
+    a0, a1, a2 = geo[i0, 9], geo[i0, 10], geo[i0, 11]
+    H0 = np.zeros(21)
+    H1 = np.zeros(21)
+    G = np.zeros(6)
+    ph = np.empty(6)
+    for j in range(j0, j1):
+        if new_part[order[j]] != bp:
+            continue
+        kf = kept[3, j]
+        W0, W1, W2 = Wslot[0, j], Wslot[1, j], Wslot[2, j]
+        R0, R1, R2 = P[0, j] - a0, P[1, j] - a1, P[2, j] - a2
+        k2 = 2.0 * kf
+        ph[0] = k2 * (R1 * W2 - R2 * W1)
+        ph[1] = k2 * (R2 * W0 - R0 * W2)
+        ph[2] = k2 * (R0 * W1 - R1 * W0)
+        ph[3] = k2 * W0
+        ph[4] = k2 * W1
+        ph[5] = k2 * W2
+        wh, wt, wr = kept[2, j], kept[1, j], kept[1, j] * kept[0, j]
+        t = 0
+        for a in range(6):
+            pa = ph[a]
+            G[a] += wr * pa
+            ha = wh * pa
+            ta = wt * pa
+            for b in range(a, 6):
+                H0[t] += ha * ph[b]
+                H1[t] += ta * ph[b]
+                t += 1
+    t = 0
+    for a in range(6):
+        g6[bp, a] += G[a]
+        for b in range(a, 6):
+            M[bp, 0, a, b] += H0[t]
+            M[bp, 1, a, b] += H1[t]
+            t += 1
+
+
+@njit(cache=True, nogil=True)
+def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, terms, dofg, idx, n_parts, o_nact, H, g, stats,
+              bufJ, bufWJ, count, work, oJ):
+    """The kept points of a part in compact-row form: observation_row's DoF terms (revolute,
+    prismatic, skeleton in D_ini) from W per bone slot, added BLOCK rows at a time."""
+    nact = idx[o_nact + bp]
+    n_slots = idx[o_nact + n_parts + bp]
+    Wm = np.empty(3)
+    for j in range(j0, j1):
+        if new_part[order[j]] != bp:
+            continue
+        kf = kept[3, j]
+        X0, X1, X2 = P[0, j], P[1, j], P[2, j]
+        for c in range(nact):
+            work[oJ + c] = 0.0
+        last_mask = -1
+        C0 = C1 = C2 = 0.0
+        for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
+            kind = terms[t, 0]
+            k = terms[t, 2]
+            mask = terms[t, 3]
+            if mask != last_mask:  # W summed over the bones this parameter moves
+                Wm[0] = Wm[1] = Wm[2] = 0.0
+                for s in range(n_slots):
+                    if (mask >> s) & 1:
+                        Wm[0] += Wslot[3 * s, j]
+                        Wm[1] += Wslot[3 * s + 1, j]
+                        Wm[2] += Wslot[3 * s + 2, j]
+                C0 = X1 * Wm[2] - X2 * Wm[1]  # X x W
+                C1 = X2 * Wm[0] - X0 * Wm[2]
+                C2 = X0 * Wm[1] - X1 * Wm[0]
+                last_mask = mask
+            if kind == REVOLUTE:
+                val = 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
+                             - dofg[k, 9] * Wm[0] - dofg[k, 10] * Wm[1] - dofg[k, 11] * Wm[2])
+            elif kind == PRISMATIC:
+                val = 2.0 * (dofg[k, 0] * Wm[0] + dofg[k, 1] * Wm[1] + dofg[k, 2] * Wm[2])
+            else:  # skeleton parameter in D_ini (Eq. 3)
+                val = 2.0 * (dofg[k, 6] * Wm[0] + dofg[k, 7] * Wm[1] + dofg[k, 8] * Wm[2])
+            work[oJ + terms[t, 1]] += val
+        r, wt, wh = kept[0, j], kept[1, j], kept[2, j]
+        cnt = count[bp]
+        s2 = 0.0
+        for a in range(nact):
+            ja = work[oJ + a] * kf
+            s2 += ja * ja
+            g[bp, a] += wt * ja * r
+            bufJ[bp, a, cnt] = ja
+            bufWJ[bp, a, cnt] = wh * ja
+        stats[bp, 2] += wt * s2
+        count[bp] = cnt + 1
+        if cnt + 1 == BLOCK:
+            _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
+            count[bp] = 0
+
+
+assert MAX_SLOTS <= 63  # the terms' slot masks are int64 bit sets
