@@ -32,6 +32,7 @@ from .residuals import (
     PRISMATIC,
     REVOLUTE,
     SKEL_DOF,
+    SQRT_D_COARSE,
     _flush_rows,
     _pass_finish,
     _pass_scratch,
@@ -53,8 +54,7 @@ def applies_to_terms(terms):
 def applies(terms_apply, segment, want, rows_stored, mode, visible, blend):
     """Whether grouped_points_pass computes this pass (see the module doc); terms_apply:
     applies_to_terms of the pass's terms."""
-    return (terms_apply and segment and want and not rows_stored and mode in (0, 2) and visible.shape[0] == 0
-            and not blend)
+    return terms_apply and segment and want and not rows_stored and visible.shape[0] == 0 and not blend
 
 
 @njit(cache=True, nogil=True)
@@ -92,8 +92,9 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     for bp in range(n_parts):
         max_slots = max(max_slots, idx[o_nact + n_parts + bp])
     P = np.empty((3, m))  # the grouped points
-    f = np.zeros(m)  # Eq. 7: each point's field of its part
-    Wslot = np.zeros((3 * max_slots, m))  # sum e_i G_i per bone of the part
+    # Eq. 7: each point's field of its part (mode 1: the coarse radial distance)
+    f = np.full(m, np.inf) if mode == 1 else np.zeros(m)
+    Wslot = np.zeros((3 * max_slots, m))  # sum e_i G_i per bone of the part (mode 1: grad r / -2)
     own = np.full(m, search)  # radial distance to the part's skin (closest_part_grouped's)
     for j in range(m):
         o = order[j]
@@ -102,9 +103,13 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     for bp in range(n_parts):
         most = max(most, start[bp + 1] - start[bp])
     D, E, G = np.empty(most), np.empty(most), np.empty((3, most))
+    B = np.zeros((9, most) if mode == 1 else (9, 0))
     for bp in range(n_parts):
-        _part_field(bp, start[bp], start[bp + 1], P, geo, idx, o_prims, o_slot, idx[o_nact + n_parts + bp], f,
-                    Wslot, own, D, E, G)
+        j0, j1, n_slots = start[bp], start[bp + 1], idx[o_nact + n_parts + bp]
+        if mode == 1:
+            _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, B)
+        else:
+            _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G)
     # §3.6 at this state: the part is kept unless another is closer (or none is within reject)
     new_part = np.empty(n, np.int64)
     slot_of = np.full(n, -1, np.int64)  # the point's column in the grouped arrays
@@ -230,6 +235,52 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
             w2[j] += ei * G2[j]
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, own, B):
+    """The coarse residual (mode 1, residuals._coarse_distance) of part bp at the grouped
+    points j0..j1: r = the radial distance to the closest primitive's lone skin (the first
+    closest, primitive by primitive), W from that primitive (grad_X r = -2 W), and `own` as
+    _part_field.  B: scratch [9, j1 - j0] (the closest primitive's d, |X - c|, X - c, G, slot)."""
+    nj = j1 - j0
+    for q in range(idx[bp], idx[bp + 1]):
+        i = idx[o_prims + q]
+        slot = float(idx[o_slot + i]) if n_slots > 1 else 0.0
+        R0, R1, R2 = geo[i, 0], geo[i, 1], geo[i, 2]
+        R3, R4, R5 = geo[i, 3], geo[i, 4], geo[i, 5]
+        R6, R7, R8 = geo[i, 6], geo[i, 7], geo[i, 8]
+        c0, c1, c2 = geo[i, 9], geo[i, 10], geo[i, 11]
+        l0, l1, l2 = geo[i, 12], geo[i, 13], geo[i, 14]
+        Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
+        ownj, rj = own[j0:j1], r[j0:j1]
+        for j in range(nj):
+            dx, dy, dz = Px[j] - c0, Py[j] - c1, Pz[j] - c2
+            y0 = (R0 * dx + R3 * dy + R6 * dz) / l0  # R^T (X - c) / L   (Eq. 6)
+            y1 = (R1 * dx + R4 * dy + R7 * dz) / l1
+            y2 = (R2 * dx + R5 * dy + R8 * dz) / l2
+            d = y0 * y0 + y1 * y1 + y2 * y2
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
+            rd = n * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))  # segmentation's (field.py)
+            ownj[j] = rd if rd < ownj[j] else ownj[j]
+            rd = n * (1.0 - SQRT_D_COARSE / math.sqrt(max(d, 1e-300)))  # the residual's (the same level)
+            if rd < rj[j]:
+                g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
+                rj[j] = rd
+                B[0, j], B[1, j], B[2, j], B[3, j], B[4, j] = d, n, dx, dy, dz
+                B[5, j] = R0 * g0 + R1 * g1 + R2 * g2  # G_i = grad_X d_i
+                B[6, j] = R3 * g0 + R4 * g1 + R5 * g2
+                B[7, j] = R6 * g0 + R7 * g1 + R8 * g2
+                B[8, j] = slot
+    for j in range(nj):
+        d = max(B[0, j], 1e-300)
+        n = max(B[1, j], 1e-300)
+        a = (1.0 - SQRT_D_COARSE / math.sqrt(d)) / n
+        b = 0.5 * n * SQRT_D_COARSE * d ** -1.5
+        s = 3 * int(B[8, j])
+        Wslot[s, j0 + j] = -0.5 * (a * B[2, j] + b * B[5, j])
+        Wslot[s + 1, j0 + j] = -0.5 * (a * B[3, j] + b * B[6, j])
+        Wslot[s + 2, j0 + j] = -0.5 * (a * B[4, j] + b * B[7, j])
+
+
 @njit(cache=True, nogil=True)
 def _closest_given_own(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, own, X0, X1, X2, y,
                        bound):
@@ -269,10 +320,12 @@ def _closest_given_own(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, fir
 
 @njit(cache=True, nogil=True)
 def _residual(f, Wslot, j, n_slots, mode):
-    """Eq. 15 (mode 0) or its distance form (mode 2) of field f, dr/df and |grad_X r|, as
-    observation_row computes them."""
+    """Eq. 15 (mode 0) or its distance form (mode 2) of field f (mode 1: f is the coarse
+    distance), dr/df and |grad_X r|, as observation_row computes them."""
     if mode == 2:
         r, kf = field_distance(f)
+    elif mode == 1:
+        r, kf = f, 1.0
     else:
         r, kf = f - 0.5, 1.0
     W0 = W1 = W2 = 0.0

@@ -493,7 +493,7 @@ def test_segmentation_with_the_rows_y_equals_the_plain_search(tracking_model, kn
     assert n_same > 50
 
 
-@pytest.mark.parametrize("mode", [0, 2])
+@pytest.mark.parametrize("mode", [0, 1, 2])
 def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_data, perturbed, mode,
                                                 monkeypatch):
     """grouped.grouped_points_pass (the points evaluated part by part) gives points_pass's
