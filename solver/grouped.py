@@ -2,21 +2,20 @@
 
 A tracking solve spends most of its time in points passes over every stereo point (README,
 session 23), and nearly every point keeps its body part from one pass to the next.  So the
-points that had a part are evaluated part by part: for each primitive of the part, one loop
-over the part's points (Eq. 6 and 7 for a whole column of points, which the compiler keeps in
-registers and pipelines), instead of one short loop over a point's primitives per point.
+points that had a part are evaluated part by part: for each primitive of the part, loops
+over the part's points (Eq. 6 and the gradients, the exponentials of Eq. 7, the sums), which
+the compiler vectorises, instead of one short loop over a point's primitives per point.
 
-The numbers are points_pass's: every point's field, residual (Eq. 15), gradient W and
-radial distances are computed by the same arithmetic in the same order, so the residuals,
-weights, segmentation (§3.6) and stats[:, :2] (count, sum rho; and a speculative trial's)
-are bit for bit the same; only the order in which rows are summed into H, g and stats[:, 2]
-differs (rounding).  Points that change part or had none go through points_pass's own
-per-point code.
+The numbers are points_pass's bit for bit: every point's field, residual (Eq. 15, or the
+coarse distance), gradient W and radial distances come from the same arithmetic in the same
+order, and each part's rows are summed into H, g and stats in point order, as there; so
+residuals, weights, segmentation (§3.6), a speculative trial's judgement and the normal
+equations are the same numbers.  Points that change part or had none go through points_pass's
+own per-point code (observation_row, closest_part_grouped).
 
-It applies when the pass segments, wants the normal equations in twist form (no stored rows),
-evaluates Eq. 15 as f - 1/2 or in its distance form (mode 0 or 2, not the coarse distance),
-without visibility weights or the blended field, and every column is a DoF or skeleton
-parameter of D_ini (pose or skeleton, no primitive terms): `applies`.
+It applies when the pass segments and wants the normal equations in twist form (no stored
+rows), without visibility weights or the blended field, and every column is a DoF or a
+skeleton parameter of D_ini (pose or skeleton, no primitive terms): `applies`.
 """
 
 import math
@@ -37,7 +36,6 @@ from .residuals import (
     _pass_finish,
     _pass_scratch,
     _trial_add,
-    _twist_add,
     cost_residual,
     field_distance,
     observation_row,
@@ -125,9 +123,18 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
                                           X[o, 0], X[o, 1], X[o, 2], y, search)
         dist[o] = dd
         new_part[o] = -1 if dd > reject else bp
-    # residuals, weights and stats in point order (bit for bit points_pass's); rows of the
-    # points that changed part at once, the kept points' after, part by part
+    # residuals, weights and stats in point order (bit for bit points_pass's); the rows of
+    # the points that changed part are kept aside, to be added in point order with their new
+    # part's (so that H, g and stats are summed in points_pass's order too)
+    n_moved = 0
+    for o in range(n):
+        if new_part[o] >= 0 and new_part[o] != assign[o]:
+            n_moved += 1
+    moved_o = np.empty(n_moved, np.int64)
+    moved_row = np.empty((n_moved, max(6, H.shape[1])))
+    moved_w = np.empty((3, n_moved))  # r, gradient weight, curvature weight
     kept = np.zeros((4, m))  # the kept points' r, gradient weight, curvature weight, dr/df
+    k = 0
     for o in range(n):
         bp_old = assign[o]
         bp = new_part[o]
@@ -160,34 +167,23 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
         if speculative and bp == bp_old:
             trial_stats[bp, 0] += 1.0
             trial_stats[bp, 1] += rho
-        if bp == bp_old:  # its row is added below, with its part's
+        if bp == bp_old:
             kept[0, j], kept[1, j], kept[2, j], kept[3, j] = r, wt, wh, kf
-            continue
-        nact = idx[o_nact + bp]
-        if idx[o_twist + bp] == 1:
-            _twist_add(M, g6, bp, work, oJ, wh, wt, r)
         else:
-            k = count[bp]
-            s = 0.0
-            for a in range(nact):
-                ja = work[oJ + a]
-                s += ja * ja
-                g[bp, a] += wt * ja * r
-                bufJ[bp, a, k] = ja
-                bufWJ[bp, a, k] = wh * ja
-            stats[bp, 2] += wt * s
-            count[bp] = k + 1
-            if k + 1 == BLOCK:
-                _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
-                count[bp] = 0
-    # the kept points' rows, part by part
+            moved_o[k] = o
+            for a in range(6 if idx[o_twist + bp] == 1 else idx[o_nact + bp]):
+                moved_row[k, a] = work[oJ + a]
+            moved_w[0, k], moved_w[1, k], moved_w[2, k] = r, wt, wh
+            k += 1
+    # the rows, part by part, in point order
     for bp in range(n_parts):
         j0, j1 = start[bp], start[bp + 1]
         if idx[o_twist + bp] == 1:
-            _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, geo, idx, o_prims, M, g6)
+            _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, geo, idx,
+                        o_prims, M, g6)
         else:
-            _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, terms, dofg, idx, n_parts, o_nact, H, g,
-                      stats, bufJ, bufWJ, count, work, oJ)
+            _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg,
+                      idx, n_parts, o_nact, H, g, stats, bufJ, bufWJ, count, work, oJ)
     _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
 
 
@@ -337,33 +333,55 @@ def _residual(f, Wslot, j, n_slots, mode):
 
 
 @njit(cache=True, nogil=True)
-def _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, geo, idx, o_prims, M, g6):
-    """The kept points of a twist-form part: M[bp] += sum wh Phi Phi^T (and wt), g6 += sum wt
-    r Phi, Phi = 2 kf ((X - c_0) x W, W) (observation_row, want_row 2)."""
+def _next_row(bp, jj, j1, kk, new_part, order, moved_o):
+    """The next row of part bp in point order: (jj, kk, kept?) -- the kept point at grouped
+    index jj or the moved point kk, whichever comes first; (j1, len, False) after the last."""
+    while jj < j1 and new_part[order[jj]] != bp:
+        jj += 1
+    while kk < moved_o.shape[0] and new_part[moved_o[kk]] != bp:
+        kk += 1
+    take_kept = jj < j1 and (kk >= moved_o.shape[0] or order[jj] < moved_o[kk])
+    return jj, kk, take_kept
+
+
+@njit(cache=True, nogil=True)
+def _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, geo, idx, o_prims,
+                M, g6):
+    """Part bp's rows in twist form, in point order (residuals._twist_add's sums): M[bp] +=
+    sum wh Phi Phi^T (and wt), g6 += sum wt r Phi, Phi = 2 kf ((X - c_0) x W, W) of a kept
+    point (observation_row, want_row 2) or a moved point's row."""
     i0 = idx[o_prims + idx[bp]]
     a0, a1, a2 = geo[i0, 9], geo[i0, 10], geo[i0, 11]
     H0 = np.zeros(21)
     H1 = np.zeros(21)
     G = np.zeros(6)
     ph = np.empty(6)
-    for j in range(j0, j1):
-        if new_part[order[j]] != bp:
-            continue
-        kf = kept[3, j]
-        W0, W1, W2 = Wslot[0, j], Wslot[1, j], Wslot[2, j]
-        R0, R1, R2 = P[0, j] - a0, P[1, j] - a1, P[2, j] - a2
-        k2 = 2.0 * kf
-        ph[0] = k2 * (R1 * W2 - R2 * W1)
-        ph[1] = k2 * (R2 * W0 - R0 * W2)
-        ph[2] = k2 * (R0 * W1 - R1 * W0)
-        ph[3] = k2 * W0
-        ph[4] = k2 * W1
-        ph[5] = k2 * W2
-        wh, wt, wr = kept[2, j], kept[1, j], kept[1, j] * kept[0, j]
+    jj, kk = j0, 0
+    while True:
+        jj, kk, take_kept = _next_row(bp, jj, j1, kk, new_part, order, moved_o)
+        if take_kept:
+            k2 = 2.0 * kept[3, jj]
+            W0, W1, W2 = Wslot[0, jj], Wslot[1, jj], Wslot[2, jj]
+            R0, R1, R2 = P[0, jj] - a0, P[1, jj] - a1, P[2, jj] - a2
+            ph[0] = k2 * (R1 * W2 - R2 * W1)
+            ph[1] = k2 * (R2 * W0 - R0 * W2)
+            ph[2] = k2 * (R0 * W1 - R1 * W0)
+            ph[3] = k2 * W0
+            ph[4] = k2 * W1
+            ph[5] = k2 * W2
+            r, wt, wh = kept[0, jj], kept[1, jj], kept[2, jj]
+            jj += 1
+        elif kk < moved_o.shape[0]:
+            for a in range(6):
+                ph[a] = moved_row[kk, a]
+            r, wt, wh = moved_w[0, kk], moved_w[1, kk], moved_w[2, kk]
+            kk += 1
+        else:
+            break
         t = 0
         for a in range(6):
             pa = ph[a]
-            G[a] += wr * pa
+            G[a] += wt * r * pa
             ha = wh * pa
             ta = wt * pa
             for b in range(a, 6):
@@ -380,50 +398,32 @@ def _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, geo, idx, o_prims, 
 
 
 @njit(cache=True, nogil=True)
-def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, terms, dofg, idx, n_parts, o_nact, H, g, stats,
-              bufJ, bufWJ, count, work, oJ):
-    """The kept points of a part in compact-row form: observation_row's DoF terms (revolute,
-    prismatic, skeleton in D_ini) from W per bone slot, added BLOCK rows at a time."""
+def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg, idx,
+              n_parts, o_nact, H, g, stats, bufJ, bufWJ, count, work, oJ):
+    """Part bp's compact rows, in point order, added BLOCK rows at a time (points_pass's
+    sums): a kept point's from observation_row's DoF terms (revolute, prismatic, skeleton in
+    D_ini) of W per bone slot, or a moved point's row."""
     nact = idx[o_nact + bp]
     n_slots = idx[o_nact + n_parts + bp]
     Wm = np.empty(3)
-    for j in range(j0, j1):
-        if new_part[order[j]] != bp:
-            continue
-        kf = kept[3, j]
-        X0, X1, X2 = P[0, j], P[1, j], P[2, j]
-        for c in range(nact):
-            work[oJ + c] = 0.0
-        last_mask = -1
-        C0 = C1 = C2 = 0.0
-        for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
-            kind = terms[t, 0]
-            k = terms[t, 2]
-            mask = terms[t, 3]
-            if mask != last_mask:  # W summed over the bones this parameter moves
-                Wm[0] = Wm[1] = Wm[2] = 0.0
-                for s in range(n_slots):
-                    if (mask >> s) & 1:
-                        Wm[0] += Wslot[3 * s, j]
-                        Wm[1] += Wslot[3 * s + 1, j]
-                        Wm[2] += Wslot[3 * s + 2, j]
-                C0 = X1 * Wm[2] - X2 * Wm[1]  # X x W
-                C1 = X2 * Wm[0] - X0 * Wm[2]
-                C2 = X0 * Wm[1] - X1 * Wm[0]
-                last_mask = mask
-            if kind == REVOLUTE:
-                val = 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
-                             - dofg[k, 9] * Wm[0] - dofg[k, 10] * Wm[1] - dofg[k, 11] * Wm[2])
-            elif kind == PRISMATIC:
-                val = 2.0 * (dofg[k, 0] * Wm[0] + dofg[k, 1] * Wm[1] + dofg[k, 2] * Wm[2])
-            else:  # skeleton parameter in D_ini (Eq. 3)
-                val = 2.0 * (dofg[k, 6] * Wm[0] + dofg[k, 7] * Wm[1] + dofg[k, 8] * Wm[2])
-            work[oJ + terms[t, 1]] += val
-        r, wt, wh = kept[0, j], kept[1, j], kept[2, j]
+    jj, kk = j0, 0
+    while True:
+        jj, kk, take_kept = _next_row(bp, jj, j1, kk, new_part, order, moved_o)
+        if take_kept:
+            _dof_row(bp, jj, P, Wslot, kept[3, jj], terms, dofg, idx, n_parts, nact, n_slots, work, oJ, Wm)
+            r, wt, wh = kept[0, jj], kept[1, jj], kept[2, jj]
+            jj += 1
+        elif kk < moved_o.shape[0]:
+            for a in range(nact):
+                work[oJ + a] = moved_row[kk, a]
+            r, wt, wh = moved_w[0, kk], moved_w[1, kk], moved_w[2, kk]
+            kk += 1
+        else:
+            break
         cnt = count[bp]
         s2 = 0.0
         for a in range(nact):
-            ja = work[oJ + a] * kf
+            ja = work[oJ + a]
             s2 += ja * ja
             g[bp, a] += wt * ja * r
             bufJ[bp, a, cnt] = ja
@@ -433,6 +433,43 @@ def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, terms, dofg, idx, n_p
         if cnt + 1 == BLOCK:
             _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
             count[bp] = 0
+
+
+@njit(cache=True, nogil=True)
+def _dof_row(bp, j, P, Wslot, kf, terms, dofg, idx, n_parts, nact, n_slots, work, oJ, Wm):
+    """work[oJ:oJ + nact] = the row of grouped point j on part bp (observation_row's DoF terms,
+    in its order, times dr/df kf)."""
+    X0, X1, X2 = P[0, j], P[1, j], P[2, j]
+    for c in range(nact):
+        work[oJ + c] = 0.0
+    last_mask = -1
+    C0 = C1 = C2 = 0.0
+    for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
+        kind = terms[t, 0]
+        k = terms[t, 2]
+        mask = terms[t, 3]
+        if mask != last_mask:  # W summed over the bones this parameter moves
+            Wm[0] = Wm[1] = Wm[2] = 0.0
+            for s in range(n_slots):
+                if (mask >> s) & 1:
+                    Wm[0] += Wslot[3 * s, j]
+                    Wm[1] += Wslot[3 * s + 1, j]
+                    Wm[2] += Wslot[3 * s + 2, j]
+            C0 = X1 * Wm[2] - X2 * Wm[1]  # X x W
+            C1 = X2 * Wm[0] - X0 * Wm[2]
+            C2 = X0 * Wm[1] - X1 * Wm[0]
+            last_mask = mask
+        if kind == REVOLUTE:
+            val = 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
+                         - dofg[k, 9] * Wm[0] - dofg[k, 10] * Wm[1] - dofg[k, 11] * Wm[2])
+        elif kind == PRISMATIC:
+            val = 2.0 * (dofg[k, 0] * Wm[0] + dofg[k, 1] * Wm[1] + dofg[k, 2] * Wm[2])
+        else:  # skeleton parameter in D_ini (Eq. 3)
+            val = 2.0 * (dofg[k, 6] * Wm[0] + dofg[k, 7] * Wm[1] + dofg[k, 8] * Wm[2])
+        work[oJ + terms[t, 1]] += val
+    if kf != 1.0:
+        for c in range(nact):
+            work[oJ + c] *= kf
 
 
 assert MAX_SLOTS <= 63  # the terms' slot masks are int64 bit sets

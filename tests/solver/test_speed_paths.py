@@ -497,9 +497,8 @@ def test_segmentation_with_the_rows_y_equals_the_plain_search(tracking_model, kn
 def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_data, perturbed, mode,
                                                 monkeypatch):
     """grouped.grouped_points_pass (the points evaluated part by part) gives points_pass's
-    residuals, weights, segmentation, distances and cost bit for bit, and its normal
-    equations to rounding -- in a plain pass and in a speculative trial whose step moves
-    points to other parts."""
+    residuals, weights, segmentation, distances, cost and normal equations bit for bit -- in
+    a plain pass and in a speculative trial whose step moves points to other parts."""
     from metaball_mocap.solver import grouped
     from metaball_mocap.solver import problem as problem_module
 
@@ -537,10 +536,7 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
     assert ((b1.point_part != s1) & (s1 >= 0)).sum() > 20  # points that changed part at y
     for e0, e1 in ((a0, a1), (b0, b1)):
         assert e0.cost == e1.cost
-        for k in ("point_part", "point_residual"):
+        for k in ("point_part", "point_residual", "H", "g"):
             np.testing.assert_array_equal(getattr(e0, k), getattr(e1, k))
-        for k in ("point_weight", "point_skin_distance"):
+        for k in e0.stats:
             np.testing.assert_array_equal(e0.stats[k], e1.stats[k])
-        scale = np.abs(e0.H).max()
-        np.testing.assert_allclose(e1.H, e0.H, rtol=0, atol=1e-13 * scale)
-        np.testing.assert_allclose(e1.g, e0.g, rtol=0, atol=1e-13 * np.abs(e0.g).max())
