@@ -11,7 +11,8 @@ coarse distance), gradient W and radial distances come from the same arithmetic 
 order, and each part's rows are summed into H, g and stats in point order, as there; so
 residuals, weights, segmentation (§3.6), a speculative trial's judgement and the normal
 equations are the same numbers.  Points that change part or had none go through points_pass's
-own per-point code (observation_row, closest_part_grouped).
+own per-point code for their rows (observation_row); the segmentation visits the parts as
+closest_part_grouped does, for all points at once.
 
 It applies when the pass segments and wants the normal equations in twist form (no stored
 rows), without visibility weights or the blended field, and every column is a DoF or a
@@ -23,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import SQRT_D_SKIN, closest_part_grouped
+from .field import SQRT_D_SKIN
 from .residuals import (
     BLOCK,
     D_CUTOFF,
@@ -79,22 +80,26 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     for bp in range(n_parts):
         start[bp + 1] += start[bp]
     m = start[n_parts]
-    order = np.empty(m, np.int64)
+    order = np.empty(n, np.int64)  # then the points without a part, in point order
     fill = start[:n_parts].copy()
+    rest = m
     for o in range(n):
         bp = assign[o]
         if bp >= 0:
             order[fill[bp]] = o
             fill[bp] += 1
+        else:
+            order[rest] = o
+            rest += 1
     max_slots = 1
     for bp in range(n_parts):
         max_slots = max(max_slots, idx[o_nact + n_parts + bp])
-    P = np.empty((3, m))  # the grouped points
+    P = np.empty((3, n))  # the grouped points
     # Eq. 7: each point's field of its part (mode 1: the coarse radial distance)
     f = np.full(m, np.inf) if mode == 1 else np.zeros(m)
     Wslot = np.zeros((3 * max_slots, m))  # sum e_i G_i per bone of the part (mode 1: grad r / -2)
-    own = np.full(m, search)  # radial distance to the part's skin (closest_part_grouped's)
-    for j in range(m):
+    own = np.full(n, search)  # radial distance to the part's skin (closest_part_grouped's)
+    for j in range(n):
         o = order[j]
         P[0, j], P[1, j], P[2, j] = X[o, 0], X[o, 1], X[o, 2]
     most = 0
@@ -109,20 +114,18 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
         else:
             _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G)
     # §3.6 at this state: the part is kept unless another is closer (or none is within reject)
+    first = np.full(n, -1, np.int64)
+    for bp in range(n_parts):
+        first[start[bp]:start[bp + 1]] = bp
+    part = _segment(P, first, own, search, sphere, Rw, cw, lw, prim_reach, idx, part_prims)
     new_part = np.empty(n, np.int64)
     slot_of = np.full(n, -1, np.int64)  # the point's column in the grouped arrays
-    for j in range(m):
-        slot_of[order[j]] = j
-    for o in range(n):
-        j = slot_of[o]
-        if j >= 0:
-            bp, dd = _closest_given_own(Rw, cw, lw, prim_reach, idx, part_prims, sphere, assign[o],
-                                        own[j], X[o, 0], X[o, 1], X[o, 2], y, search)
-        else:
-            bp, dd = closest_part_grouped(Rw, cw, lw, prim_reach, idx, part_prims, sphere, -1,
-                                          X[o, 0], X[o, 1], X[o, 2], y, search)
+    for j in range(n):
+        o = order[j]
+        slot_of[o] = j if j < m else -1
+        dd = own[j] if part[j] >= 0 else np.inf
         dist[o] = dd
-        new_part[o] = -1 if dd > reject else bp
+        new_part[o] = -1 if dd > reject else part[j]
     # residuals, weights and stats in point order (bit for bit points_pass's); the rows of
     # the points that changed part are kept aside, to be added in point order with their new
     # part's (so that H, g and stats are summed in points_pass's order too)
@@ -277,41 +280,50 @@ def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, ow
         Wslot[s + 2, j0 + j] = -0.5 * (a * B[4, j] + b * B[7, j])
 
 
-@njit(cache=True, nogil=True)
-def _closest_given_own(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, own, X0, X1, X2, y,
-                       bound):
-    """closest_part_grouped(..., first, X, y, bound) given `own`, the radial distance to part
-    first's closest primitive: the other parts are visited as there."""
-    best = bound
-    part = -1
-    if own < best:
-        best = own
-        part = first
+@njit(cache=True, nogil=True, error_model="numpy")
+def _segment(P, first, best, bound, sphere, Rw, cw, lw, prim_reach, part_ptr, part_prims):
+    """§3.6 for the grouped points P: closest_part_grouped(..., first[j], P[:, j], bound) of
+    each, given best[j] = min(bound, the radial distance to part first[j]'s closest primitive)
+    -- the other parts visited in the same order with the same tests, part by part for all
+    points at once (each part's bounding-sphere test is one vectorised loop).  Returns the
+    parts (-1: none within the bound); best[j] becomes the distance to it."""
+    n = P.shape[1]
+    part = np.empty(n, np.int64)
+    for j in range(n):
+        part[j] = first[j] if first[j] >= 0 and best[j] < bound else -1
+    near = np.empty(n, np.bool_)
+    Px, Py, Pz = P[0], P[1], P[2]
     for bp in range(sphere.shape[0]):
-        if bp == first:
+        s0, s1, s2, sr = sphere[bp, 0], sphere[bp, 1], sphere[bp, 2], sphere[bp, 3]
+        for j in range(n):
+            dx, dy, dz = Px[j] - s0, Py[j] - s1, Pz[j] - s2
+            t = best[j] + sr
+            near[j] = t > 0.0 and dx * dx + dy * dy + dz * dz < t * t and first[j] != bp
+        for j in range(n):
+            if near[j]:
+                _visit_part(bp, j, Px[j], Py[j], Pz[j], best, part, Rw, cw, lw, prim_reach, part_ptr,
+                            part_prims)
+    return part
+
+
+@njit(cache=True, nogil=True)
+def _visit_part(bp, j, X0, X1, X2, best, part, Rw, cw, lw, prim_reach, part_ptr, part_prims):
+    """closest_part_grouped's visit of part bp's primitives for grouped point j."""
+    for q in range(part_ptr[bp], part_ptr[bp + 1]):
+        i = part_prims[q]
+        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
+        n2 = dx * dx + dy * dy + dz * dz
+        t = best[j] + prim_reach[i]
+        if t <= 0.0 or n2 >= t * t:
             continue
-        dx, dy, dz = X0 - sphere[bp, 0], X1 - sphere[bp, 1], X2 - sphere[bp, 2]
-        t = best + sphere[bp, 3]
-        if t <= 0.0 or dx * dx + dy * dy + dz * dz >= t * t:
-            continue
-        for q in range(part_ptr[bp], part_ptr[bp + 1]):
-            i = part_prims[q]
-            dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
-            n2 = dx * dx + dy * dy + dz * dz
-            t = best + prim_reach[i]
-            if t <= 0.0 or n2 >= t * t:
-                continue
-            y[0] = (Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz) / lw[i, 0]
-            y[1] = (Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz) / lw[i, 1]
-            y[2] = (Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz) / lw[i, 2]
-            d = y[0] * y[0] + y[1] * y[1] + y[2] * y[2]
-            rd = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
-            if rd < best:
-                best = rd
-                part = bp
-    if part < 0:
-        return -1, np.inf
-    return part, best
+        y0 = (Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz) / lw[i, 0]
+        y1 = (Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz) / lw[i, 1]
+        y2 = (Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz) / lw[i, 2]
+        d = y0 * y0 + y1 * y1 + y2 * y2
+        rd = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+        if rd < best[j]:
+            best[j] = rd
+            part[j] = bp
 
 
 @njit(cache=True, nogil=True)
