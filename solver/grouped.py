@@ -97,7 +97,9 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     P = np.empty((3, n))  # the grouped points
     # Eq. 7: each point's field of its part (mode 1: the coarse radial distance)
     f = np.full(m, np.inf) if mode == 1 else np.zeros(m)
-    Wslot = np.zeros((3 * max_slots, m))  # sum e_i G_i per bone of the part (mode 1: grad r / -2)
+    # sum e_i G_i per bone of the part (mode 1: grad r / -2); a part's columns only have its
+    # bones' rows (zeroed below)
+    Wslot = np.empty((3 * max_slots, m))
     own = np.full(n, search)  # radial distance to the part's skin (closest_part_grouped's)
     for j in range(n):
         o = order[j]
@@ -109,6 +111,7 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     B = np.zeros((9, most) if mode == 1 else (9, 0))
     for bp in range(n_parts):
         j0, j1, n_slots = start[bp], start[bp + 1], idx[o_nact + n_parts + bp]
+        Wslot[:3 * n_slots, j0:j1] = 0.0
         if mode == 1:
             _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, B)
         else:
