@@ -26,14 +26,13 @@ from numba import njit
 
 from .field import SQRT_D_SKIN
 from .residuals import (
-    BLOCK,
     D_CUTOFF,
     MAX_SLOTS,
     PRISMATIC,
     REVOLUTE,
     SKEL_DOF,
     SQRT_D_COARSE,
-    _flush_rows,
+    _add_row,
     _pass_finish,
     _pass_scratch,
     _trial_add,
@@ -189,8 +188,15 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
                         o_prims, M, g6)
         else:
             _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg,
-                      idx, n_parts, o_nact, H, g, stats, bufJ, bufWJ, count, work, oJ)
+                      idx, n_parts, o_nact, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ)
     _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _primitive(geo, i):
+    """Primitive i's packed rotation (row-major), centre and radii (residuals._pack)."""
+    return (geo[i, 0], geo[i, 1], geo[i, 2], geo[i, 3], geo[i, 4], geo[i, 5], geo[i, 6], geo[i, 7], geo[i, 8],
+            geo[i, 9], geo[i, 10], geo[i, 11], geo[i, 12], geo[i, 13], geo[i, 14])
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # no zero-division branches: the loops vectorise
@@ -204,11 +210,7 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
     for q in range(idx[bp], idx[bp + 1]):
         i = idx[o_prims + q]
         s = 3 * idx[o_slot + i] if n_slots > 1 else 0
-        R0, R1, R2 = geo[i, 0], geo[i, 1], geo[i, 2]
-        R3, R4, R5 = geo[i, 3], geo[i, 4], geo[i, 5]
-        R6, R7, R8 = geo[i, 6], geo[i, 7], geo[i, 8]
-        c0, c1, c2 = geo[i, 9], geo[i, 10], geo[i, 11]
-        l0, l1, l2 = geo[i, 12], geo[i, 13], geo[i, 14]
+        R0, R1, R2, R3, R4, R5, R6, R7, R8, c0, c1, c2, l0, l1, l2 = _primitive(geo, i)
         Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
         ownj = own[j0:j1]
         G0, G1, G2 = G[0], G[1], G[2]
@@ -247,11 +249,7 @@ def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, ow
     for q in range(idx[bp], idx[bp + 1]):
         i = idx[o_prims + q]
         slot = float(idx[o_slot + i]) if n_slots > 1 else 0.0
-        R0, R1, R2 = geo[i, 0], geo[i, 1], geo[i, 2]
-        R3, R4, R5 = geo[i, 3], geo[i, 4], geo[i, 5]
-        R6, R7, R8 = geo[i, 6], geo[i, 7], geo[i, 8]
-        c0, c1, c2 = geo[i, 9], geo[i, 10], geo[i, 11]
-        l0, l1, l2 = geo[i, 12], geo[i, 13], geo[i, 14]
+        R0, R1, R2, R3, R4, R5, R6, R7, R8, c0, c1, c2, l0, l1, l2 = _primitive(geo, i)
         Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
         ownj, rj = own[j0:j1], r[j0:j1]
         for j in range(nj):
@@ -414,7 +412,7 @@ def _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row,
 
 @njit(cache=True, nogil=True)
 def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg, idx,
-              n_parts, o_nact, H, g, stats, bufJ, bufWJ, count, work, oJ):
+              n_parts, o_nact, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ):
     """Part bp's compact rows, in point order, added BLOCK rows at a time (points_pass's
     sums): a kept point's from observation_row's DoF terms (revolute, prismatic, skeleton in
     D_ini) of W per bone slot, or a moved point's row."""
@@ -435,19 +433,7 @@ def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, m
             kk += 1
         else:
             break
-        cnt = count[bp]
-        s2 = 0.0
-        for a in range(nact):
-            ja = work[oJ + a]
-            s2 += ja * ja
-            g[bp, a] += wt * ja * r
-            bufJ[bp, a, cnt] = ja
-            bufWJ[bp, a, cnt] = wh * ja
-        stats[bp, 2] += wt * s2
-        count[bp] = cnt + 1
-        if cnt + 1 == BLOCK:
-            _flush_rows(H, bufJ, bufWJ, bp, nact, BLOCK)
-            count[bp] = 0
+        _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, False, True)
 
 
 @njit(cache=True, nogil=True)
