@@ -33,6 +33,7 @@ from .residuals import (
     SKEL_DOF,
     SQRT_D_COARSE,
     _add_row,
+    _no_part,
     _pass_finish,
     _pass_scratch,
     _trial_add,
@@ -149,10 +150,7 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
             if speculative and bp_old >= 0:
                 r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, 0.0)
                 _trial_add(trial_stats, bp_old, r_old, part_scale, 1.0)
-            assign[o] = -1
-            resid[o] = 0.0
-            weight[o] = 0.0
-            geo_dist[o] = np.inf
+            _no_part(o, assign, resid, weight, geo_dist)
             continue
         assign[o] = bp
         if bp == bp_old:

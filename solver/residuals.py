@@ -563,6 +563,15 @@ def _finish(o, bp, r, gn, part_scale, want, store, work, oJ, nact, resid, weight
     return wh, rho
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _no_part(o, assign, resid, weight, geo_dist):
+    """Point o is taken by no part (rejected, §3.6): no residual, no weight, no row."""
+    assign[o] = -1
+    resid[o] = 0.0
+    weight[o] = 0.0
+    geo_dist[o] = np.inf
+
+
 @njit(cache=True, nogil=True)
 def _finish_cost(o, bp, r, part_scale, visible, resid, weight, geo_dist, stats):
     """_finish for a trial evaluation (cost only): robust weight and stats of residual r;
@@ -684,10 +693,7 @@ def points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pri
             if speculative and bp_old >= 0:
                 r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, f0_old)
                 _trial_add(trial_stats, bp_old, r_old, part_scale, visible[o, bp_old] if use_visible else 1.0)
-            assign[o] = -1
-            resid[o] = 0.0
-            weight[o] = 0.0
-            geo_dist[o] = np.inf
+            _no_part(o, assign, resid, weight, geo_dist)
             continue
         assign[o] = bp
         if not (pre and bp == bp_old):
@@ -988,10 +994,7 @@ def rays_pass(O, U, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, pr
             bp = assign[o]
             t0 = tray[o]
         if bp < 0:
-            assign[o] = -1
-            resid[o] = 0.0
-            weight[o] = 0.0
-            geo_dist[o] = np.inf
+            _no_part(o, assign, resid, weight, geo_dist)
             continue
         assign[o] = bp
         t = ray_field_maximum(Rw, cw, lw, part_prims, idx[bp], idx[bp + 1], O[o], U[o], t0, coef)
