@@ -71,51 +71,15 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     o_twist = o_nact + 2 * n_parts
     part_prims = idx[o_prims:o_prims + n_prims]
     speculative = trial_stats.shape[0] == n_parts
-    maxp, oJ, work, y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
-    # the points that had a part, grouped by it (in point order within a part)
-    start = np.zeros(n_parts + 1, np.int64)
-    for o in range(n):
-        if assign[o] >= 0:
-            start[assign[o] + 1] += 1
-    for bp in range(n_parts):
-        start[bp + 1] += start[bp]
+    maxp, oJ, work, _y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
+    start, order = _group_by_part(assign, n_parts)
     m = start[n_parts]
-    order = np.empty(n, np.int64)  # then the points without a part, in point order
-    fill = start[:n_parts].copy()
-    rest = m
-    for o in range(n):
-        bp = assign[o]
-        if bp >= 0:
-            order[fill[bp]] = o
-            fill[bp] += 1
-        else:
-            order[rest] = o
-            rest += 1
-    max_slots = 1
-    for bp in range(n_parts):
-        max_slots = max(max_slots, idx[o_nact + n_parts + bp])
     P = np.empty((3, n))  # the grouped points
-    # Eq. 7: each point's field of its part (mode 1: the coarse radial distance)
-    f = np.full(m, np.inf) if mode == 1 else np.zeros(m)
-    # sum e_i G_i per bone of the part (mode 1: grad r / -2); a part's columns only have its
-    # bones' rows (zeroed below)
-    Wslot = np.empty((3 * max_slots, m))
-    own = np.full(n, search)  # radial distance to the part's skin (closest_part_grouped's)
     for j in range(n):
         o = order[j]
         P[0, j], P[1, j], P[2, j] = X[o, 0], X[o, 1], X[o, 2]
-    most = 0
-    for bp in range(n_parts):
-        most = max(most, start[bp + 1] - start[bp])
-    D, E, G = np.empty(most), np.empty(most), np.empty((3, most))
-    B = np.zeros((9, most) if mode == 1 else (9, 0))
-    for bp in range(n_parts):
-        j0, j1, n_slots = start[bp], start[bp + 1], idx[o_nact + n_parts + bp]
-        Wslot[:3 * n_slots, j0:j1] = 0.0
-        if mode == 1:
-            _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, B)
-        else:
-            _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G)
+    own = np.full(n, search)  # radial distance to the part's skin (closest_part_grouped's)
+    f, Wslot = _fields(P, start, geo, idx, n_parts, mode, own)
     # §3.6 at this state: the part is kept unless another is closer (or none is within reject)
     first = np.full(n, -1, np.int64)
     for bp in range(n_parts):
@@ -188,6 +152,61 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
             _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg,
                       idx, n_parts, o_nact, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ)
     _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
+
+
+@njit(cache=True, nogil=True)
+def _group_by_part(assign, n_parts):
+    """(start, order): the points that have a part grouped by it, in point order within a
+    part (part bp's are order[start[bp]:start[bp + 1]]), then those without one."""
+    n = assign.shape[0]
+    start = np.zeros(n_parts + 1, np.int64)
+    for o in range(n):
+        if assign[o] >= 0:
+            start[assign[o] + 1] += 1
+    for bp in range(n_parts):
+        start[bp + 1] += start[bp]
+    order = np.empty(n, np.int64)
+    fill = start[:n_parts].copy()
+    rest = start[n_parts]
+    for o in range(n):
+        bp = assign[o]
+        if bp >= 0:
+            order[fill[bp]] = o
+            fill[bp] += 1
+        else:
+            order[rest] = o
+            rest += 1
+    return start, order
+
+
+@njit(cache=True, nogil=True)
+def _fields(P, start, geo, idx, n_parts, mode, own):
+    """(f, W per bone slot) of every grouped point that has a part, and `own` (see
+    _part_field): Eq. 7's field of the point's part and sum e_i G_i (mode 1: the coarse
+    radial distance and grad r / -2, _part_coarse).  A part's columns of W have its own
+    bones' rows only."""
+    n_prims = geo.shape[0]
+    o_prims = 2 * (n_parts + 1)
+    o_slot = o_prims + n_prims
+    o_nact = o_slot + n_prims
+    m = start[n_parts]
+    max_slots = 1
+    most = 0
+    for bp in range(n_parts):
+        max_slots = max(max_slots, idx[o_nact + n_parts + bp])
+        most = max(most, start[bp + 1] - start[bp])
+    f = np.full(m, np.inf) if mode == 1 else np.zeros(m)
+    Wslot = np.empty((3 * max_slots, m))
+    D, E, G = np.empty(most), np.empty(most), np.empty((3, most))
+    B = np.zeros((9, most) if mode == 1 else (9, 0))
+    for bp in range(n_parts):
+        j0, j1, n_slots = start[bp], start[bp + 1], idx[o_nact + n_parts + bp]
+        Wslot[:3 * n_slots, j0:j1] = 0.0
+        if mode == 1:
+            _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, B)
+        else:
+            _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G)
+    return f, Wslot
 
 
 @njit(cache=True, nogil=True, inline="always")
