@@ -28,8 +28,6 @@ from .field import SQRT_D_SKIN
 from .residuals import (
     D_CUTOFF,
     MAX_SLOTS,
-    PRISMATIC,
-    REVOLUTE,
     SKEL_DOF,
     SQRT_D_COARSE,
     _add_row,
@@ -38,9 +36,11 @@ from .residuals import (
     _pass_scratch,
     _trial_add,
     cost_residual,
+    dof_column,
     field_distance,
     observation_row,
     robust,
+    twist_phi,
 )
 
 
@@ -144,13 +144,8 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
             k += 1
     # the rows, part by part, in point order
     for bp in range(n_parts):
-        j0, j1 = start[bp], start[bp + 1]
-        if idx[o_twist + bp] == 1:
-            _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, geo, idx,
-                        o_prims, M, g6)
-        else:
-            _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg,
-                      idx, n_parts, o_nact, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ)
+        _part_rows(bp, start[bp], start[bp + 1], P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w,
+                   terms, geo, dofg, idx, n_parts, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ)
     _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
 
 
@@ -375,82 +370,38 @@ def _next_row(bp, jj, j1, kk, new_part, order, moved_o):
 
 
 @njit(cache=True, nogil=True)
-def _twist_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, geo, idx, o_prims,
-                M, g6):
-    """Part bp's rows in twist form, in point order (residuals._twist_add's sums): M[bp] +=
-    sum wh Phi Phi^T (and wt), g6 += sum wt r Phi, Phi = 2 kf ((X - c_0) x W, W) of a kept
-    point (observation_row, want_row 2) or a moved point's row."""
-    i0 = idx[o_prims + idx[bp]]
-    a0, a1, a2 = geo[i0, 9], geo[i0, 10], geo[i0, 11]
-    H0 = np.zeros(21)
-    H1 = np.zeros(21)
-    G = np.zeros(6)
-    ph = np.empty(6)
-    jj, kk = j0, 0
-    while True:
-        jj, kk, take_kept = _next_row(bp, jj, j1, kk, new_part, order, moved_o)
-        if take_kept:
-            k2 = 2.0 * kept[3, jj]
-            W0, W1, W2 = Wslot[0, jj], Wslot[1, jj], Wslot[2, jj]
-            R0, R1, R2 = P[0, jj] - a0, P[1, jj] - a1, P[2, jj] - a2
-            ph[0] = k2 * (R1 * W2 - R2 * W1)
-            ph[1] = k2 * (R2 * W0 - R0 * W2)
-            ph[2] = k2 * (R0 * W1 - R1 * W0)
-            ph[3] = k2 * W0
-            ph[4] = k2 * W1
-            ph[5] = k2 * W2
-            r, wt, wh = kept[0, jj], kept[1, jj], kept[2, jj]
-            jj += 1
-        elif kk < moved_o.shape[0]:
-            for a in range(6):
-                ph[a] = moved_row[kk, a]
-            r, wt, wh = moved_w[0, kk], moved_w[1, kk], moved_w[2, kk]
-            kk += 1
-        else:
-            break
-        t = 0
-        for a in range(6):
-            pa = ph[a]
-            G[a] += wt * r * pa
-            ha = wh * pa
-            ta = wt * pa
-            for b in range(a, 6):
-                H0[t] += ha * ph[b]
-                H1[t] += ta * ph[b]
-                t += 1
-    t = 0
-    for a in range(6):
-        g6[bp, a] += G[a]
-        for b in range(a, 6):
-            M[bp, 0, a, b] += H0[t]
-            M[bp, 1, a, b] += H1[t]
-            t += 1
-
-
-@njit(cache=True, nogil=True)
-def _dof_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, dofg, idx,
-              n_parts, o_nact, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ):
-    """Part bp's compact rows, in point order, added BLOCK rows at a time (points_pass's
-    sums): a kept point's from observation_row's DoF terms (revolute, prismatic, skeleton in
-    D_ini) of W per bone slot, or a moved point's row."""
+def _part_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, geo, dofg,
+               idx, n_parts, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ):
+    """Part bp's rows added to its normal equations in point order (residuals._add_row, as
+    points_pass adds them): a kept point's row from W (twist form Phi, or the compact row of
+    _dof_row), or a moved point's row as observation_row gave it."""
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * geo.shape[0]
     nact = idx[o_nact + bp]
+    twist = idx[o_nact + 2 * n_parts + bp] == 1
     n_slots = idx[o_nact + n_parts + bp]
+    i0 = idx[o_prims + idx[bp]]  # twist form's origin c_0 (observation_row)
     Wm = np.empty(3)
     jj, kk = j0, 0
     while True:
         jj, kk, take_kept = _next_row(bp, jj, j1, kk, new_part, order, moved_o)
         if take_kept:
-            _dof_row(bp, jj, P, Wslot, kept[3, jj], terms, dofg, idx, n_parts, nact, n_slots, work, oJ, Wm)
+            if twist:
+                twist_phi(work, oJ, P[0, jj] - geo[i0, 9], P[1, jj] - geo[i0, 10], P[2, jj] - geo[i0, 11],
+                          Wslot[0, jj], Wslot[1, jj], Wslot[2, jj], 2.0 * kept[3, jj])
+            else:
+                _dof_row(bp, jj, P, Wslot, kept[3, jj], terms, dofg, idx, n_parts, nact, n_slots, work, oJ,
+                         Wm)
             r, wt, wh = kept[0, jj], kept[1, jj], kept[2, jj]
             jj += 1
         elif kk < moved_o.shape[0]:
-            for a in range(nact):
+            for a in range(6 if twist else nact):
                 work[oJ + a] = moved_row[kk, a]
             r, wt, wh = moved_w[0, kk], moved_w[1, kk], moved_w[2, kk]
             kk += 1
         else:
             break
-        _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, False, True)
+        _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, twist, True)
 
 
 @njit(cache=True, nogil=True)
@@ -477,14 +428,7 @@ def _dof_row(bp, j, P, Wslot, kf, terms, dofg, idx, n_parts, nact, n_slots, work
             C1 = X2 * Wm[0] - X0 * Wm[2]
             C2 = X0 * Wm[1] - X1 * Wm[0]
             last_mask = mask
-        if kind == REVOLUTE:
-            val = 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
-                         - dofg[k, 9] * Wm[0] - dofg[k, 10] * Wm[1] - dofg[k, 11] * Wm[2])
-        elif kind == PRISMATIC:
-            val = 2.0 * (dofg[k, 0] * Wm[0] + dofg[k, 1] * Wm[1] + dofg[k, 2] * Wm[2])
-        else:  # skeleton parameter in D_ini (Eq. 3)
-            val = 2.0 * (dofg[k, 6] * Wm[0] + dofg[k, 7] * Wm[1] + dofg[k, 8] * Wm[2])
-        work[oJ + terms[t, 1]] += val
+        work[oJ + terms[t, 1]] += dof_column(kind, k, dofg, C0, C1, C2, Wm[0], Wm[1], Wm[2])
     if kf != 1.0:
         for c in range(nact):
             work[oJ + c] *= kf

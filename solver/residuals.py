@@ -340,13 +340,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
         # for any origin, and one on the part keeps X' x W from cancelling in H = Xi^T M Xi
         i0 = idx[o_prims + lo]
         R0, R1, R2 = X0 - geo[i0, 9], X1 - geo[i0, 10], X2 - geo[i0, 11]
-        k2 = 2.0 * kf
-        work[oJ] = k2 * (R1 * W2 - R2 * W1)
-        work[oJ + 1] = k2 * (R2 * W0 - R0 * W2)
-        work[oJ + 2] = k2 * (R0 * W1 - R1 * W0)
-        work[oJ + 3] = k2 * W0
-        work[oJ + 4] = k2 * W1
-        work[oJ + 5] = k2 * W2
+        twist_phi(work, oJ, R0, R1, R2, W0, W1, W2, 2.0 * kf)
         return resid, gradnorm
     for c in range(nact):
         work[oJ + c] = 0.0
@@ -369,13 +363,7 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
                 C1 = X2 * M0 - X0 * M2
                 C2 = X0 * M1 - X1 * M0
                 last_mask = mask
-            if kind == REVOLUTE:  # 2 (w . (X x W) - (w x p) . W)
-                val = 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
-                             - dofg[k, 9] * M0 - dofg[k, 10] * M1 - dofg[k, 11] * M2)
-            elif kind == PRISMATIC:
-                val = 2.0 * (dofg[k, 0] * M0 + dofg[k, 1] * M1 + dofg[k, 2] * M2)
-            else:  # skeleton parameter in D_ini (Eq. 3)
-                val = 2.0 * (dofg[k, 6] * M0 + dofg[k, 7] * M1 + dofg[k, 8] * M2)
+            val = dof_column(kind, k, dofg, C0, C1, C2, M0, M1, M2)
         else:
             q = terms[t, 2]
             i = idx[o_prims + lo + q]
@@ -404,6 +392,30 @@ def observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, rad
         for c in range(nact):
             work[oJ + c] *= kf
     return resid, gradnorm
+
+
+@njit(cache=True, nogil=True, inline="always")
+def twist_phi(work, oJ, R0, R1, R2, W0, W1, W2, k2):
+    """work[oJ:oJ + 6] = Phi = k2 (R x W, W), a twist-form row (twist_parts; R = X - c_0,
+    k2 = 2 dr/df)."""
+    work[oJ] = k2 * (R1 * W2 - R2 * W1)
+    work[oJ + 1] = k2 * (R2 * W0 - R0 * W2)
+    work[oJ + 2] = k2 * (R0 * W1 - R1 * W0)
+    work[oJ + 3] = k2 * W0
+    work[oJ + 4] = k2 * W1
+    work[oJ + 5] = k2 * W2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def dof_column(kind, k, dofg, C0, C1, C2, M0, M1, M2):
+    """A DoF's or D_ini skeleton parameter's entry of a row (module doc), from M = W summed
+    over the bones it moves and C = X x M."""
+    if kind == REVOLUTE:  # 2 (w . (X x W) - (w x p) . W)
+        return 2.0 * (dofg[k, 0] * C0 + dofg[k, 1] * C1 + dofg[k, 2] * C2
+                      - dofg[k, 9] * M0 - dofg[k, 10] * M1 - dofg[k, 11] * M2)
+    if kind == PRISMATIC:
+        return 2.0 * (dofg[k, 0] * M0 + dofg[k, 1] * M1 + dofg[k, 2] * M2)
+    return 2.0 * (dofg[k, 6] * M0 + dofg[k, 7] * M1 + dofg[k, 8] * M2)  # skeleton in D_ini (Eq. 3)
 
 
 @njit(cache=True, nogil=True)
