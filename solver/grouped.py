@@ -10,9 +10,9 @@ The numbers are points_pass's bit for bit: every point's field, residual (Eq. 15
 coarse distance), gradient W and radial distances come from the same arithmetic in the same
 order, and each part's rows are summed into H, g and stats in point order, as there; so
 residuals, weights, segmentation (§3.6), a speculative trial's judgement and the normal
-equations are the same numbers.  Points that change part or had none go through points_pass's
-own per-point code for their rows (observation_row); the segmentation visits the parts as
-closest_part_grouped does, for all points at once.
+equations are the same numbers.  Points that change part or had none (every point in a
+problem's first pass) are grouped by their new part and evaluated by the same loops; the
+segmentation visits the parts as closest_part_grouped does, for all points at once.
 
 It applies when the pass segments and wants the normal equations in twist form (no stored
 rows), without visibility weights or the blended field, and every column is a DoF or a
@@ -38,7 +38,6 @@ from .residuals import (
     cost_residual,
     dof_column,
     field_distance,
-    observation_row,
     robust,
     twist_phi,
 )
@@ -93,17 +92,33 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
         dd = own[j] if part[j] >= 0 else np.inf
         dist[o] = dd
         new_part[o] = -1 if dd > reject else part[j]
-    # residuals, weights and stats in point order (bit for bit points_pass's); the rows of
-    # the points that changed part are kept aside, to be added in point order with their new
-    # part's (so that H, g and stats are summed in points_pass's order too)
+    # the points that changed part (or had none) are grouped by their new part and evaluated
+    # as the kept ones (the same arithmetic as observation_row's, vectorised)
     n_moved = 0
     for o in range(n):
         if new_part[o] >= 0 and new_part[o] != assign[o]:
             n_moved += 1
     moved_o = np.empty(n_moved, np.int64)
+    k = 0
+    for o in range(n):
+        if new_part[o] >= 0 and new_part[o] != assign[o]:
+            moved_o[k] = o
+            k += 1
+    start2, order2 = _group_by_part(new_part[moved_o], n_parts)
+    P2 = np.empty((3, n_moved))
+    slot2 = np.empty(n_moved, np.int64)  # a moved point's column in P2
+    for j in range(n_moved):
+        o = moved_o[order2[j]]
+        P2[0, j], P2[1, j], P2[2, j] = X[o, 0], X[o, 1], X[o, 2]
+        slot2[order2[j]] = j
+    f2, Wslot2 = _fields(P2, start2, geo, idx, n_parts, mode, np.full(n_moved, search))
+    # residuals, weights and stats in point order (bit for bit points_pass's); the rows of
+    # the points that changed part are kept aside, to be added in point order with their new
+    # part's (so that H, g and stats are summed in points_pass's order too)
     moved_row = np.empty((n_moved, max(6, H.shape[1])))
     moved_w = np.empty((3, n_moved))  # r, gradient weight, curvature weight
     kept = np.zeros((4, m))  # the kept points' r, gradient weight, curvature weight, dr/df
+    Wm = np.empty(3)
     k = 0
     for o in range(n):
         bp_old = assign[o]
@@ -117,11 +132,12 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
             _no_part(o, assign, resid, weight, geo_dist)
             continue
         assign[o] = bp
+        n_slots = idx[o_nact + n_parts + bp]
         if bp == bp_old:
-            r, kf, gn = _residual(f[j], Wslot, j, idx[o_nact + n_parts + bp], mode)
+            r, kf, gn = _residual(f[j], Wslot, j, n_slots, mode)
         else:
-            r, gn = observation_row(X0, X1, X2, bp, geo, dofg, terms, idx, n_parts, n_prims, radii, shape,
-                                    work, maxp, row_kind, mode, 0.0)
+            j2 = slot2[k]
+            r, kf, gn = _residual(f2[j2], Wslot2, j2, n_slots, mode)
             if speculative and bp_old >= 0:
                 r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, 0.0)
                 _trial_add(trial_stats, bp_old, r_old, part_scale, 1.0)
@@ -137,8 +153,9 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
         if bp == bp_old:
             kept[0, j], kept[1, j], kept[2, j], kept[3, j] = r, wt, wh, kf
         else:
-            moved_o[k] = o
-            for a in range(6 if idx[o_twist + bp] == 1 else idx[o_nact + bp]):
+            _row(bp, j2, P2, Wslot2, kf, terms, geo, dofg, idx, n_parts, n_slots, work, oJ, Wm)
+            nact = idx[o_nact + bp]
+            for a in range(6 if idx[o_twist + bp] == 1 else nact):
                 moved_row[k, a] = work[oJ + a]
             moved_w[0, k], moved_w[1, k], moved_w[2, k] = r, wt, wh
             k += 1
@@ -402,6 +419,19 @@ def _part_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, 
         else:
             break
         _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, twist, True)
+
+
+@njit(cache=True, nogil=True)
+def _row(bp, j, P, Wslot, kf, terms, geo, dofg, idx, n_parts, n_slots, work, oJ, Wm):
+    """work[oJ:] = grouped point j's row on part bp from its W (observation_row's): Phi in
+    twist form, else the compact row of _dof_row; kf = dr/df."""
+    o_nact = 2 * (n_parts + 1) + 2 * geo.shape[0]
+    if idx[o_nact + 2 * n_parts + bp] == 1:
+        i0 = idx[2 * (n_parts + 1) + idx[bp]]  # twist form's origin c_0 (observation_row)
+        twist_phi(work, oJ, P[0, j] - geo[i0, 9], P[1, j] - geo[i0, 10], P[2, j] - geo[i0, 11], Wslot[0, j],
+                  Wslot[1, j], Wslot[2, j], 2.0 * kf)
+    else:
+        _dof_row(bp, j, P, Wslot, kf, terms, dofg, idx, n_parts, idx[o_nact + bp], n_slots, work, oJ, Wm)
 
 
 @njit(cache=True, nogil=True)
