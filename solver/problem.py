@@ -241,6 +241,39 @@ def _seen_median(H, cols):
 
 
 @njit(cache=True, nogil=True)
+def regularisers(cost, w_collision, r, J, w_neutral, neutral_cols, x, neutral_state, want, H, g):
+    """Problem._regularisers' sums: `cost` plus 1/2 w |r|^2 of the collision rows (r, J; w_collision
+    > 0) and of the neutral prior's identity rows (x[neutral_state] on columns neutral_cols;
+    w_neutral > 0), in that order; with `want` their g += w J^T r and H += w J^T J."""
+    if w_collision > 0.0 and r.shape[0]:
+        s = 0.0
+        for i in range(r.shape[0]):
+            s += r[i] * r[i]
+        cost += 0.5 * w_collision * s
+        if want:
+            for a in range(J.shape[1]):
+                s = 0.0
+                for i in range(r.shape[0]):
+                    s += J[i, a] * r[i]
+                g[a] += w_collision * s
+                for b in range(J.shape[1]):
+                    s = 0.0
+                    for i in range(r.shape[0]):
+                        s += J[i, a] * J[i, b]
+                    H[a, b] += w_collision * s
+    if w_neutral > 0.0:
+        rn = np.empty(neutral_cols.shape[0])
+        s = 0.0
+        for a in range(neutral_cols.shape[0]):
+            rn[a] = x[neutral_state[a]]
+            s += rn[a] * rn[a]
+        cost += 0.5 * w_neutral * s
+        if want:
+            _add_identity_rows(H, g, neutral_cols, rn, w_neutral)
+    return cost
+
+
+@njit(cache=True, nogil=True)
 def _add_identity_rows(H, g, cols, r, w):
     """g[cols] += w r and H[cols, cols] += w (cols distinct): the numpy statements' sums, without
     their fancy indexing (5 us a call)."""
@@ -474,6 +507,8 @@ class Problem:
         # trial's evaluation runs at the trial's state
         self._geometry_at = None
         self._collision_rows = None
+        self._no_collision_rows = (np.zeros(0), np.zeros((0, self.free.size)))
+        self._no_H, self._no_g = np.zeros((0, 0)), np.zeros(0)  # (H, g) of a cost-only call
 
     @property
     def fine_mode(self):
@@ -702,39 +737,25 @@ class Problem:
         t = self.terms
         nf = self.n_free
         H, g, sc = np.zeros((nf, nf)), np.zeros(nf), np.empty((3, self.model.n_parts))
-        weights.normal_equations(
+        cost = weights.normal_equations(
             sp, sr, sf, self._Hp, self._gp, self._Hr, self._gr, self._Hf, self._gf, t.part_cols, t.part_nact,
             bool(self.options.part_weighting), float(self.coef_points), float(self.coef_rays),
             float(coef * self.options.lambda_free_space), want, H, g, sc)
-        scp, scr, scf = sc
-        cost = 0.5 * (float(scp @ sp[:, 1]) + float(scr @ sr[:, 1]) + float(scf @ sf[:, 1]))
         return H, g, cost
 
     def _regularisers(self, x, want, H, g, cost):
         """`cost` plus that at `x` of the collision rows and the neutral prior
         (Options.lambda_collision, neutral_prior; weights fixed by start); with `want`, their
         gradient and Gauss-Newton curvature are added to g and H."""
-        terms = []
+        r, J = self._no_collision_rows
         if self._collision_weight > 0.0:  # collision.py hinge rows
             geometry = self._geometry(x)  # the last pass's, at the same x
             if self._collision_rows is None or self._collision_rows[0] is not geometry:
                 self._collision_rows = (geometry, *self._collisions.rows(geometry[0], self.free))
             r, J = self._collision_rows[1:]
-            if r.size:
-                terms.append((self._collision_weight, None, r, J))
-        if self._neutral_weight > 0.0 and self._neutral_cols.size:  # towards 0
-            cols = self._neutral_cols
-            terms.append((self._neutral_weight, cols, x[self._neutral_state], None))
-        for w, cols, r, J in terms:
-            cost += 0.5 * w * float(r @ r)
-            if not want:
-                continue
-            if J is None:  # identity rows on `cols`
-                _add_identity_rows(H, g, cols, r, w)
-            else:
-                g += w * (J.T @ r)
-                H += w * (J.T @ J)
-        return cost
+        neutral = self._neutral_weight > 0.0 and self._neutral_cols.size
+        return regularisers(cost, self._collision_weight, r, J, self._neutral_weight if neutral else 0.0,
+                            self._neutral_cols, x, self._neutral_state, want, H, g)
 
     def _same_pass(self, key, x):
         now = (self.part_scale, self._vis_p, self._vis_r)
@@ -789,7 +810,7 @@ class Problem:
             self._speculation = (np.array(x, float, copy=True), sp, trial[1])
             sp = trial[0]
         _, _, cost = self._normal_equations(sp, sr, False)
-        return self._regularisers(x, False, None, None, cost)
+        return self._regularisers(x, False, self._no_H, self._no_g, cost)
 
     def rows(self, x, segment=True):
         """Unweighted residuals and dense Jacobian rows over the free parameters, points

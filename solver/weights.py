@@ -84,7 +84,8 @@ def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, p
     """Problem._normal_equations' weights and assembly in one call: sc [3, n_parts] the
     points', rays' and free space's per-part scales, and H, g (zeros) assembled (want) from
     the points' blocks, then the rays', then the free space's if it has rows (that order:
-    the same sums).  Outputs, not returned arrays: returning one costs its boxing (~3 us)."""
+    the same sums).  Outputs, not returned arrays: returning one costs its boxing (~3 us).
+    Returns the weighted cost 1/2 sum_type sum_bp sc[type, bp] rho-sum[bp]."""
     scp, scr, _, _ = scales(sp, sr, part_weighting, coef_points, coef_rays)
     sc[0] = scp
     sc[1] = scr
@@ -98,3 +99,13 @@ def normal_equations(sp, sr, sf, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact, p
             any_free |= sf[bp, 0] != 0.0
         if any_free:
             assemble(Hf, gf, part_cols, part_nact, scf, H, g)
+    return 0.5 * (_weighted_sum(scp, sp) + _weighted_sum(scr, sr) + _weighted_sum(scf, sf))
+
+
+@njit(cache=True, nogil=True)
+def _weighted_sum(scale, stats):
+    """sum_bp scale[bp] stats[bp, 1], in part order."""
+    s = 0.0
+    for bp in range(stats.shape[0]):
+        s += scale[bp] * stats[bp, 1]
+    return s

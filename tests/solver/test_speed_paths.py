@@ -540,3 +540,44 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
             np.testing.assert_array_equal(getattr(e0, k), getattr(e1, k))
         for k in e0.stats:
             np.testing.assert_array_equal(e0.stats[k], e1.stats[k])
+
+
+@pytest.mark.parametrize("options", ["tracking", "tracker", "default"])
+def test_fused_loop_equals_the_python_loop(tracking_model, options, monkeypatch):
+    """fused.run (the LM iterations in one kernel) gives levenberg_marquardt's Python loop's
+    solve bit for bit -- state, cost, iterations, evaluations, cost history, status and the
+    final evaluation -- over the coarse and Eq. 15 stages of bench-solver-like frames, with
+    §3.7 weights or without, the collision rows and the neutral prior or without."""
+    from metaball_mocap.bench.solver_bench import _frame
+    from metaball_mocap.solver import fused, lm
+    from metaball_mocap.solver.problem import tracking_options
+
+    model = tracking_model
+    layout = StateLayout(model)
+    opts = {"tracking": tracking_options(), "tracker": tracking_options(part_weighting=False, max_iterations=10),
+            "default": Options(coarse_points=500)}[options]
+    rng = np.random.default_rng(3)
+    frames = [_frame(model, layout, rng, 1500) for _ in range(3)]
+    calls = []
+    real = fused.run
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(fused, "run", counted)
+    for _, obs, x0 in frames:
+        out = {}
+        for on in (False, True):
+            monkeypatch.setattr(lm, "FUSED", on)
+            out[on] = lm.solve(model, obs, x0, options=opts)
+        a, b = out[False], out[True]
+        np.testing.assert_array_equal(a.x, b.x)
+        assert (a.cost, a.iterations, a.evaluations, a.status, a.history) == \
+            (b.cost, b.iterations, b.evaluations, b.status, b.history)
+        ea, eb = a.evaluation, b.evaluation
+        for k in ("H", "g", "point_part", "point_residual", "point_counts"):
+            np.testing.assert_array_equal(getattr(ea, k), getattr(eb, k))
+        for k in ea.stats:
+            np.testing.assert_array_equal(ea.stats[k], eb.stats[k])
+    assert len(calls) >= 2 * len(frames)  # the coarse and the Eq. 15 stages of each
