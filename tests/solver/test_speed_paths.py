@@ -554,7 +554,8 @@ def test_fused_loop_equals_the_python_loop(tracking_model, options, monkeypatch)
 
     model = tracking_model
     layout = StateLayout(model)
-    opts = {"tracking": tracking_options(), "tracker": tracking_options(part_weighting=False, max_iterations=10),
+    opts = {"tracking": tracking_options(),
+            "tracker": tracking_options(part_weighting=False, max_iterations=10),
             "default": Options(coarse_points=500)}[options]
     rng = np.random.default_rng(3)
     frames = [_frame(model, layout, rng, 1500) for _ in range(3)]
