@@ -511,14 +511,7 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
     y[layout.index("l_shoulder.rz")] += 0.3
     y[layout.index("r_knee.rx")] -= 0.4
     y[layout.index("pelvis.tx")] += 0.01
-    calls = []
-    real = grouped.grouped_points_pass
-
-    def counted(*args):
-        calls.append(1)
-        return real(*args)
-
-    monkeypatch.setattr(grouped, "grouped_points_pass", counted)
+    calls = _count_calls(monkeypatch, grouped, "grouped_points_pass")
     out = {}
     for on in (False, True):
         monkeypatch.setattr(problem_module, "GROUPED", on)
@@ -559,14 +552,7 @@ def test_fused_loop_equals_the_python_loop(tracking_model, options, monkeypatch)
             "default": Options(coarse_points=500)}[options]
     rng = np.random.default_rng(3)
     frames = [_frame(model, layout, rng, 1500) for _ in range(3)]
-    calls = []
-    real = fused.run
-
-    def counted(*args):
-        calls.append(1)
-        return real(*args)
-
-    monkeypatch.setattr(fused, "run", counted)
+    calls = _count_calls(monkeypatch, fused, "run")
     for _, obs, x0 in frames:
         out = {}
         for on in (False, True):
@@ -582,3 +568,16 @@ def test_fused_loop_equals_the_python_loop(tracking_model, options, monkeypatch)
         for k in ea.stats:
             np.testing.assert_array_equal(ea.stats[k], eb.stats[k])
     assert len(calls) >= 2 * len(frames)  # the coarse and the Eq. 15 stages of each
+
+
+def _count_calls(monkeypatch, module, name):
+    """module.name wrapped to count its calls: the list that grows by one per call."""
+    calls = []
+    real = getattr(module, name)
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(module, name, counted)
+    return calls
