@@ -156,7 +156,7 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
         if speculate:
             judged = np.zeros((n_parts, 3))
             spec_before = assign.copy()
-            grouped.grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw,
+            grouped.grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw,
                                         prim_part, reach, sphere, reject, search, part_scale, mode, assign,
                                         resid, weight, dist, geo_dist, Hp, gp, sp, judged)
             speculation = True
@@ -189,7 +189,7 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
                 Hp[:] = 0.0
                 gp[:] = 0.0
                 sp = np.zeros((n_parts, 3))
-                grouped.grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw,
+                grouped.grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw,
                                             prim_part, reach, sphere, reject, search, part_scale, mode,
                                             assign, resid, weight, dist, geo_dist, Hp, gp, sp, no_stats)
             H, g = np.zeros((nf, nf)), np.zeros(nf)

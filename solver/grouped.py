@@ -56,12 +56,13 @@ def applies(terms_apply, segment, want, rows_stored, mode, visible, blend):
 
 
 @njit(cache=True, nogil=True)
-def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, prim_reach,
-                        sphere, reject, search, part_scale, mode, assign, resid, weight, dist, geo_dist, H, g,
-                        stats, trial_stats):
-    """residuals.points_pass(X, ..., segment=True, reject, search, part_scale, want=True, mode,
-    assign, resid, weight, dist, geo_dist, H, g, stats, rows=none, visible=none, trial_stats)
-    where `applies`; trial_stats with n_parts rows makes it a speculative trial's pass."""
+def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part, prim_reach, sphere, reject,
+                        search, part_scale, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
+                        trial_stats):
+    """residuals.points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, ..., segment=True,
+    reject, search, part_scale, want=True, mode, assign, resid, weight, dist, geo_dist, H, g,
+    stats, rows=none, visible=none, trial_stats) where `applies` (its columns read neither
+    radii nor shape); trial_stats with n_parts rows makes it a speculative trial's pass."""
     n = X.shape[0]
     n_prims = geo.shape[0]
     o_prims = 2 * (n_parts + 1)
@@ -70,7 +71,7 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw,
     o_twist = o_nact + 2 * n_parts
     part_prims = idx[o_prims:o_prims + n_prims]
     speculative = trial_stats.shape[0] == n_parts
-    maxp, oJ, work, _y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
+    _maxp, oJ, work, _y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
     start, order = _group_by_part(assign, n_parts)
     m = start[n_parts]
     P = np.empty((3, n))  # the grouped points

@@ -604,8 +604,9 @@ class Problem:
                 fuzzy_points_pass(*args, self.options.fuzzy_segmentation, P["assign2"], P["share"])
             elif GROUPED and grouped.applies(self._grouped_terms, seg_p, want_p, rows_p is not None,
                                              self.mode, self._vis_p, self._blend):
-                # points_pass's arguments but segment, want, rows (and visible, blend)
-                grouped.grouped_points_pass(*args[:14], *args[15:18], args[19], *args[20:28], judged)
+                # points_pass's arguments but radii, shape, segment, want, rows (and visible, blend)
+                grouped.grouped_points_pass(*args[:6], *args[8:14], *args[15:18], args[19], *args[20:28],
+                                            judged)
             else:
                 points_pass(*args, self._vis_p, judged, self._blend)
         if self.obs.ray_origins.shape[0]:
