@@ -2,17 +2,21 @@
 
 A tracking solve spends most of its time in points passes over every stereo point (README,
 session 23), and nearly every point keeps its body part from one pass to the next.  So the
-points that had a part are evaluated part by part: for each primitive of the part, loops
-over the part's points (Eq. 6 and the gradients, the exponentials of Eq. 7, the sums), which
-the compiler vectorises, instead of one short loop over a point's primitives per point.
+points are grouped by the part they had and evaluated part by part: for each primitive of
+the part, loops over the part's points (Eq. 6 and the gradients, the exponentials of Eq. 7,
+the sums), which the compiler vectorises, instead of one short loop over a point's
+primitives per point.  The segmentation (§3.6) visits the parts as closest_part_grouped
+does, for all points at once; the points that change part (or had none: every point in a
+problem's first pass) are grouped by their new part and evaluated alike.  Residuals (Eq. 15,
+or the coarse distance), robust weights, stats and each part's normal equations are summed
+over these groups in loops that vectorise too (session 26): J^T W J and J^T W r part by
+part over the points (twist form or the compact rows of _dof_sums), the exponentials and
+logarithms by vmath.
 
-The numbers are points_pass's bit for bit: every point's field, residual (Eq. 15, or the
-coarse distance), gradient W and radial distances come from the same arithmetic in the same
-order, and each part's rows are summed into H, g and stats in point order, as there; so
-residuals, weights, segmentation (§3.6), a speculative trial's judgement and the normal
-equations are the same numbers.  Points that change part or had none (every point in a
-problem's first pass) are grouped by their new part and evaluated by the same loops; the
-segmentation visits the parts as closest_part_grouped does, for all points at once.
+The numbers are points_pass's to rounding: the same segmentation and distances bit for bit
+(the same arithmetic), the residuals, weights, costs and normal equations within ~1e-15
+relative (the sums run in another order; vmath's exp and log are within an ulp of math's).
+tests/solver/test_speed_paths.py compares them.
 
 It applies when the pass segments and wants the normal equations in twist form (no stored
 rows), without visibility weights or the blended field, and every column is a DoF or a
@@ -26,21 +30,18 @@ from numba import njit
 
 from .field import SQRT_D_SKIN
 from .residuals import (
-    D_CUTOFF,
+    FAR_DISTANCE,
     MAX_SLOTS,
+    PRISMATIC,
+    REVOLUTE,
     SKEL_DOF,
     SQRT_D_COARSE,
-    _add_row,
+    SQRT_D_T,
     _no_part,
     _pass_finish,
     _pass_scratch,
-    _trial_add,
-    cost_residual,
-    dof_column,
-    field_distance,
-    robust,
-    twist_phi,
 )
+from .vmath import LN2, exp_neg2, log_array
 
 
 def applies_to_terms(terms):
@@ -66,35 +67,29 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
     n = X.shape[0]
     n_prims = geo.shape[0]
     o_prims = 2 * (n_parts + 1)
-    o_slot = o_prims + n_prims
-    o_nact = o_slot + n_prims
-    o_twist = o_nact + 2 * n_parts
+    o_nact = o_prims + 2 * n_prims
     part_prims = idx[o_prims:o_prims + n_prims]
     speculative = trial_stats.shape[0] == n_parts
-    _maxp, oJ, work, _y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
+    # 1. the points grouped by their previous part: fields, segmentation (§3.6) at this state
     start, order = _group_by_part(assign, n_parts)
     m = start[n_parts]
-    P = np.empty((3, n))  # the grouped points
-    for j in range(n):
-        o = order[j]
-        P[0, j], P[1, j], P[2, j] = X[o, 0], X[o, 1], X[o, 2]
+    P = _gather(X, order)
     own = np.full(n, search)  # radial distance to the part's skin (closest_part_grouped's)
     f, Wslot = _fields(P, start, geo, idx, n_parts, mode, own)
-    # §3.6 at this state: the part is kept unless another is closer (or none is within reject)
     first = np.full(n, -1, np.int64)
     for bp in range(n_parts):
         first[start[bp]:start[bp + 1]] = bp
     part = _segment(P, first, own, search, sphere, Rw, cw, lw, prim_reach, idx, part_prims)
     new_part = np.empty(n, np.int64)
-    slot_of = np.full(n, -1, np.int64)  # the point's column in the grouped arrays
+    keep = np.zeros(m, np.bool_)  # grouped point j keeps its part
     for j in range(n):
         o = order[j]
-        slot_of[o] = j if j < m else -1
         dd = own[j] if part[j] >= 0 else np.inf
         dist[o] = dd
         new_part[o] = -1 if dd > reject else part[j]
-    # the points that changed part (or had none) are grouped by their new part and evaluated
-    # as the kept ones (the same arithmetic as observation_row's, vectorised)
+        if j < m:
+            keep[j] = new_part[o] == first[j]
+    # 2. the points that changed part (or had none) grouped by their new part, evaluated alike
     n_moved = 0
     for o in range(n):
         if new_part[o] >= 0 and new_part[o] != assign[o]:
@@ -106,65 +101,81 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
             moved_o[k] = o
             k += 1
     start2, order2 = _group_by_part(new_part[moved_o], n_parts)
-    P2 = np.empty((3, n_moved))
-    slot2 = np.empty(n_moved, np.int64)  # a moved point's column in P2
-    for j in range(n_moved):
-        o = moved_o[order2[j]]
-        P2[0, j], P2[1, j], P2[2, j] = X[o, 0], X[o, 1], X[o, 2]
-        slot2[order2[j]] = j
+    order2 = moved_o[order2]  # the point of each grouped moved point
+    P2 = _gather(X, order2)
     f2, Wslot2 = _fields(P2, start2, geo, idx, n_parts, mode, np.full(n_moved, search))
-    # residuals, weights and stats in point order (bit for bit points_pass's); the rows of
-    # the points that changed part are kept aside, to be added in point order with their new
-    # part's (so that H, g and stats are summed in points_pass's order too)
-    moved_row = np.empty((n_moved, max(6, H.shape[1])))
-    moved_w = np.empty((3, n_moved))  # r, gradient weight, curvature weight
-    kept = np.zeros((4, m))  # the kept points' r, gradient weight, curvature weight, dr/df
-    Wm = np.empty(3)
-    k = 0
-    for o in range(n):
-        bp_old = assign[o]
-        bp = new_part[o]
-        j = slot_of[o]
-        X0, X1, X2 = X[o, 0], X[o, 1], X[o, 2]
-        if bp < 0:
-            if speculative and bp_old >= 0:
-                r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, 0.0)
-                _trial_add(trial_stats, bp_old, r_old, part_scale, 1.0)
-            _no_part(o, assign, resid, weight, geo_dist)
-            continue
-        assign[o] = bp
-        n_slots = idx[o_nact + n_parts + bp]
-        if bp == bp_old:
-            r, kf, gn = _residual(f[j], Wslot, j, n_slots, mode)
-        else:
-            j2 = slot2[k]
-            r, kf, gn = _residual(f2[j2], Wslot2, j2, n_slots, mode)
-            if speculative and bp_old >= 0:
-                r_old = cost_residual(X0, X1, X2, bp_old, geo, idx, n_parts, mode, 0.0)
-                _trial_add(trial_stats, bp_old, r_old, part_scale, 1.0)
-        rho, wt, wh = robust(r, part_scale[bp])
-        resid[o] = r
-        weight[o] = wt
-        geo_dist[o] = abs(r) / gn if gn > 0.0 else np.inf
-        stats[bp, 0] += 1.0
-        stats[bp, 1] += rho
-        if speculative and bp == bp_old:
-            trial_stats[bp, 0] += 1.0
-            trial_stats[bp, 1] += rho
-        if bp == bp_old:
-            kept[0, j], kept[1, j], kept[2, j], kept[3, j] = r, wt, wh, kf
-        else:
-            _row(bp, j2, P2, Wslot2, kf, terms, geo, dofg, idx, n_parts, n_slots, work, oJ, Wm)
-            nact = idx[o_nact + bp]
-            for a in range(6 if idx[o_twist + bp] == 1 else nact):
-                moved_row[k, a] = work[oJ + a]
-            moved_w[0, k], moved_w[1, k], moved_w[2, k] = r, wt, wh
-            k += 1
-    # the rows, part by part, in point order
+    # residuals and robust weights (a kept point's under its part, which a speculative trial's
+    # cost takes for every point that had a part), stats, and the outputs
+    K = np.empty((6, m))  # r, gradient weight, curvature weight, dr/df, rho, |grad_X r|
+    K2 = np.empty((6, n_moved))
+    L, U, Ei = np.empty(max(m, n_moved)), np.empty(max(m, n_moved)), np.empty(max(m, n_moved), np.int64)
+    all_kept = np.ones(n_moved, np.bool_)
+    no_trial = np.zeros((0, 2))
     for bp in range(n_parts):
-        _part_rows(bp, start[bp], start[bp + 1], P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w,
-                   terms, geo, dofg, idx, n_parts, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ)
+        n_slots = idx[o_nact + n_parts + bp]
+        j0, j1 = start[bp], start[bp + 1]
+        _part_residuals(j0, j1, f, Wslot, n_slots, mode, part_scale[bp], K, L, U, Ei)
+        _part_stats(bp, j0, j1, keep, K, stats, trial_stats if speculative else no_trial)
+        j0, j1 = start2[bp], start2[bp + 1]
+        _part_residuals(j0, j1, f2, Wslot2, n_slots, mode, part_scale[bp], K2, L, U, Ei)
+        _part_stats(bp, j0, j1, all_kept, K2, stats, no_trial)
+    for o in range(n):
+        if new_part[o] < 0:
+            _no_part(o, assign, resid, weight, geo_dist)
+        else:
+            assign[o] = new_part[o]
+    _outputs(K, order, keep, resid, weight, geo_dist)
+    _outputs(K2, order2, all_kept, resid, weight, geo_dist)
+    # 3. the normal equations, part by part over both groups' columns
+    _maxp, _oJ, _work, _y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
+    most = 1
+    for bp in range(n_parts):
+        most = max(most, start[bp + 1] - start[bp], start2[bp + 1] - start2[bp])
+    Jc = np.empty((max(6, H.shape[1]), most))
+    Wsum = np.empty((6, most))
+    for bp in range(n_parts):
+        for Pk, Wk, Kk, j0, j1 in ((P, Wslot, K, start[bp], start[bp + 1]),
+                                   (P2, Wslot2, K2, start2[bp], start2[bp + 1])):
+            _part_rows(bp, j0, j1, Pk, Wk, Kk, terms, dofg, geo, idx, n_parts, H, g, stats, M, g6, Jc, Wsum)
     _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
+
+
+@njit(cache=True, nogil=True)
+def _gather(X, order):
+    """X[order].T: the grouped points, one coordinate per row."""
+    P = np.empty((3, order.shape[0]))
+    for j in range(order.shape[0]):
+        o = order[j]
+        P[0, j], P[1, j], P[2, j] = X[o, 0], X[o, 1], X[o, 2]
+    return P
+
+
+@njit(cache=True, nogil=True)
+def _outputs(K, order, keep, resid, weight, geo_dist):
+    """resid, weight and geo_dist (|r| / |grad_X r|) of the grouped points that keep their part."""
+    for j in range(K.shape[1]):
+        if keep[j]:
+            o = order[j]
+            r, gn = K[0, j], K[5, j]
+            resid[o] = r
+            weight[o] = K[1, j]
+            geo_dist[o] = abs(r) / gn if gn > 0.0 else np.inf
+
+
+@njit(cache=True, nogil=True)
+def _part_rows(bp, j0, j1, P, Wslot, K, terms, dofg, geo, idx, n_parts, H, g, stats, M, g6, Jc, Wsum):
+    """Part bp's rows of the grouped points j0..j1 (those with zero weights in K add nothing):
+    in twist form into M and g6 (_twist_sums), else into H, g and stats (_dof_sums)."""
+    if j1 == j0:
+        return
+    o_prims = 2 * (n_parts + 1)
+    o_nact = o_prims + 2 * geo.shape[0]
+    if idx[o_nact + 2 * n_parts + bp] == 1:
+        i0 = idx[o_prims + idx[bp]]  # twist form's origin c_0 (observation_row)
+        _twist_sums(bp, j0, j1, P, Wslot, K, geo[i0, 9], geo[i0, 10], geo[i0, 11], M, g6, Jc)
+    else:
+        _dof_sums(bp, j0, j1, P, Wslot, K, terms, dofg, idx, n_parts, idx[o_nact + bp],
+                  idx[o_nact + n_parts + bp], H, g, stats, Jc, Wsum)
 
 
 @njit(cache=True, nogil=True)
@@ -210,7 +221,7 @@ def _fields(P, start, geo, idx, n_parts, mode, own):
         most = max(most, start[bp + 1] - start[bp])
     f = np.full(m, np.inf) if mode == 1 else np.zeros(m)
     Wslot = np.empty((3 * max_slots, m))
-    D, E, G = np.empty(most), np.empty(most), np.empty((3, most))
+    D, E, G, T = np.empty(most), np.empty(most), np.empty((3, most)), np.empty(most)
     B = np.zeros((9, most) if mode == 1 else (9, 0))
     for bp in range(n_parts):
         j0, j1, n_slots = start[bp], start[bp + 1], idx[o_nact + n_parts + bp]
@@ -218,7 +229,7 @@ def _fields(P, start, geo, idx, n_parts, mode, own):
         if mode == 1:
             _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, B)
         else:
-            _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G)
+            _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G, T)
     return f, Wslot
 
 
@@ -230,7 +241,7 @@ def _primitive(geo, i):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # no zero-division branches: the loops vectorise
-def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G):
+def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G, T):
     """Eq. 6-7 of part bp's primitives at the grouped points j0..j1: f, W per bone slot (as
     observation_row sums them: primitive by primitive, from 0) and the radial distance to the
     part's closest lone skin (closest_part_grouped's, min over the primitives).  D, E, G:
@@ -241,6 +252,7 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
         i = idx[o_prims + q]
         s = 3 * idx[o_slot + i] if n_slots > 1 else 0
         R0, R1, R2, R3, R4, R5, R6, R7, R8, c0, c1, c2, l0, l1, l2 = _primitive(geo, i)
+        h0, h1, h2 = 2.0 / l0, 2.0 / l1, 2.0 / l2
         Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
         ownj = own[j0:j1]
         G0, G1, G2 = G[0], G[1], G[2]
@@ -249,7 +261,7 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
             y0 = (R0 * dx + R3 * dy + R6 * dz) / l0  # R^T (X - c) / L   (Eq. 6)
             y1 = (R1 * dx + R4 * dy + R7 * dz) / l1
             y2 = (R2 * dx + R5 * dy + R8 * dz) / l2
-            g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
+            g0, g1, g2 = y0 * h0, y1 * h1, y2 * h2
             d = y0 * y0 + y1 * y1 + y2 * y2
             D[j] = d
             G0[j] = R0 * g0 + R1 * g1 + R2 * g2  # G_i = grad_X d_i
@@ -257,8 +269,7 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
             G2[j] = R6 * g0 + R7 * g1 + R8 * g2
             rd = math.sqrt(dx * dx + dy * dy + dz * dz) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
             ownj[j] = rd if rd < ownj[j] else ownj[j]
-        for j in range(nj):
-            E[j] = math.exp(-2.0 * D[j]) if D[j] < D_CUTOFF else 0.0  # Eq. 7
+        exp_neg2(D, E, T, nj)  # Eq. 7
         fj = f[j0:j1]
         w0, w1, w2 = Wslot[s, j0:j1], Wslot[s + 1, j0:j1], Wslot[s + 2, j0:j1]
         for j in range(nj):
@@ -315,154 +326,229 @@ def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, ow
 def _segment(P, first, best, bound, sphere, Rw, cw, lw, prim_reach, part_ptr, part_prims):
     """§3.6 for the grouped points P: closest_part_grouped(..., first[j], P[:, j], bound) of
     each, given best[j] = min(bound, the radial distance to part first[j]'s closest primitive)
-    -- the other parts visited in the same order with the same tests, part by part for all
-    points at once (each part's bounding-sphere test is one vectorised loop).  Returns the
-    parts (-1: none within the bound); best[j] becomes the distance to it."""
+    -- the other parts visited in the same order with the same tests and arithmetic, part by
+    part for all points at once: the bounding-sphere test, then each primitive's over the
+    points near the part (vectorised loops over those points).  Returns the parts (-1: none
+    within the bound); best[j] becomes the distance to it."""
     n = P.shape[1]
     part = np.empty(n, np.int64)
     for j in range(n):
         part[j] = first[j] if first[j] >= 0 and best[j] < bound else -1
-    near = np.empty(n, np.bool_)
+    near = np.empty(n, np.int64)
+    sel = np.empty(n + 1, np.int64)
+    Q = np.empty((4, n))  # the near points and their best distance so far
+    hit = np.empty(n)  # 1: a primitive of this part is the closest so far
     Px, Py, Pz = P[0], P[1], P[2]
     for bp in range(sphere.shape[0]):
         s0, s1, s2, sr = sphere[bp, 0], sphere[bp, 1], sphere[bp, 2], sphere[bp, 3]
         for j in range(n):
             dx, dy, dz = Px[j] - s0, Py[j] - s1, Pz[j] - s2
             t = best[j] + sr
-            near[j] = t > 0.0 and dx * dx + dy * dy + dz * dz < t * t and first[j] != bp
+            near[j] = (t > 0.0) & (dx * dx + dy * dy + dz * dz < t * t) & (first[j] != bp)  # no branches
+        nn = 0
         for j in range(n):
-            if near[j]:
-                _visit_part(bp, j, Px[j], Py[j], Pz[j], best, part, Rw, cw, lw, prim_reach, part_ptr,
-                            part_prims)
+            sel[nn] = j
+            nn += near[j]
+        if nn == 0:
+            continue
+        for q in range(nn):
+            j = sel[q]
+            Q[0, q], Q[1, q], Q[2, q], Q[3, q] = Px[j], Py[j], Pz[j], best[j]
+            hit[q] = 0.0
+        Q0, Q1, Q2, Qb = Q[0, :nn], Q[1, :nn], Q[2, :nn], Q[3, :nn]
+        for k in range(part_ptr[bp], part_ptr[bp + 1]):
+            i = part_prims[k]
+            c0, c1, c2, reach = cw[i, 0], cw[i, 1], cw[i, 2], prim_reach[i]
+            R00, R01, R02 = Rw[i, 0, 0], Rw[i, 0, 1], Rw[i, 0, 2]
+            R10, R11, R12 = Rw[i, 1, 0], Rw[i, 1, 1], Rw[i, 1, 2]
+            R20, R21, R22 = Rw[i, 2, 0], Rw[i, 2, 1], Rw[i, 2, 2]
+            l0, l1, l2 = lw[i, 0], lw[i, 1], lw[i, 2]
+            for q in range(nn):  # closest_part_grouped's test and radial distance
+                dx, dy, dz = Q0[q] - c0, Q1[q] - c1, Q2[q] - c2
+                n2 = dx * dx + dy * dy + dz * dz
+                t = Qb[q] + reach
+                y0 = (R00 * dx + R10 * dy + R20 * dz) / l0
+                y1 = (R01 * dx + R11 * dy + R21 * dz) / l1
+                y2 = (R02 * dx + R12 * dy + R22 * dz) / l2
+                d = y0 * y0 + y1 * y1 + y2 * y2
+                rd = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+                closer = t > 0.0 and n2 < t * t and rd < Qb[q]
+                Qb[q] = rd if closer else Qb[q]
+                hit[q] = 1.0 if closer else hit[q]
+        for q in range(nn):
+            if hit[q] != 0.0:
+                j = sel[q]
+                best[j] = Qb[q]
+                part[j] = bp
     return part
 
 
-@njit(cache=True, nogil=True)
-def _visit_part(bp, j, X0, X1, X2, best, part, Rw, cw, lw, prim_reach, part_ptr, part_prims):
-    """closest_part_grouped's visit of part bp's primitives for grouped point j."""
-    for q in range(part_ptr[bp], part_ptr[bp + 1]):
-        i = part_prims[q]
-        dx, dy, dz = X0 - cw[i, 0], X1 - cw[i, 1], X2 - cw[i, 2]
-        n2 = dx * dx + dy * dy + dz * dz
-        t = best[j] + prim_reach[i]
-        if t <= 0.0 or n2 >= t * t:
-            continue
-        y0 = (Rw[i, 0, 0] * dx + Rw[i, 1, 0] * dy + Rw[i, 2, 0] * dz) / lw[i, 0]
-        y1 = (Rw[i, 0, 1] * dx + Rw[i, 1, 1] * dy + Rw[i, 2, 1] * dz) / lw[i, 1]
-        y2 = (Rw[i, 0, 2] * dx + Rw[i, 1, 2] * dy + Rw[i, 2, 2] * dz) / lw[i, 2]
-        d = y0 * y0 + y1 * y1 + y2 * y2
-        rd = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
-        if rd < best[j]:
-            best[j] = rd
-            part[j] = bp
-
-
-@njit(cache=True, nogil=True)
-def _residual(f, Wslot, j, n_slots, mode):
-    """Eq. 15 (mode 0) or its distance form (mode 2) of field f (mode 1: f is the coarse
-    distance), dr/df and |grad_X r|, as observation_row computes them."""
-    if mode == 2:
-        r, kf = field_distance(f)
-    elif mode == 1:
-        r, kf = f, 1.0
-    else:
-        r, kf = f - 0.5, 1.0
-    W0 = W1 = W2 = 0.0
-    for s in range(n_slots):
-        W0 += Wslot[3 * s, j]
-        W1 += Wslot[3 * s + 1, j]
-        W2 += Wslot[3 * s + 2, j]
-    return r, kf, 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)
-
-
-@njit(cache=True, nogil=True)
-def _next_row(bp, jj, j1, kk, new_part, order, moved_o):
-    """The next row of part bp in point order: (jj, kk, kept?) -- the kept point at grouped
-    index jj or the moved point kk, whichever comes first; (j1, len, False) after the last."""
-    while jj < j1 and new_part[order[jj]] != bp:
-        jj += 1
-    while kk < moved_o.shape[0] and new_part[moved_o[kk]] != bp:
-        kk += 1
-    take_kept = jj < j1 and (kk >= moved_o.shape[0] or order[jj] < moved_o[kk])
-    return jj, kk, take_kept
-
-
-@njit(cache=True, nogil=True)
-def _part_rows(bp, j0, j1, P, Wslot, kept, new_part, order, moved_o, moved_row, moved_w, terms, geo, dofg,
-               idx, n_parts, H, g, stats, M, g6, bufJ, bufWJ, count, work, oJ):
-    """Part bp's rows added to its normal equations in point order (residuals._add_row, as
-    points_pass adds them): a kept point's row from W (twist form Phi, or the compact row of
-    _dof_row), or a moved point's row as observation_row gave it."""
-    o_prims = 2 * (n_parts + 1)
-    o_nact = o_prims + 2 * geo.shape[0]
-    nact = idx[o_nact + bp]
-    twist = idx[o_nact + 2 * n_parts + bp] == 1
-    n_slots = idx[o_nact + n_parts + bp]
-    i0 = idx[o_prims + idx[bp]]  # twist form's origin c_0 (observation_row)
-    Wm = np.empty(3)
-    jj, kk = j0, 0
-    while True:
-        jj, kk, take_kept = _next_row(bp, jj, j1, kk, new_part, order, moved_o)
-        if take_kept:
-            if twist:
-                twist_phi(work, oJ, P[0, jj] - geo[i0, 9], P[1, jj] - geo[i0, 10], P[2, jj] - geo[i0, 11],
-                          Wslot[0, jj], Wslot[1, jj], Wslot[2, jj], 2.0 * kept[3, jj])
-            else:
-                _dof_row(bp, jj, P, Wslot, kept[3, jj], terms, dofg, idx, n_parts, nact, n_slots, work, oJ,
-                         Wm)
-            r, wt, wh = kept[0, jj], kept[1, jj], kept[2, jj]
-            jj += 1
-        elif kk < moved_o.shape[0]:
-            for a in range(6 if twist else nact):
-                work[oJ + a] = moved_row[kk, a]
-            r, wt, wh = moved_w[0, kk], moved_w[1, kk], moved_w[2, kk]
-            kk += 1
+@njit(cache=True, nogil=True, error_model="numpy")
+def _part_residuals(j0, j1, f, Wslot, n_slots, mode, scale, K, L, U, E):
+    """K[:, j] = (r, gradient weight, curvature weight, dr/df, rho, |grad_X r|) of the grouped
+    points j0..j1 of one part: _residual's and robust's (with the part's scale), in loops that
+    vectorise (their logs by vmath.log_array, so within an ulp of theirs).  L, U, E: scratch
+    of j1 - j0 entries (E int64)."""
+    n = j1 - j0
+    fj = f[j0:j1]
+    if mode == 2:  # residuals.field_distance
+        for j in range(n):
+            L[j] = max(fj[j], 1e-300)
+        log_array(L, L, E, n)
+    for j in range(n):
+        fv = fj[j]
+        if mode == 2:
+            s = math.sqrt(max(-0.5 * L[j], 0.0))
+            r_in, k_in = 0.5 * (L[j] + LN2), 0.5 / fv
+            r_out, k_out = -2.0 * SQRT_D_T * (s - SQRT_D_T), SQRT_D_T / (2.0 * fv * s)
+            r = r_in if fv >= 0.5 else (r_out if fv >= 1e-290 else FAR_DISTANCE)
+            kf = k_in if fv >= 0.5 else (k_out if fv >= 1e-290 else 0.0)
+        elif mode == 1:
+            r, kf = fv, 1.0
         else:
-            break
-        _add_row(H, g, stats, M, g6, bufJ, bufWJ, count, bp, nact, work, oJ, wh, wt, r, twist, True)
+            r, kf = fv - 0.5, 1.0
+        W0 = W1 = W2 = 0.0
+        for sl in range(n_slots):
+            W0 += Wslot[3 * sl, j0 + j]
+            W1 += Wslot[3 * sl + 1, j0 + j]
+            W2 += Wslot[3 * sl + 2, j0 + j]
+        K[0, j0 + j] = r
+        K[3, j0 + j] = kf
+        K[5, j0 + j] = 2.0 * kf * math.sqrt(W0 * W0 + W1 * W1 + W2 * W2)
+        U[j] = 1.0 + r * r / scale ** 2 if scale > 0.0 else 1.0
+    log_array(U, L, E, n)
+    for j in range(n):  # residuals.robust (its log1p as residuals.log1p)
+        r = K[0, j0 + j]
+        if scale > 0.0:
+            s2 = scale * scale
+            z = r * r / s2
+            u = U[j]
+            wg = 1.0 / (1.0 + z)
+            K[4, j0 + j] = s2 * (z if u == 1.0 else L[j] * (z / (u - 1.0)))
+            K[1, j0 + j] = wg
+            K[2, j0 + j] = max((1.0 - z) * wg * wg, 0.1 * wg)
+        else:
+            K[4, j0 + j] = r * r
+            K[1, j0 + j] = 1.0
+            K[2, j0 + j] = 1.0
 
 
 @njit(cache=True, nogil=True)
-def _row(bp, j, P, Wslot, kf, terms, geo, dofg, idx, n_parts, n_slots, work, oJ, Wm):
-    """work[oJ:] = grouped point j's row on part bp from its W (observation_row's): Phi in
-    twist form, else the compact row of _dof_row; kf = dr/df."""
-    o_nact = 2 * (n_parts + 1) + 2 * geo.shape[0]
-    if idx[o_nact + 2 * n_parts + bp] == 1:
-        i0 = idx[2 * (n_parts + 1) + idx[bp]]  # twist form's origin c_0 (observation_row)
-        twist_phi(work, oJ, P[0, j] - geo[i0, 9], P[1, j] - geo[i0, 10], P[2, j] - geo[i0, 11], Wslot[0, j],
-                  Wslot[1, j], Wslot[2, j], 2.0 * kf)
-    else:
-        _dof_row(bp, j, P, Wslot, kf, terms, dofg, idx, n_parts, idx[o_nact + bp], n_slots, work, oJ, Wm)
+def _part_stats(bp, j0, j1, keep, K, stats, trial_stats):
+    """Part bp's grouped points j0..j1: stats' (count, sum rho) of those it keeps (the others'
+    weights in K are zeroed: no row), and a speculative trial's of them all (trial_stats with
+    no rows: none)."""
+    n_kept = 0
+    s = 0.0
+    t = 0.0
+    for j in range(j0, j1):
+        t += K[4, j]
+        if keep[j]:
+            n_kept += 1
+            s += K[4, j]
+        else:
+            K[0, j] = K[1, j] = K[2, j] = K[3, j] = 0.0
+    stats[bp, 0] += n_kept
+    stats[bp, 1] += s
+    if trial_stats.shape[0] > 0:
+        trial_stats[bp, 0] += j1 - j0
+        trial_stats[bp, 1] += t
 
 
-@njit(cache=True, nogil=True)
-def _dof_row(bp, j, P, Wslot, kf, terms, dofg, idx, n_parts, nact, n_slots, work, oJ, Wm):
-    """work[oJ:oJ + nact] = the row of grouped point j on part bp (observation_row's DoF terms,
-    in its order, times dr/df kf)."""
-    X0, X1, X2 = P[0, j], P[1, j], P[2, j]
-    for c in range(nact):
-        work[oJ + c] = 0.0
+@njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _twist_sums(bp, j0, j1, P, Wslot, K, c0, c1, c2, M, g6, Phi):
+    """Part bp's kept rows in twist form summed into M[bp] and g6[bp] (_twist_add's sums over
+    the grouped points j0..j1; a point that left the part has zero weights in K)."""
+    nj = j1 - j0
+    for j in range(nj):
+        jj = j0 + j
+        R0, R1, R2 = P[0, jj] - c0, P[1, jj] - c1, P[2, jj] - c2
+        W0, W1, W2 = Wslot[0, jj], Wslot[1, jj], Wslot[2, jj]
+        k2 = 2.0 * K[3, jj]
+        Phi[0, j] = k2 * (R1 * W2 - R2 * W1)
+        Phi[1, j] = k2 * (R2 * W0 - R0 * W2)
+        Phi[2, j] = k2 * (R0 * W1 - R1 * W0)
+        Phi[3, j] = k2 * W0
+        Phi[4, j] = k2 * W1
+        Phi[5, j] = k2 * W2
+    wt, wh, r = K[1, j0:j1], K[2, j0:j1], K[0, j0:j1]
+    for a in range(6):
+        pa = Phi[a, :nj]
+        s = 0.0
+        for j in range(nj):
+            s += wt[j] * r[j] * pa[j]
+        g6[bp, a] += s
+        for b in range(a, 6):
+            pb = Phi[b, :nj]
+            s0 = 0.0
+            s1 = 0.0
+            for j in range(nj):
+                q = pa[j] * pb[j]
+                s0 += wh[j] * q
+                s1 += wt[j] * q
+            M[bp, 0, a, b] += s0
+            M[bp, 1, a, b] += s1
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _dof_sums(bp, j0, j1, P, Wslot, K, terms, dofg, idx, n_parts, nact, n_slots, H, g, stats, Jc, Wm):
+    """Part bp's kept rows (_dof_row's, columns of Jc) summed into H[bp], g[bp] and
+    stats[bp, 2] (_add_row's sums over the grouped points j0..j1)."""
+    nj = j1 - j0
+    X0, X1, X2 = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
+    Jc[:nact, :nj] = 0.0
     last_mask = -1
-    C0 = C1 = C2 = 0.0
     for t in range(idx[n_parts + 1 + bp], idx[n_parts + 2 + bp]):
         kind = terms[t, 0]
         k = terms[t, 2]
         mask = terms[t, 3]
-        if mask != last_mask:  # W summed over the bones this parameter moves
-            Wm[0] = Wm[1] = Wm[2] = 0.0
+        if mask != last_mask:  # W summed over the bones this parameter moves, and X x W
+            Wm[:3, :nj] = 0.0
             for s in range(n_slots):
                 if (mask >> s) & 1:
-                    Wm[0] += Wslot[3 * s, j]
-                    Wm[1] += Wslot[3 * s + 1, j]
-                    Wm[2] += Wslot[3 * s + 2, j]
-            C0 = X1 * Wm[2] - X2 * Wm[1]  # X x W
-            C1 = X2 * Wm[0] - X0 * Wm[2]
-            C2 = X0 * Wm[1] - X1 * Wm[0]
+                    for j in range(nj):
+                        Wm[0, j] += Wslot[3 * s, j0 + j]
+                        Wm[1, j] += Wslot[3 * s + 1, j0 + j]
+                        Wm[2, j] += Wslot[3 * s + 2, j0 + j]
+            for j in range(nj):
+                Wm[3, j] = X1[j] * Wm[2, j] - X2[j] * Wm[1, j]
+                Wm[4, j] = X2[j] * Wm[0, j] - X0[j] * Wm[2, j]
+                Wm[5, j] = X0[j] * Wm[1, j] - X1[j] * Wm[0, j]
             last_mask = mask
-        work[oJ + terms[t, 1]] += dof_column(kind, k, dofg, C0, C1, C2, Wm[0], Wm[1], Wm[2])
-    if kf != 1.0:
-        for c in range(nact):
-            work[oJ + c] *= kf
+        col = Jc[terms[t, 1], :nj]
+        if kind == REVOLUTE:
+            w0, w1, w2, p0, p1, p2 = dofg[k, 0], dofg[k, 1], dofg[k, 2], dofg[k, 9], dofg[k, 10], dofg[k, 11]
+            for j in range(nj):
+                col[j] += 2.0 * (w0 * Wm[3, j] + w1 * Wm[4, j] + w2 * Wm[5, j]
+                                 - p0 * Wm[0, j] - p1 * Wm[1, j] - p2 * Wm[2, j])
+        else:
+            e = 0 if kind == PRISMATIC else 6
+            w0, w1, w2 = dofg[k, e], dofg[k, e + 1], dofg[k, e + 2]
+            for j in range(nj):
+                col[j] += 2.0 * (w0 * Wm[0, j] + w1 * Wm[1, j] + w2 * Wm[2, j])
+    kf = K[3, j0:j1]
+    wt, wh, r = K[1, j0:j1], K[2, j0:j1], K[0, j0:j1]
+    tot = 0.0
+    for a in range(nact):
+        ca = Jc[a, :nj]
+        for j in range(nj):
+            ca[j] *= kf[j]
+        s = 0.0
+        s2 = 0.0
+        for j in range(nj):
+            s += wt[j] * r[j] * ca[j]
+            s2 += wt[j] * ca[j] * ca[j]
+        g[bp, a] += s
+        tot += s2
+    for a in range(nact):
+        ca = Jc[a, :nj]
+        for b in range(a, nact):
+            cb = Jc[b, :nj]
+            s = 0.0
+            for j in range(nj):
+                s += wh[j] * ca[j] * cb[j]
+            H[bp, a, b] += s
+    stats[bp, 2] += tot
 
 
 assert MAX_SLOTS <= 63  # the terms' slot masks are int64 bit sets

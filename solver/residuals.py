@@ -49,6 +49,8 @@ T_COARSE = 0.5  # = the skin; larger level sets were tried and widen the basin l
 SQRT_D_COARSE = math.sqrt(-math.log(T_COARSE) / 2.0)
 D_CUTOFF = 40.0  # exp(-2 d) < 2e-35 beyond: taken as 0 (avoids slow denormals, changes nothing)
 SQRT_D_T = math.sqrt(math.log(2.0) / 2.0)  # sqrt(d) on a lone primitive's skin (exp(-2 d) = 1/2)
+# field_distance at f < 1e-290
+FAR_DISTANCE = -2.0 * SQRT_D_T * (math.sqrt(0.5 * 290.0 * math.log(10.0)) - SQRT_D_T)
 
 
 @njit(cache=True, nogil=True)
@@ -62,7 +64,7 @@ def field_distance(f):
     if f >= 0.5:
         return 0.5 * math.log(2.0 * f), 0.5 / f
     if f < 1e-290:
-        return -2.0 * SQRT_D_T * (math.sqrt(0.5 * 290.0 * math.log(10.0)) - SQRT_D_T), 0.0
+        return FAR_DISTANCE, 0.0
     s = math.sqrt(-0.5 * math.log(f))
     return -2.0 * SQRT_D_T * (s - SQRT_D_T), SQRT_D_T / (2.0 * f * s)
 
@@ -536,7 +538,15 @@ def robust(resid, scale):
     s2 = scale * scale
     z = resid * resid / s2
     wg = 1.0 / (1.0 + z)
-    return s2 * math.log1p(z), wg, max((1.0 - z) * wg * wg, 0.1 * wg)
+    return s2 * log1p(z), wg, max((1.0 - z) * wg * wg, 0.1 * wg)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def log1p(z):
+    """math.log1p(z) for z >= 0 within 2 ulp, ~2x faster (a log and a division, Goldberg 1991,
+    Theorem 4: u = 1 + z rounded, log(u) z / (u - 1))."""
+    u = 1.0 + z
+    return z if u == 1.0 else math.log(u) * (z / (u - 1.0))
 
 
 @njit(cache=True, nogil=True)

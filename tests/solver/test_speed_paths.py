@@ -267,18 +267,21 @@ def test_a_speculative_trial_judges_and_evaluates_as_the_plain_passes(tracking_m
             np.testing.assert_array_equal(a.stats[k], b.stats[k])
         return a
 
+    def same_trial(y):  # the grouped pass's sums and logs against points_pass's: to rounding
+        assert spec.trial_cost(y, speculate=True) == pytest.approx(plain.trial_cost(y), rel=1e-13)
+
     y1 = x0 + step  # accepted
-    assert spec.trial_cost(y1, speculate=True) == plain.trial_cost(y1)
+    same_trial(y1)
     assert spec._speculation is not None
     ev = same_evaluation(y1)
     assert spec._speculation is None and (ev.point_part >= 0).sum() > 2500 and ev.free_space_counts.sum() > 0
     y2 = y1.copy()  # a large step that moves points to other parts, then rejected
     y2[layout.index("l_shoulder.rz")] += 0.4
     y2[layout.index("l_elbow.rz")] -= 0.6
-    assert spec.trial_cost(y2, speculate=True) == plain.trial_cost(y2)
+    same_trial(y2)
     assert (spec._speculation[2] != spec._pt["assign"]).sum() > 10  # the speculation re-segmented
     y3 = y1 + 0.5 * step  # the next trial is judged with y1's segmentation again
-    assert spec.trial_cost(y3, speculate=True) == plain.trial_cost(y3)
+    same_trial(y3)
     same_evaluation(y3)
 
 
@@ -497,8 +500,9 @@ def test_segmentation_with_the_rows_y_equals_the_plain_search(tracking_model, kn
 def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_data, perturbed, mode,
                                                 monkeypatch):
     """grouped.grouped_points_pass (the points evaluated part by part) gives points_pass's
-    residuals, weights, segmentation, distances, cost and normal equations bit for bit -- in
-    a plain pass and in a speculative trial whose step moves points to other parts."""
+    segmentation, and its residuals, weights, cost and normal equations to rounding (its sums
+    run in another order, its exp and log are vmath's) -- in a plain pass and in a
+    speculative trial whose step moves points to other parts."""
     from metaball_mocap.solver import grouped
     from metaball_mocap.solver import problem as problem_module
 
@@ -525,14 +529,17 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
         out[on] = (a, trial, b, parts_x)
     assert len(calls) >= 2  # the grouped pass ran at x and in the speculative trial at y
     (a0, t0, b0, _), (a1, t1, b1, s1) = out[False], out[True]
-    assert t0 == t1
+    assert t1 == pytest.approx(t0, rel=1e-13)
     assert ((b1.point_part != s1) & (s1 >= 0)).sum() > 20  # points that changed part at y
     for e0, e1 in ((a0, a1), (b0, b1)):
-        assert e0.cost == e1.cost
-        for k in ("point_part", "point_residual", "H", "g"):
-            np.testing.assert_array_equal(getattr(e0, k), getattr(e1, k))
+        np.testing.assert_array_equal(e0.point_part, e1.point_part)
+        assert e1.cost == pytest.approx(e0.cost, rel=1e-13)
+        for k in ("point_residual", "H", "g"):
+            scale = np.abs(getattr(e0, k)).max()
+            np.testing.assert_allclose(getattr(e1, k), getattr(e0, k), rtol=1e-12, atol=1e-13 * scale)
         for k in e0.stats:
-            np.testing.assert_array_equal(e0.stats[k], e1.stats[k])
+            scale = np.abs(e0.stats[k][np.isfinite(e0.stats[k])]).max(initial=1.0)
+            np.testing.assert_allclose(e1.stats[k], e0.stats[k], rtol=1e-12, atol=1e-13 * scale)
 
 
 @pytest.mark.parametrize("options", ["tracking", "tracker", "default"])
