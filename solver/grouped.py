@@ -13,9 +13,10 @@ over these groups in loops that vectorise too (session 26): J^T W J and J^T W r 
 part over the points (twist form or the compact rows of _dof_sums), the exponentials and
 logarithms by vmath.
 
-The numbers are points_pass's to rounding: the same segmentation and distances bit for bit
-(the same arithmetic), the residuals, weights, costs and normal equations within ~1e-15
-relative (the sums run in another order; vmath's exp and log are within an ulp of math's).
+The numbers are points_pass's to rounding (~1e-15 relative): the loops multiply by inverse
+radii and take one division where points_pass divides (divisions and square roots bound
+them), sum in another order, and vmath's exp and log are within an ulp of math's; the
+segmentation is the same but where two parts' distances tie to rounding.
 tests/solver/test_speed_paths.py compares them.
 
 It applies when the pass segments and wants the normal equations in twist form (no stored
@@ -252,22 +253,24 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
         i = idx[o_prims + q]
         s = 3 * idx[o_slot + i] if n_slots > 1 else 0
         R0, R1, R2, R3, R4, R5, R6, R7, R8, c0, c1, c2, l0, l1, l2 = _primitive(geo, i)
-        h0, h1, h2 = 2.0 / l0, 2.0 / l1, 2.0 / l2
+        i0, i1, i2 = 1.0 / l0, 1.0 / l1, 1.0 / l2  # (divisions and square roots bound these loops)
+        h0, h1, h2 = 2.0 * i0, 2.0 * i1, 2.0 * i2
         Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
         ownj = own[j0:j1]
         G0, G1, G2 = G[0], G[1], G[2]
         for j in range(nj):
             dx, dy, dz = Px[j] - c0, Py[j] - c1, Pz[j] - c2
-            y0 = (R0 * dx + R3 * dy + R6 * dz) / l0  # R^T (X - c) / L   (Eq. 6)
-            y1 = (R1 * dx + R4 * dy + R7 * dz) / l1
-            y2 = (R2 * dx + R5 * dy + R8 * dz) / l2
+            y0 = (R0 * dx + R3 * dy + R6 * dz) * i0  # R^T (X - c) / L   (Eq. 6)
+            y1 = (R1 * dx + R4 * dy + R7 * dz) * i1
+            y2 = (R2 * dx + R5 * dy + R8 * dz) * i2
             g0, g1, g2 = y0 * h0, y1 * h1, y2 * h2
             d = y0 * y0 + y1 * y1 + y2 * y2
             D[j] = d
             G0[j] = R0 * g0 + R1 * g1 + R2 * g2  # G_i = grad_X d_i
             G1[j] = R3 * g0 + R4 * g1 + R5 * g2
             G2[j] = R6 * g0 + R7 * g1 + R8 * g2
-            rd = math.sqrt(dx * dx + dy * dy + dz * dz) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
+            rd = n - SQRT_D_SKIN * (n / math.sqrt(max(d, 1e-300)))  # segmentation's radial distance
             ownj[j] = rd if rd < ownj[j] else ownj[j]
         exp_neg2(D, E, T, nj)  # Eq. 7
         fj = f[j0:j1]
@@ -287,39 +290,55 @@ def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, ow
     closest, primitive by primitive), W from that primitive (grad_X r = -2 W), and `own` as
     _part_field.  B: scratch [9, j1 - j0] (the closest primitive's d, |X - c|, X - c, G, slot)."""
     nj = j1 - j0
+    B0, B1, B2, B3, B4, B5, B6, B7, B8 = B[0], B[1], B[2], B[3], B[4], B[5], B[6], B[7], B[8]
     for q in range(idx[bp], idx[bp + 1]):
         i = idx[o_prims + q]
         slot = float(idx[o_slot + i]) if n_slots > 1 else 0.0
         R0, R1, R2, R3, R4, R5, R6, R7, R8, c0, c1, c2, l0, l1, l2 = _primitive(geo, i)
+        i0, i1, i2 = 1.0 / l0, 1.0 / l1, 1.0 / l2
+        h0, h1, h2 = 2.0 * i0, 2.0 * i1, 2.0 * i2
         Px, Py, Pz = P[0, j0:j1], P[1, j0:j1], P[2, j0:j1]
         ownj, rj = own[j0:j1], r[j0:j1]
         for j in range(nj):
             dx, dy, dz = Px[j] - c0, Py[j] - c1, Pz[j] - c2
-            y0 = (R0 * dx + R3 * dy + R6 * dz) / l0  # R^T (X - c) / L   (Eq. 6)
-            y1 = (R1 * dx + R4 * dy + R7 * dz) / l1
-            y2 = (R2 * dx + R5 * dy + R8 * dz) / l2
+            y0 = (R0 * dx + R3 * dy + R6 * dz) * i0  # R^T (X - c) / L   (Eq. 6)
+            y1 = (R1 * dx + R4 * dy + R7 * dz) * i1
+            y2 = (R2 * dx + R5 * dy + R8 * dz) * i2
             d = y0 * y0 + y1 * y1 + y2 * y2
             n = math.sqrt(dx * dx + dy * dy + dz * dz)
-            rd = n * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))  # segmentation's (field.py)
+            u = n / math.sqrt(max(d, 1e-300))
+            rd = n - SQRT_D_SKIN * u  # segmentation's (field.py)
             ownj[j] = rd if rd < ownj[j] else ownj[j]
-            rd = n * (1.0 - SQRT_D_COARSE / math.sqrt(max(d, 1e-300)))  # the residual's (the same level)
-            if rd < rj[j]:
-                g0, g1, g2 = 2.0 * y0 / l0, 2.0 * y1 / l1, 2.0 * y2 / l2
-                rj[j] = rd
-                B[0, j], B[1, j], B[2, j], B[3, j], B[4, j] = d, n, dx, dy, dz
-                B[5, j] = R0 * g0 + R1 * g1 + R2 * g2  # G_i = grad_X d_i
-                B[6, j] = R3 * g0 + R4 * g1 + R5 * g2
-                B[7, j] = R6 * g0 + R7 * g1 + R8 * g2
-                B[8, j] = slot
-    for j in range(nj):
-        d = max(B[0, j], 1e-300)
-        n = max(B[1, j], 1e-300)
-        a = (1.0 - SQRT_D_COARSE / math.sqrt(d)) / n
-        b = 0.5 * n * SQRT_D_COARSE * d ** -1.5
-        s = 3 * int(B[8, j])
-        Wslot[s, j0 + j] = -0.5 * (a * B[2, j] + b * B[5, j])
-        Wslot[s + 1, j0 + j] = -0.5 * (a * B[3, j] + b * B[6, j])
-        Wslot[s + 2, j0 + j] = -0.5 * (a * B[4, j] + b * B[7, j])
+            rd = n - SQRT_D_COARSE * u  # the residual's (the same level)
+            g0, g1, g2 = y0 * h0, y1 * h1, y2 * h2
+            closer = rd < rj[j]  # the first closest primitive's, without branches (vectorised)
+            rj[j] = rd if closer else rj[j]
+            B0[j] = d if closer else B0[j]
+            B1[j] = n if closer else B1[j]
+            B2[j] = dx if closer else B2[j]
+            B3[j] = dy if closer else B3[j]
+            B4[j] = dz if closer else B4[j]
+            B5[j] = R0 * g0 + R1 * g1 + R2 * g2 if closer else B5[j]  # G_i = grad_X d_i
+            B6[j] = R3 * g0 + R4 * g1 + R5 * g2 if closer else B6[j]
+            B7[j] = R6 * g0 + R7 * g1 + R8 * g2 if closer else B7[j]
+            B8[j] = slot if closer else B8[j]
+    for j in range(nj):  # W = -grad_X r / 2 into the closest primitive's slot (row 0 with one slot)
+        d = max(B0[j], 1e-300)
+        n = max(B1[j], 1e-300)
+        sd = math.sqrt(d)
+        a = (1.0 - SQRT_D_COARSE / sd) / n
+        b = 0.5 * n * SQRT_D_COARSE / (d * sd)
+        B0[j] = -0.5 * (a * B2[j] + b * B5[j])
+        B1[j] = -0.5 * (a * B3[j] + b * B6[j])
+        B2[j] = -0.5 * (a * B4[j] + b * B7[j])
+    if n_slots == 1:
+        Wslot[0, j0:j1] = B0[:nj]
+        Wslot[1, j0:j1] = B1[:nj]
+        Wslot[2, j0:j1] = B2[:nj]
+    else:
+        for j in range(nj):
+            s = 3 * int(B8[j])
+            Wslot[s, j0 + j], Wslot[s + 1, j0 + j], Wslot[s + 2, j0 + j] = B0[j], B1[j], B2[j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -362,16 +381,17 @@ def _segment(P, first, best, bound, sphere, Rw, cw, lw, prim_reach, part_ptr, pa
             R00, R01, R02 = Rw[i, 0, 0], Rw[i, 0, 1], Rw[i, 0, 2]
             R10, R11, R12 = Rw[i, 1, 0], Rw[i, 1, 1], Rw[i, 1, 2]
             R20, R21, R22 = Rw[i, 2, 0], Rw[i, 2, 1], Rw[i, 2, 2]
-            l0, l1, l2 = lw[i, 0], lw[i, 1], lw[i, 2]
+            i0, i1, i2 = 1.0 / lw[i, 0], 1.0 / lw[i, 1], 1.0 / lw[i, 2]
             for q in range(nn):  # closest_part_grouped's test and radial distance
                 dx, dy, dz = Q0[q] - c0, Q1[q] - c1, Q2[q] - c2
                 n2 = dx * dx + dy * dy + dz * dz
                 t = Qb[q] + reach
-                y0 = (R00 * dx + R10 * dy + R20 * dz) / l0
-                y1 = (R01 * dx + R11 * dy + R21 * dz) / l1
-                y2 = (R02 * dx + R12 * dy + R22 * dz) / l2
+                y0 = (R00 * dx + R10 * dy + R20 * dz) * i0
+                y1 = (R01 * dx + R11 * dy + R21 * dz) * i1
+                y2 = (R02 * dx + R12 * dy + R22 * dz) * i2
                 d = y0 * y0 + y1 * y1 + y2 * y2
-                rd = math.sqrt(n2) * (1.0 - SQRT_D_SKIN / math.sqrt(max(d, 1e-300)))
+                nq = math.sqrt(n2)
+                rd = nq - SQRT_D_SKIN * (nq / math.sqrt(max(d, 1e-300)))
                 closer = t > 0.0 and n2 < t * t and rd < Qb[q]
                 Qb[q] = rd if closer else Qb[q]
                 hit[q] = 1.0 if closer else hit[q]
@@ -540,14 +560,32 @@ def _dof_sums(bp, j0, j1, P, Wslot, K, terms, dofg, idx, n_parts, nact, n_slots,
             s2 += wt[j] * ca[j] * ca[j]
         g[bp, a] += s
         tot += s2
+    wa = Wm[0, :nj]
     for a in range(nact):
         ca = Jc[a, :nj]
-        for b in range(a, nact):
-            cb = Jc[b, :nj]
-            s = 0.0
+        for j in range(nj):
+            wa[j] = wh[j] * ca[j]
+        b = a
+        while b + 4 <= nact:  # four columns at a time: a load of wa serves four sums
+            c0, c1, c2, c3 = Jc[b, :nj], Jc[b + 1, :nj], Jc[b + 2, :nj], Jc[b + 3, :nj]
+            s0 = s1 = s2 = s3 = 0.0
             for j in range(nj):
-                s += wh[j] * ca[j] * cb[j]
-            H[bp, a, b] += s
+                w = wa[j]
+                s0 += w * c0[j]
+                s1 += w * c1[j]
+                s2 += w * c2[j]
+                s3 += w * c3[j]
+            H[bp, a, b] += s0
+            H[bp, a, b + 1] += s1
+            H[bp, a, b + 2] += s2
+            H[bp, a, b + 3] += s3
+            b += 4
+        for c in range(b, nact):
+            cb = Jc[c, :nj]
+            s0 = 0.0
+            for j in range(nj):
+                s0 += wa[j] * cb[j]
+            H[bp, a, c] += s0
     stats[bp, 2] += tot
 
 

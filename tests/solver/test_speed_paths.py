@@ -14,7 +14,7 @@ from metaball_mocap.solver.state import StateLayout
 def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, perturbed, mode):
     """A trial evaluation (no segmentation, no normal equations) takes the cost-only paths of
     points_pass and rays_pass; its cost, residuals and weights are bit for bit those of the
-    full path."""
+    full path (and to rounding those of the segmenting pass, grouped_points_pass's)."""
     model = tracking_model
     O, U = synthetic.silhouette_rays(model, known, "l_thigh", [0.5, -3.0, 0.5], 10, spread=0.6)
     obs = make_observations(recovery_data, O, U)
@@ -25,7 +25,7 @@ def test_trial_cost_equals_full_cost(tracking_model, known, recovery_data, pertu
     ev_seg = problem.evaluate(x)  # segmentation at x, kept by the next two evaluations
     full = problem.evaluate(x, want=True, segment=False)
     trial = problem.evaluate(x, want=False, segment=False)
-    assert trial.cost == full.cost == ev_seg.cost
+    assert trial.cost == full.cost == pytest.approx(ev_seg.cost, rel=1e-13)
     assert problem.trial_cost(x) == trial.cost  # what the LM calls: no Evaluation built
     np.testing.assert_array_equal(trial.point_residual, full.point_residual)
     # a ray's X* is re-estimated from its last t by every pass (Newton to 1e-13): equal to rounding
