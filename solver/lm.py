@@ -221,9 +221,13 @@ def unexplained_fraction(result, points, reject, near, cell=0.08, min_count=3):
 def clustered(X, cell=0.08, min_count=3):
     """Which of the points X lie in a `cell`-sized voxel holding at least `min_count` of them
     (scattered outliers rarely do)."""
-    _, inverse, counts = np.unique(np.floor(X / cell).astype(np.int64), axis=0, return_inverse=True,
-                                   return_counts=True)
-    return counts[inverse.ravel()] >= min_count
+    v = np.clip(np.floor(X / cell), -VOXEL_RANGE, VOXEL_RANGE - 1).astype(np.int64) + VOXEL_RANGE
+    key = (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]  # one int per voxel (np.unique over rows sorts
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)  # ~10x slower)
+    return counts[inverse] >= min_count
+
+
+VOXEL_RANGE = 1 << 20  # clustered: voxel indices per axis (±84 km in 8 cm cells)
 
 
 def restart_quality(result, points, options):
