@@ -365,9 +365,15 @@ def _segment(P, first, best, bound, sphere, Rw, cw, lw, prim_reach, part_ptr, pa
             t = best[j] + sr
             near[j] = (t > 0.0) & (dx * dx + dy * dy + dz * dz < t * t) & (first[j] != bp)  # no branches
         nn = 0
-        for j in range(n):
-            sel[nn] = j
-            nn += near[j]
+        for b0 in range(0, n, 64):  # the near points' indices; most blocks of 64 have none
+            b1 = min(b0 + 64, n)
+            any_near = 0
+            for j in range(b0, b1):
+                any_near |= near[j]
+            if any_near:
+                for j in range(b0, b1):
+                    sel[nn] = j
+                    nn += near[j]
         if nn == 0:
             continue
         for q in range(nn):
