@@ -222,8 +222,9 @@ def clustered(X, cell=0.08, min_count=3):
     """Which of the points X lie in a `cell`-sized voxel holding at least `min_count` of them
     (scattered outliers rarely do)."""
     v = np.clip(np.floor(X / cell), -VOXEL_RANGE, VOXEL_RANGE - 1).astype(np.int64) + VOXEL_RANGE
-    key = (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]  # one int per voxel (np.unique over rows sorts
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)  # ~10x slower)
+    # one int64 per voxel: np.unique over rows (axis=0) is ~6x slower
+    key = (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     return counts[inverse] >= min_count
 
 
