@@ -39,8 +39,7 @@ from .residuals import (
     SQRT_D_COARSE,
     SQRT_D_T,
     _no_part,
-    _pass_finish,
-    _pass_scratch,
+    _twist_finish,
 )
 from .vmath import LN2, exp_neg2, log_array
 
@@ -128,7 +127,8 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
     _outputs(K, order, keep, resid, weight, geo_dist)
     _outputs(K2, order2, all_kept, resid, weight, geo_dist)
     # 3. the normal equations, part by part over both groups' columns
-    _maxp, _oJ, _work, _y, row_kind, count, M, g6, bufJ, bufWJ = _pass_scratch(idx, n_parts, H, False, True)
+    M = np.zeros((n_parts, 2, 6, 6))  # the twist-form sums (residuals._twist_add's)
+    g6 = np.zeros((n_parts, 6))
     most = 1
     for bp in range(n_parts):
         most = max(most, start[bp + 1] - start[bp], start2[bp + 1] - start2[bp])
@@ -138,7 +138,7 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
         for Pk, Wk, Kk, j0, j1 in ((P, Wslot, K, start[bp], start[bp + 1]),
                                    (P2, Wslot2, K2, start2[bp], start2[bp + 1])):
             _part_rows(bp, j0, j1, Pk, Wk, Kk, terms, dofg, geo, idx, n_parts, H, g, stats, M, g6, Jc, Wsum)
-    _pass_finish(H, g, stats, M, g6, bufJ, bufWJ, count, terms, idx, geo, dofg, n_parts, True, row_kind)
+    _twist_finish(H, g, stats, M, g6, terms, idx, geo, dofg, n_parts, n_prims)
 
 
 @njit(cache=True, nogil=True)
