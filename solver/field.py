@@ -101,6 +101,58 @@ def closest_part_grouped(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, f
 
 
 @njit(cache=True, nogil=True)
+def segmentation_guess(X, Y, part_Y, cell, out):
+    """out[j] = the part of a point of Y (part_Y, -1: none) in X[j]'s cell of a `cell`-sized
+    grid, -1 where none: first guesses of §3.6's closest part for X from a segmentation of
+    nearby points Y at the same state (lm.finish: a problem's first pass from its subset's).
+    A guess only orders the search (closest_part_grouped's `first`): the parts found are the
+    closest ones either way, up to ties in rounding.  An open-addressing table of the
+    occupied cells (the first point of Y in a cell names its part)."""
+    size = 1
+    while size < 2 * Y.shape[0] + 2:
+        size *= 2
+    keys = np.full(size, -1, np.int64)
+    parts = np.empty(size, np.int64)
+    inv = 1.0 / cell
+    for j in range(Y.shape[0]):
+        if part_Y[j] < 0:
+            continue
+        k = _cell_key(Y[j, 0] * inv, Y[j, 1] * inv, Y[j, 2] * inv)
+        if k < 0:
+            continue
+        h = ((k * _GOLDEN) >> 29) & (size - 1)
+        while keys[h] >= 0 and keys[h] != k:
+            h = (h + 1) & (size - 1)
+        if keys[h] < 0:
+            keys[h] = k
+            parts[h] = part_Y[j]
+    for j in range(X.shape[0]):
+        out[j] = -1
+        k = _cell_key(X[j, 0] * inv, X[j, 1] * inv, X[j, 2] * inv)
+        if k < 0:
+            continue
+        h = ((k * _GOLDEN) >> 29) & (size - 1)
+        while keys[h] >= 0:
+            if keys[h] == k:
+                out[j] = parts[h]
+                break
+            h = (h + 1) & (size - 1)
+
+
+_GOLDEN = -7046029254386353131  # 0x9E3779B97F4A7C15 as an int64: Fibonacci hashing's multiplier
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell_key(u, v, w):
+    """One int64 for the grid cell (floor u, floor v, floor w), 21 bits an axis; -1 outside
+    +-2^20 cells (or NaN)."""
+    if not (abs(u) < 1048576.0 and abs(v) < 1048576.0 and abs(w) < 1048576.0):
+        return -1
+    return ((int(math.floor(u)) + 1048576) << 42) | ((int(math.floor(v)) + 1048576) << 21) \
+        | (int(math.floor(w)) + 1048576)
+
+
+@njit(cache=True, nogil=True)
 def two_closest_parts(Rw, cw, lw, prim_reach, part_ptr, part_prims, sphere, first, X0, X1, X2, y, bound,
                       band):
     """(part, distance, second part, its distance) of the two parts whose skins

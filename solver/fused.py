@@ -48,26 +48,17 @@ def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol):
     scaling D and damping mu, nu: (status, x, evaluation, iterations, evaluations, costs after
     each accepted step).  Leaves the problem as the loop would for its next start."""
     o = problem.options
-    model, layout, free = problem.model, problem.layout, problem.free
+    model, free = problem.model, problem.free
     a = model.arrays
-    s = layout.slices
     n_parts, n_prims = model.n_parts, model.n_primitives
-    fr = empty_frames(model)
-    c = problem._collisions
-    if problem._collision_weight > 0.0:
-        col = (c.limbs, c.limb_ptr, c.trunks, c.trunk_ptr, c.bone, c.ancestors, c.kind, c.lengths, c.margins,
-               np.where(free < c.kind.shape[0], free, -1).astype(np.int64))
-    else:
-        none = np.zeros(0, np.int64)
-        col = (none, np.zeros(1, np.int64), none, np.zeros(1, np.int64), none, np.zeros((0, 0), np.bool_),
-               none, np.zeros(0), np.zeros(0), none)
+    fr, sl, col = _tables(problem)
     neutral = problem._neutral_weight if problem._neutral_weight > 0.0 and problem._neutral_cols.size else 0.0
     P = problem._pt
     history = np.empty(max(1, max_iterations))
-    ev_arrays = (ev.point_part.copy(), ev.point_residual.copy(), ev.stats["point_weight"].copy(),
-                 ev.stats["point_distance"].copy(), ev.stats["point_skin_distance"].copy())
+    # the start's evaluation (levenberg_marquardt's own, fresh copies): the loop updates it
+    ev_arrays = (ev.point_part, ev.point_residual, ev.stats["point_weight"], ev.stats["point_distance"],
+                 ev.stats["point_skin_distance"])
     ev_counts = np.array(ev.point_counts, np.float64)
-    sl = np.array([v for k in ("skeleton", "radii", "shape") for v in (s[k].start, s[k].stop)], np.int64)
     cost, x, H, g, status, it, nev, n_hist = _iterate(
         # state_geometry's arrays
         a.dof_parent, a.dof_kind, a.dof_axis, a.dof_rot_ini, a.dof_offset, a.dof_dir, a.dof_skel, a.prim_bone,
@@ -96,6 +87,28 @@ def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol):
                "point_distance": ev_arrays[3], "ray_distance": ev.stats["ray_distance"],
                "point_skin_distance": ev_arrays[4], "ray_skin_distance": ev.stats["ray_skin_distance"]})
     return status, x, evaluation, it, nev, [float(h) for h in history[:n_hist]]
+
+
+def _tables(problem):
+    """(frames, the state slices' bounds, the collision tables) of `run` for `problem`: built
+    at its first run (a solve's problems run 1-3 times), its frames the kernel's work arrays."""
+    kept = problem.__dict__.get("_fused_tables")
+    if kept is not None:
+        return kept
+    model, free = problem.model, problem.free
+    s = problem.layout.slices
+    sl = np.array([v for k in ("skeleton", "radii", "shape") for v in (s[k].start, s[k].stop)], np.int64)
+    c = problem._collisions  # (its rows are used where the start gave them a weight)
+    if c is not None:
+        col = (c.limbs, c.limb_ptr, c.trunks, c.trunk_ptr, c.bone, c.ancestors, c.kind, c.lengths, c.margins,
+               np.where(free < c.kind.shape[0], free, -1).astype(np.int64))
+    else:
+        none = np.zeros(0, np.int64)
+        col = (none, np.zeros(1, np.int64), none, np.zeros(1, np.int64), none, np.zeros((0, 0), np.bool_),
+               none, np.zeros(0), np.zeros(0), none)
+    kept = (empty_frames(model), sl, col)
+    problem.__dict__["_fused_tables"] = kept
+    return kept
 
 
 @njit(cache=True, nogil=True)

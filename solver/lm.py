@@ -315,6 +315,9 @@ class Stages:
     iterations: int
     evaluations: int
     max_iterations: int  # left for the full stage
+    # (points, parts): the subset's segmentation at `state`, the full stage's first guesses
+    # (Problem.seed_segmentation), or None
+    seed: tuple = None
 
 
 def subset_stages(model, observations, state, free, options):
@@ -364,7 +367,10 @@ def subset_stages(model, observations, state, free, options):
             evaluations += first.evaluations
             max_iterations -= first.iterations
             last_result = first
-    return Stages(problem, state, last_result, iterations, evaluations, max_iterations)
+    seed = None
+    if last_result is not None and coarse_obs is not observations and last_result.evaluation is not None:
+        seed = (coarse_obs.points, last_result.evaluation.point_part)
+    return Stages(problem, state, last_result, iterations, evaluations, max_iterations, seed)
 
 
 def finish(stages, progress=None):
@@ -374,6 +380,8 @@ def finish(stages, progress=None):
         return stages.result
     problem = stages.problem
     problem.mode, problem.reject = problem.fine_mode, problem.options.reject_distance
+    if stages.seed is not None:
+        problem.seed_segmentation(*stages.seed)
     result = levenberg_marquardt(problem, stages.state, progress, max(1, stages.max_iterations))
     result.iterations += stages.iterations
     result.evaluations += stages.evaluations

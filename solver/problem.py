@@ -16,7 +16,7 @@ from numba import njit
 
 from ..errors import InputError
 from . import grouped, visibility, weights
-from .field import SQRT_D_SKIN, part_distances
+from .field import SQRT_D_SKIN, part_distances, segmentation_guess
 from .kinematics import frames
 from .residuals import (
     Terms,
@@ -168,6 +168,9 @@ class Options:
     # the tracking model's proportions put into the pelvis).  0: off
     lambda_collision: float = 0.0
     collision_margin: float = 1.0
+
+
+SEED_CELL = 0.1  # m: Problem.seed_segmentation's grid
 
 
 # Eq. 15/16 in their distance form, the neutral prior on the spine and clavicles and the
@@ -676,6 +679,16 @@ class Problem:
             kept = (key, 2.0 * SQRT_D_SKIN / np.maximum(mean_l, 1e-6))
             self.model.__dict__["_skin_gradients_kept"] = kept
         return kept[1].copy()
+
+    def seed_segmentation(self, points, parts):
+        """First guesses of the points' parts for the next pass (which segments them, §3.6,
+        as from none): the parts of `points` (a segmentation of nearby points at the state of
+        that pass, e.g. the coarse subset's) in each point's SEED_CELL grid cell.  The pass
+        finds the same parts (up to ties in rounding), sooner: a problem's first pass from
+        none tests every part within the rejection distance (lm.subset_stages)."""
+        if self.obs.points.shape[0] and points.shape[0] and self._pt["assign2"].size == 0:
+            segmentation_guess(self.obs.points, np.ascontiguousarray(points, float),
+                               np.ascontiguousarray(parts, np.int64), SEED_CELL, self._pt["assign"])
 
     def start(self, x):
         """Fix the Eq. 13 type coefficients at the start state `x` (called by the LM)."""

@@ -588,3 +588,62 @@ def _count_calls(monkeypatch, module, name):
 
     monkeypatch.setattr(module, name, counted)
     return calls
+
+
+def test_seeded_segmentation_equals_the_unseeded(tracking_model, known, recovery_data, perturbed):
+    """A problem's first pass from guessed parts (Problem.seed_segmentation: the parts of a
+    subset's points in the same grid cell, here some of them wrong on purpose) segments the
+    points as from none, and evaluates them alike; the guesses are right for most points."""
+    from metaball_mocap.solver.field import segmentation_guess
+
+    model = tracking_model
+    x = perturbed(model, known, np.random.default_rng(8), 3.0, 0.01)
+    obs = make_observations(recovery_data)
+    plain = Problem(model, obs, "pose", Options())
+    plain.start(x)
+    a = plain.evaluate(x)
+    subset = np.arange(0, recovery_data.shape[0], 4)
+    parts = a.point_part[subset].copy()
+    parts[::7] = (parts[::7] + 3) % model.n_parts  # wrong guesses only slow the search down
+    guess = np.empty(recovery_data.shape[0], np.int64)
+    segmentation_guess(recovery_data, recovery_data[subset], parts, 0.1, guess)
+    assert np.mean(guess[a.point_part >= 0] == a.point_part[a.point_part >= 0]) > 0.7
+    seeded = Problem(model, obs, "pose", Options())
+    seeded.seed_segmentation(recovery_data[subset], parts)
+    np.testing.assert_array_equal(seeded._pt["assign"], guess)
+    seeded.start(x)
+    b = seeded.evaluate(x)
+    np.testing.assert_array_equal(b.point_part, a.point_part)
+    np.testing.assert_allclose(b.point_residual, a.point_residual, rtol=1e-12, atol=1e-15)
+    assert b.cost == pytest.approx(a.cost, rel=1e-12)
+    np.testing.assert_allclose(b.H, a.H, rtol=1e-11, atol=1e-12 * np.abs(a.H).max())
+
+
+def test_segmentation_guess_reads_the_cell(tracking_model):
+    """segmentation_guess: a point takes the part of the first point of Y in its grid cell
+    (rejected ones, -1, name none), -1 in an empty cell, NaN or far away."""
+    from metaball_mocap.solver.field import segmentation_guess
+
+    Y = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.15, 0.01, 0.01], [-0.05, 0.0, 0.0]])
+    part_Y = np.array([3, 4, -1, 2], np.int64)
+    X = np.array([[0.09, 0.09, 0.09], [0.11, 0.05, 0.05], [-0.01, 0.05, 0.05], [0.5, 0.5, 0.5],
+                  [np.nan, 0.0, 0.0], [1e9, 0.0, 0.0]])
+    out = np.empty(X.shape[0], np.int64)
+    segmentation_guess(X, Y, part_Y, 0.1, out)
+    assert out.tolist() == [3, -1, 2, -1, -1, -1]
+
+
+def test_spd_solve_equals_lu(tracking_model):
+    """damped_step's Cholesky solve agrees with np.linalg.solve on a positive definite system
+    and falls back to it on an indefinite one."""
+    from metaball_mocap.solver.steps import _spd_solve
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(80, 44))
+    A = J.T @ J + 1e-3 * np.eye(44)
+    b = rng.normal(size=44)
+    np.testing.assert_allclose(_spd_solve(A.copy(), b, 44), np.linalg.solve(A, b), rtol=1e-9)
+    m = 10  # the leading block only (A is scratch of the full size)
+    np.testing.assert_allclose(_spd_solve(A.copy(), b, m), np.linalg.solve(A[:m, :m], b[:m]), rtol=1e-9)
+    S = np.diag([1.0, -2.0, 3.0])
+    np.testing.assert_allclose(_spd_solve(S.copy(), np.ones(3), 3), [1.0, -0.5, 1.0 / 3.0])
