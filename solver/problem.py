@@ -182,8 +182,12 @@ def tracking_options(**overrides):
     """Options for frame-to-frame tracking from a good start (previous frame or prediction):
     one narrow coarse stage, looser cost tolerance, SEQUENCE_TERMS (README "Results": walk
     56.8 -> 26.2 mm fitted MPJPE over 16 capture samples, the ring 22 -> 15, with the
-    inflated detailed body of sessions 1-9)."""
-    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), ftol=1e-4, coarse_ftol=1e-2,
+    inflated detailed body of sessions 1-9).  The coarse stage runs at most 5 iterations, as
+    the tracker's always did: from a good start it only brings the limbs within reach of
+    Eq. 15, whose minimum it does not share (`bench solver`, 30 frames from 5-degree starts,
+    against 30 iterations: median named-joint error 17.0 -> 16.5 mm, 15 -> 12 iterations)."""
+    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), coarse_iterations=5, ftol=1e-4,
+              coarse_ftol=1e-2,
               restarts=0,  # the tracker has its own recovery (track.py)
               **SEQUENCE_TERMS)
     kw.update(overrides)

@@ -83,32 +83,33 @@ def damped_step(H, g, D, mu, x, lo, hi, limit):
     return dx, pred
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})  # the dot products vectorise
 def _spd_solve(A, b, m):
     """The solution of A[:m, :m] y = b[:m] for a symmetric positive definite A (H + mu D^2 with
     D > 0), by Cholesky (A = L L^T, L into A's lower triangle; ~3x faster than
     np.linalg.solve's LU at the tracking model's 44 unknowns, ~5 us); np.linalg.solve where a
     pivot is not positive (A not positive definite to rounding)."""
     for j in range(m):
-        s = A[j, j]
+        s = 0.0
         for k in range(j):
-            s -= A[j, k] * A[j, k]
+            s += A[j, k] * A[j, k]
+        s = A[j, j] - s
         if not s > 0.0:
             return np.linalg.solve(A[:m, :m].copy(), b[:m].copy())
         d = np.sqrt(s)
         A[j, j] = d
         inv = 1.0 / d
         for i in range(j + 1, m):
-            t = A[i, j]
+            t = 0.0
             for k in range(j):
-                t -= A[i, k] * A[j, k]
-            A[i, j] = t * inv
+                t += A[i, k] * A[j, k]
+            A[i, j] = (A[i, j] - t) * inv
     y = np.empty(m)
     for i in range(m):  # L y' = b
-        t = b[i]
+        t = 0.0
         for k in range(i):
-            t -= A[i, k] * y[k]
-        y[i] = t / A[i, i]
+            t += A[i, k] * y[k]
+        y[i] = (b[i] - t) / A[i, i]
     for i in range(m - 1, -1, -1):  # L^T y = y'
         t = y[i]
         for k in range(i + 1, m):

@@ -58,7 +58,7 @@ class TrackOptions:
     # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results").
     # The first 5 Eq. 15 iterations on the 1,000-point subset (Options.subset_iterations)
     solver: object = field(default_factory=lambda: tracking_options(
-        max_iterations=10, coarse_iterations=5, subset_iterations=5, part_weighting=False))
+        max_iterations=10, subset_iterations=5, part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # ... but where both starts' cheap stages (lm.subset_stages: the coarse stage and the

@@ -122,7 +122,7 @@ def test_neutral_prior_straightens_an_unobserved_spine(tracking_model, known):
     low = make_observations(synthetic.surface_points(model, known, 2000, rng, noise=0.003, parts=legs))
     off = lm.solve(model, low, start, options=tracking_options(neutral_prior=0.0))
     on = lm.solve(model, low, start, options=tracking_options(neutral_prior=0.03))
-    assert np.abs(off.x[k]).min() > 0.15
+    assert np.abs(off.x[k]).min() > 0.1 and np.abs(off.x[k]).max() > 0.3  # it drifts, unseen
     assert np.abs(on.x[k]).max() < 0.1
     truth = _with(model, known, {"spine1.rz": 0.2, "spine2.rz": 0.2})
     full = make_observations(synthetic.surface_points(model, truth, 3000, rng, noise=0.003))
