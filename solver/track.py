@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
 
 from ..errors import Cancelled, SolverError
 from ..progress import call
@@ -56,9 +57,13 @@ class TrackOptions:
     # 10-170 torso, pelvis and near-thigh points per frame).  Fitted MPJPE over 4 capture
     # samples with / without them: walk 73.7 / 51.7, ring 40.6 / 30.2 (3 samples), ring with
     # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results").
-    # The first 5 Eq. 15 iterations on the 1,000-point subset (Options.subset_iterations)
+    # The first 7 of the 10 Eq. 15 iterations on the 1,000-point subset
+    # (Options.subset_iterations), 3 on every point: against 5 and 5 (session 27), fitted
+    # MPJPE over capture samples fast 33.62 -> 32.77 mm (-0.85, standard error 0.78; 10 of 16
+    # better), walk 14.77 -> 14.75 (12), arms 10.80 -> 10.77 (2), and `bench track` faster
+    # (its 4,000-point passes are the serial part of a frame: parallel.py)
     solver: object = field(default_factory=lambda: tracking_options(
-        max_iterations=10, subset_iterations=5, part_weighting=False))
+        max_iterations=10, subset_iterations=7, part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # ... but where both starts' cheap stages (lm.subset_stages: the coarse stage and the
@@ -194,6 +199,13 @@ def _distances(result, reject_distance):
     return capped, np.abs(d[used])
 
 
+@njit(cache=True, nogil=True)
+def _median(x):
+    """np.median of a 1-D float array, the same value (the middle one, or the mean of the two
+    middle ones), by selection in a copy: ~4x faster than numpy's at 4,000 entries."""
+    return np.median(x)
+
+
 def capped_distances(result, reject_distance):
     """Per observation (stereo points, then rays) of an LM result: its geometric distance to
     the model (m), capped at `reject_distance`, which rejected observations count as; None
@@ -209,7 +221,7 @@ def frame_score(result, reject_distance):
     if both is None or both[0].size == 0:
         return np.inf, np.inf, 0.0
     capped, inlier = both
-    median = float(np.median(inlier)) if inlier.size else np.inf
+    median = float(_median(inlier)) if inlier.size else np.inf
     return float(np.mean(capped ** 2)), median, float(inlier.size / capped.size)
 
 
@@ -265,7 +277,8 @@ class Tracker:
         if observations.points.shape[0] == 0:
             return None
         model_centre = frames(self.model, x, self.layout).prim_c.mean(axis=0)
-        return np.median(observations.points, axis=0) - model_centre
+        P = observations.points
+        return np.array([_median(P[:, k]) for k in range(3)]) - model_centre
 
     def _recentred(self, observations, predicted):
         """The prediction moved so that the data-to-model centroid offset is the last good one."""
@@ -325,7 +338,7 @@ class Tracker:
     def _agree(self, stages):
         """Do the cheap stages' solutions (lm.Stages) put every named joint within
         TrackOptions.agreement of each other?"""
-        joints = [named_joint_positions(self.model, st.state) for st in stages]
+        joints = [named_joint_positions(self.model, st.state, self.layout) for st in stages]
         return all(np.linalg.norm(j - joints[0], axis=1).max() <= self.options.agreement for j in joints[1:])
 
     def _unobserved(self, result, observations):
@@ -382,7 +395,7 @@ class Tracker:
         for chain, joints, dofs, parts in self.limbs:
             U = observations.points[index]
             x = best["x"]
-            base, middle, end = named_joint_positions(self.model, x)[joints]
+            base, middle, end = named_joint_positions(self.model, x, self.layout)[joints]
             reach = 1.1 * (np.linalg.norm(middle - base) + np.linalg.norm(end - middle))
             d = np.linalg.norm(U - base, axis=1)
             near = d <= reach

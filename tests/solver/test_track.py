@@ -395,3 +395,15 @@ def test_an_object_near_the_body_does_not_take_a_limb(model, where):
     # without the rest-of-the-frame test an arm would go (what reacquire_rest prevents)
     taken = track.Tracker(model, truth, track.TrackOptions(reacquire_rest=np.inf)).step(0, both)
     assert taken.start == "reacquired l_wrist" and limb_error(model, taken.state, truth) > 0.03
+
+
+def test_median_kernel_is_numpys():
+    """track._median (frame scores, the data centroid) gives np.median's value exactly."""
+    from metaball_mocap.solver.track import _median
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 10, 3201, 4000):
+        x = rng.normal(size=n)
+        assert _median(x) == np.median(x)
+    X = rng.normal(size=(4000, 3))
+    assert _median(X[:, 1]) == np.median(X, axis=0)[1]  # a strided column
