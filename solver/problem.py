@@ -134,13 +134,12 @@ class Options:
     coarse_ftol: float = 1e-3
     # the Eq. 15/16 stage runs its first subset_iterations iterations on the coarse stages'
     # subset (coarse_points), the rest of max_iterations on every observation: with a fixed
-    # iteration budget (the tracker's 10) the cheap iterations do the travelling (the
-    # tracker runs 7 of 10 there, track.TrackOptions).  Tracker, 5 of 10 against none,
-    # fitted MPJPE over capture samples (README "Results"): fast 77.9 -> 67.4 mm (8 samples),
-    # the ring 24.7 -> 21.4 with its masks and 28.4 -> 19.7 without (2), arms unchanged,
-    # the walk 63.9 -> 69.2 (16; its far arm's fate spreads 30-140 mm per sample); 25 % faster.
-    # Run to convergence it ends where all points end (tests/solver/test_speed_paths.py).
-    # 0: every iteration on every observation
+    # iteration budget (the tracker's 10) the cheap iterations do the travelling.  Tracker,
+    # 5 of 10, fitted MPJPE over capture samples (README "Results"): fast 77.9 -> 67.4 mm
+    # (8 samples), the ring 24.7 -> 21.4 with its masks and 28.4 -> 19.7 without (2), arms
+    # unchanged, the walk 63.9 -> 69.2 (16; its far arm's fate spreads 30-140 mm per
+    # sample); 25 % faster.  Run to convergence it ends where all points end
+    # (tests/solver/test_speed_paths.py).  0: every iteration on every observation
     subset_iterations: int = 0
     damping_floor: float = 1e-3  # Moré scaling floor, fraction of the largest scale
     max_step_angle: float = 0.25  # rad per iteration

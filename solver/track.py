@@ -57,13 +57,12 @@ class TrackOptions:
     # 10-170 torso, pelvis and near-thigh points per frame).  Fitted MPJPE over 4 capture
     # samples with / without them: walk 73.7 / 51.7, ring 40.6 / 30.2 (3 samples), ring with
     # true masks 37.0 / 30.2, fast 113 / 115, arms 18.7 / 19.1 mm (README, "Results").
-    # The first 7 of the 10 Eq. 15 iterations on the 1,000-point subset
-    # (Options.subset_iterations), 3 on every point: against 5 and 5 (session 27), fitted
-    # MPJPE over capture samples fast 33.62 -> 32.77 mm (-0.85, standard error 0.78; 10 of 16
-    # better), walk 14.77 -> 14.75 (12), arms 10.80 -> 10.77 (2), and `bench track` faster
-    # (its 4,000-point passes are the serial part of a frame: parallel.py)
+    # The first 5 Eq. 15 iterations on the 1,000-point subset (Options.subset_iterations).
+    # 7 there and 3 on every point (session 27): `bench track` faster, capture samples the
+    # same to noise (fast -0.85 mm, standard error 0.78), but a limb re-acquired or found
+    # by the recentred solves ends 5-10 cm off (tests/solver/test_track.py)
     solver: object = field(default_factory=lambda: tracking_options(
-        max_iterations=10, subset_iterations=7, part_weighting=False))
+        max_iterations=10, subset_iterations=5, part_weighting=False))
     history: int = HISTORY                # n of §3.5
     use_prediction: bool = True           # solve from the prediction too and keep the better
     # ... but where both starts' cheap stages (lm.subset_stages: the coarse stage and the
