@@ -86,16 +86,25 @@ def damped_step(H, g, D, mu, x, lo, hi, limit):
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})  # the dot products vectorise
 def _spd_solve(A, b, m):
     """The solution of A[:m, :m] y = b[:m] for a symmetric positive definite A (H + mu D^2 with
-    D > 0), by Cholesky (A = L L^T, L into A's lower triangle; ~3x faster than
-    np.linalg.solve's LU at the tracking model's 44 unknowns, ~5 us); np.linalg.solve where a
-    pivot is not positive (A not positive definite to rounding)."""
+    D > 0), by Cholesky (A = L L^T, L into A's lower triangle and diagonal; ~8 us against
+    np.linalg.solve's ~13 at the tracking model's 44 unknowns); np.linalg.solve where a pivot
+    is not positive (A not positive definite to rounding), on A rebuilt from its strict upper
+    triangle, which the factorisation leaves as it was, and its diagonal."""
+    diag = np.empty(m)
+    for j in range(m):
+        diag[j] = A[j, j]
     for j in range(m):
         s = 0.0
         for k in range(j):
             s += A[j, k] * A[j, k]
         s = A[j, j] - s
         if not s > 0.0:
-            return np.linalg.solve(A[:m, :m].copy(), b[:m].copy())
+            S = np.empty((m, m))
+            for i in range(m):
+                S[i, i] = diag[i]
+                for k in range(i + 1, m):
+                    S[i, k] = S[k, i] = A[i, k]
+            return np.linalg.solve(S, b[:m].copy())
         d = np.sqrt(s)
         A[j, j] = d
         inv = 1.0 / d

@@ -645,5 +645,6 @@ def test_spd_solve_equals_lu(tracking_model):
     np.testing.assert_allclose(_spd_solve(A.copy(), b, 44), np.linalg.solve(A, b), rtol=1e-9)
     m = 10  # the leading block only (A is scratch of the full size)
     np.testing.assert_allclose(_spd_solve(A.copy(), b, m), np.linalg.solve(A[:m, :m], b[:m]), rtol=1e-9)
-    S = np.diag([1.0, -2.0, 3.0])
-    np.testing.assert_allclose(_spd_solve(S.copy(), np.ones(3), 3), [1.0, -0.5, 1.0 / 3.0])
+    S = np.array([[4.0, 1.0, 0.5], [1.0, -2.0, 1.0], [0.5, 1.0, 3.0]])  # the second pivot < 0
+    np.testing.assert_allclose(_spd_solve(S.copy(), np.ones(3), 3), np.linalg.solve(S, np.ones(3)),
+                               rtol=1e-12)
