@@ -619,7 +619,7 @@ def test_seeded_segmentation_equals_the_unseeded(tracking_model, known, recovery
     np.testing.assert_allclose(b.H, a.H, rtol=1e-11, atol=1e-12 * np.abs(a.H).max())
 
 
-def test_segmentation_guess_reads_the_cell(tracking_model):
+def test_segmentation_guess_reads_the_cell():
     """segmentation_guess: a point takes the part of the first point of Y in its grid cell
     (rejected ones, -1, name none), -1 in an empty cell, NaN or far away."""
     from metaball_mocap.solver.field import segmentation_guess
@@ -633,7 +633,7 @@ def test_segmentation_guess_reads_the_cell(tracking_model):
     assert out.tolist() == [3, -1, 2, -1, -1, -1]
 
 
-def test_spd_solve_equals_lu(tracking_model):
+def test_spd_solve_equals_lu():
     """damped_step's Cholesky solve agrees with np.linalg.solve on a positive definite system
     and falls back to it on an indefinite one."""
     from metaball_mocap.solver.steps import _spd_solve
