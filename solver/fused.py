@@ -92,9 +92,8 @@ def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol):
 def _tables(problem):
     """(frames, the state slices' bounds, the collision tables) of `run` for `problem`: built
     at its first run (a solve's problems run 1-3 times), its frames the kernel's work arrays."""
-    kept = problem.__dict__.get("_fused_tables")
-    if kept is not None:
-        return kept
+    if problem._fused_tables is not None:
+        return problem._fused_tables
     model, free = problem.model, problem.free
     s = problem.layout.slices
     sl = np.array([v for k in ("skeleton", "radii", "shape") for v in (s[k].start, s[k].stop)], np.int64)
@@ -106,9 +105,8 @@ def _tables(problem):
         none = np.zeros(0, np.int64)
         col = (none, np.zeros(1, np.int64), none, np.zeros(1, np.int64), none, np.zeros((0, 0), np.bool_),
                none, np.zeros(0), np.zeros(0), none)
-    kept = (empty_frames(model), sl, col)
-    problem.__dict__["_fused_tables"] = kept
-    return kept
+    problem._fused_tables = (empty_frames(model), sl, col)
+    return problem._fused_tables
 
 
 @njit(cache=True, nogil=True)

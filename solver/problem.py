@@ -516,6 +516,7 @@ class Problem:
         self._collision_rows = None
         self._no_collision_rows = (np.zeros(0), np.zeros((0, self.free.size)))
         self._no_H, self._no_g = np.zeros((0, 0)), np.zeros(0)  # (H, g) of a cost-only call
+        self._fused_tables = None  # fused.run's tables, built at its first run
 
     @property
     def fine_mode(self):
