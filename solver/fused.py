@@ -26,7 +26,7 @@ from .collision import group_rows
 from .kinematics import empty_frames
 from .problem import Evaluation, regularisers
 from .residuals import geometry_kernel, points_pass
-from .steps import _scaled_gradient, damped_step, gain_ratio, update_damping, update_scaling
+from .steps import _scaled_gradient, damped_step, gain_ratio, largest_move, update_damping, update_scaling
 from .weights import normal_equations
 
 # status codes of `_iterate` (lm.Status's values)
@@ -43,9 +43,10 @@ def applies(problem, progress):
                                 problem._blend))
 
 
-def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol):
+def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol, centres=None):
     """levenberg_marquardt's loop from state x with evaluation ev there (right after start),
-    scaling D and damping mu, nu: (status, x, evaluation, iterations, evaluations, costs after
+    scaling D and damping mu, nu, and the primitives' centres at x where Options.step_tolerance
+    is on (None: off): (status, x, evaluation, iterations, evaluations, costs after
     each accepted step).  Leaves the problem as the loop would for its next start."""
     o = problem.options
     model, free = problem.model, problem.free
@@ -77,7 +78,8 @@ def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol):
         # the loop
         x.copy(), free, lo, hi, limit, D, float(mu), float(nu), float(ev.cost), ev.H, ev.g, *ev_arrays,
         ev_counts, int(max_iterations), float(ftol), float(o.xtol), float(o.gtol), float(o.damping_floor),
-        history)
+        float(o.step_tolerance) if centres is not None else 0.0,
+        centres if centres is not None else np.zeros((0, 3)), history)
     problem._speculation = problem._fresh = problem._geometry_at = problem._collision_rows = None
     evaluation = Evaluation(
         cost=cost, H=H, g=g, point_part=ev_arrays[0], ray_part=ev.ray_part, point_residual=ev_arrays[1],
@@ -119,7 +121,7 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
              w_collision, limbs, limb_ptr, trunks, trunk_ptr, bone, anc, kind, lengths, margins, dofs,
              w_neutral, neutral_cols, neutral_state,
              x, free, lo, hi, limit, D, mu, nu, cost, H, g, ev_part, ev_resid, ev_weight, ev_dist, ev_geo,
-             ev_counts, max_iterations, ftol, xtol, gtol, damping_floor, history):
+             ev_counts, max_iterations, ftol, xtol, gtol, damping_floor, step_tolerance, centres, history):
     """levenberg_marquardt's iterations (see `run`, and lm.py for each step)."""
     nf = free.shape[0]
     none3 = np.zeros((n_parts, 3))  # the rays' and free space's stats: none
@@ -224,10 +226,15 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
             update_scaling(D, H, damping_floor)
             history[n_hist] = cost
             n_hist += 1
+            moved = np.inf
+            if step_tolerance > 0.0:  # cw: the trial's centres, at x
+                moved = largest_move(centres, cw)
+                centres[:] = cw
             if abs(actual) <= ftol * max(cost_before, 1e-300):  # lm.termination
                 status = COST
                 break
-            if np.sqrt(np.dot(dx, dx)) <= xtol * (xtol + np.sqrt(np.dot(xf, xf))):
+            if np.sqrt(np.dot(dx, dx)) <= xtol * (xtol + np.sqrt(np.dot(xf, xf))) or (
+                    step_tolerance > 0.0 and moved <= step_tolerance):
                 status = STEP
                 break
         elif np.sqrt(np.dot(dx, dx)) <= xtol * (xtol + np.sqrt(np.dot(xf, xf))) or mu > 1e16:

@@ -20,7 +20,16 @@ import numpy as np
 from ..progress import call as report
 from . import fused
 from .problem import Observations, Options, Problem, _per_model, make_observations
-from .steps import _rejected, _scaled_gradient, clip, damped_step, gain_ratio, update_damping, update_scaling
+from .steps import (
+    _rejected,
+    _scaled_gradient,
+    clip,
+    damped_step,
+    gain_ratio,
+    largest_move,
+    update_damping,
+    update_scaling,
+)
 
 DEBUG = False
 FUSED = True  # fused.py where it applies (False: the Python loop, e.g. to compare)
@@ -95,11 +104,12 @@ def _norm(v):
     return math.sqrt(v.dot(v))
 
 
-def termination(actual, cost, dx, x, ftol, xtol):
-    """Status after an accepted step, or None to continue."""
+def termination(actual, cost, dx, x, ftol, xtol, moved=math.inf, step_tolerance=0.0):
+    """Status after an accepted step, or None to continue; moved: how far the step moved the
+    primitives' centres (m), against Options.step_tolerance."""
     if abs(actual) <= ftol * max(cost, 1e-300):
         return Status.COST
-    if _norm(dx) <= xtol * (xtol + _norm(x)):
+    if _norm(dx) <= xtol * (xtol + _norm(x)) or (step_tolerance > 0.0 and moved <= step_tolerance):
         return Status.STEP
     return None
 
@@ -136,9 +146,10 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
     update_scaling(D, ev.H, o.damping_floor)
     mu, nu = o.mu0, 2.0
     history = [ev.cost]
+    centres = problem.primitive_centres(x).copy() if o.step_tolerance > 0.0 else None
     if FUSED and not DEBUG and fused.applies(problem, progress):  # the same iterations in one kernel
         status, x, ev, it, n, costs = fused.run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations,
-                                                ftol)
+                                                ftol, centres)
         return result(Status(status), x, ev, cost0, it, nev + n, history + costs)
     status = Status.MAX_ITERATIONS
     it = 0
@@ -176,7 +187,11 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
                 break
             update_scaling(D, ev.H, o.damping_floor)
             history.append(ev.cost)
-            stop = termination(actual, cost_before, dx, xf, ftol, o.xtol)
+            moved = math.inf
+            if centres is not None:
+                moved = largest_move(centres, problem.primitive_centres(x))
+                centres[:] = problem.primitive_centres(x)
+            stop = termination(actual, cost_before, dx, xf, ftol, o.xtol, moved, o.step_tolerance)
             if progress is not None:
                 report(progress, it / max(1, max_iterations), f"cost {ev.cost:.4g}")
             if stop is not None:

@@ -96,6 +96,11 @@ class Options:
     max_iterations: int = 50
     ftol: float = 1e-6  # relative cost change
     xtol: float = 1e-6  # relative step
+    # m: converged on step (Status.STEP) also when an accepted step moved no primitive's
+    # centre further than this: the body's own motion, where xtol's is the state vector's,
+    # whose twists and flat modes (pelvis tilt against the spine) keep the cost creeping
+    # down long after the body has stopped moving.  0: off
+    step_tolerance: float = 0.0
     gtol: float = 1e-8  # max |gradient| (scaled, see lm.py)
     mu0: float = 1e-3  # initial damping relative to the scaled diagonal
     # restarts (lm.solve): while a solution looks like a local minimum, re-solve from the
@@ -187,7 +192,7 @@ def tracking_options(**overrides):
     Eq. 15, whose minimum it does not share (`bench solver`, 30 frames from 5-degree starts,
     against 30 iterations: median named-joint error 17.0 -> 16.5 mm, 15 -> 12 iterations)."""
     kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), coarse_iterations=5, ftol=1e-4,
-              coarse_ftol=1e-2,
+              coarse_ftol=1e-2, step_tolerance=1e-3,
               restarts=0,  # the tracker has its own recovery (track.py)
               **SEQUENCE_TERMS)
     kw.update(overrides)
@@ -564,6 +569,11 @@ class Problem:
         out = (fr, reach, radii, shape, geo, dofg, sphere)
         self._geometry_at = (np.array(x, float, copy=True), out)
         return out
+
+    def primitive_centres(self, x):
+        """[n_primitives, 3] world centres of the primitives at state x (the geometry's own
+        array: copy it to keep it)."""
+        return self._geometry(x)[0].prim_c
 
     def _run(self, x, segment, want, rows_p=None, rows_r=None, trial=None, points=None):
         """The kernels of every observation type; returns per-type stats arrays.

@@ -3,6 +3,8 @@ Moré scaling, the damped projected step, Nielsen's damping update, the gain rat
 scaled gradient, clipping.  Kept apart from the loops that use them: lm.levenberg_marquardt
 and its compiled form for a tracking step (fused.py)."""
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -125,6 +127,20 @@ def _spd_solve(A, b, m):
             t -= A[k, i] * y[k]
         y[i] = t / A[i, i]
     return y
+
+
+@njit(cache=True, nogil=True)
+def largest_move(before, after):
+    """The largest distance between corresponding rows of two [n, 3] arrays of points (how
+    far a step moved the primitives' centres, Options.step_tolerance); 0 if n = 0."""
+    top = 0.0
+    for i in range(before.shape[0]):
+        d = 0.0
+        for k in range(3):
+            d += (after[i, k] - before[i, k]) ** 2
+        if d > top:
+            top = d
+    return math.sqrt(top)
 
 
 @njit(cache=True, nogil=True)

@@ -67,22 +67,29 @@ def test_demo_is_tracked_against_its_ground_truth(demo_result):
     assert abs(f * scores["mpjpe_seen"] + (1 - f) * unseen - scores["mpjpe"]) < 1e-9
 
 
-def test_the_second_pass_is_kept_only_where_it_explains_the_data_better(demo_result):
+def test_the_second_pass_is_kept_only_where_it_explains_the_data_better(demo_result, monkeypatch):
     """Options.second_pass: the sequence tracked again with the fitted body and fitted again,
     kept only if its data cost (measured with the first fit's weights, data_costs) is lower;
-    not on fewer than SECOND_PASS_FRAMES frames."""
+    not on fewer than SECOND_PASS_FRAMES frames.  Both choices: the 12 frames as they come,
+    and again with the two costs swapped (which pass these frames favour is incidental)."""
     result, _out, _paths = demo_result
     assert len(result.frames) < pipeline.SECOND_PASS_FRAMES and result.second_pass is None
-    longer = pipeline.run(DEMO, pipeline.Options(frames="0:12", fit_iterations=10))
-    chosen = longer.second_pass
-    assert chosen["kept"] == (chosen["second_data_cost"] < chosen["first_data_cost"])
-    assert pipeline.report(longer)["fit"]["second_pass"] == chosen
-    assert {"second_tracking_ms_per_frame", "second_fitting_s"} <= set(longer.timings)
-    kept = (longer.fit, longer.tracks) if chosen["kept"] else (longer.first_fit, longer.first_tracks)
-    assert longer.fit is kept[0] and longer.tracks is kept[1] and longer.states is kept[0].states
-    # on these 12 frames the second pass costs more (98.4 against 99.8) and the first stands
-    assert not chosen["kept"]
-    # the measure itself: the same states cost the same, the first fit's states less than
+    options = pipeline.Options(frames="0:12", fit_iterations=10)
+    runs = [pipeline.run(DEMO, options)]
+    real = pipeline.data_costs
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "data_costs", lambda *args: real(*args)[::-1])
+        runs.append(pipeline.run(DEMO, options))
+    assert {run.second_pass["kept"] for run in runs} == {True, False}
+    for run in runs:
+        chosen = run.second_pass
+        assert chosen["kept"] == (chosen["second_data_cost"] < chosen["first_data_cost"])
+        assert pipeline.report(run)["fit"]["second_pass"] == chosen
+        assert {"second_tracking_ms_per_frame", "second_fitting_s"} <= set(run.timings)
+        kept = (run.fit, run.tracks) if chosen["kept"] else (run.first_fit, run.first_tracks)
+        assert run.fit is kept[0] and run.tracks is kept[1] and run.states is kept[0].states
+    longer = runs[0]
+    # the measure itself: the same states cost the same, the kept fit's states less than
     # its start (the tracking), and the costs are those of each frame's fit problem
     shape = longer.model
     obs = [pipeline._subsample(o, pipeline.Options().fit_points, np.random.default_rng(0))

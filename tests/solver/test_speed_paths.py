@@ -97,9 +97,10 @@ def test_subset_iterations_reach_the_same_minimum(tracking_model, known, recover
 
     x0 = perturbed(tracking_model, known, np.random.default_rng(11), 5.0, 0.03)
     obs = make_observations(recovery_data)
-    plain = lm.solve(tracking_model, obs, x0, options=tracking_options(ftol=1e-9, max_iterations=60))
+    plain = lm.solve(tracking_model, obs, x0, options=tracking_options(ftol=1e-9, max_iterations=60,
+                                                                       step_tolerance=0.0))
     sub = lm.solve(tracking_model, obs, x0, options=tracking_options(ftol=1e-9, max_iterations=60,
-                                                                     subset_iterations=5))
+                                                                     subset_iterations=5, step_tolerance=0.0))
     assert plain.converged and sub.converged
     assert sub.iterations <= 60 + tracking_options().coarse_iterations
     gap = np.linalg.norm(named_joint_positions(tracking_model, sub.x)
@@ -648,3 +649,30 @@ def test_spd_solve_equals_lu():
     S = np.array([[4.0, 1.0, 0.5], [1.0, -2.0, 1.0], [0.5, 1.0, 3.0]])  # the second pivot < 0
     np.testing.assert_allclose(_spd_solve(S.copy(), np.ones(3), 3), np.linalg.solve(S, np.ones(3)),
                                rtol=1e-12)
+
+
+def test_step_tolerance_stops_when_the_body_stops_moving(tracking_model):
+    """Options.step_tolerance: a solve stops (Status.STEP) at the first accepted step that
+    moves no primitive's centre more than the tolerance, sooner than the cost test alone on
+    some frames, and ends where the solve run on ends to a fraction of the 5 mm noise."""
+    from metaball_mocap.bench.solver_bench import _frame
+    from metaball_mocap.solver import lm
+    from metaball_mocap.solver.kinematics import named_joint_positions
+    from metaball_mocap.solver.problem import tracking_options
+
+    model = tracking_model
+    layout = StateLayout(model)
+    rng = np.random.default_rng(5)
+    sooner = 0
+    for _ in range(4):
+        _, obs, x0 = _frame(model, layout, rng, 2000)
+        on = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=1e-3))
+        off = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=0.0))
+        run_on = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=0.0, ftol=1e-9,
+                                                                   max_iterations=60))
+        assert on.converged and on.iterations <= off.iterations
+        sooner += on.iterations < off.iterations and on.status == lm.Status.STEP
+        gap = np.linalg.norm(named_joint_positions(model, on.x) - named_joint_positions(model, run_on.x),
+                             axis=1)
+        assert gap.max() < 2e-3, gap.max()
+    assert sooner >= 1
