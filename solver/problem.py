@@ -190,7 +190,13 @@ def tracking_options(**overrides):
     inflated detailed body of sessions 1-9).  The coarse stage runs at most 5 iterations, as
     the tracker's always did: from a good start it only brings the limbs within reach of
     Eq. 15, whose minimum it does not share (`bench solver`, 30 frames from 5-degree starts,
-    against 30 iterations: median named-joint error 17.0 -> 16.5 mm, 15 -> 12 iterations)."""
+    against 30 iterations: median named-joint error 17.0 -> 16.5 mm, 15 -> 12 iterations).
+    Converged also when a step moves no primitive's centre more than 1 mm (step_tolerance;
+    session 28, fitted MPJPE over capture samples against none: fast 33.62 -> 33.05 mm,
+    per-sample difference -0.58, standard error 0.56; walk 14.77 -> 14.53, -0.24, 0.20;
+    arms 10.80 -> 10.77).  A coarse stage of 3 iterations instead of 5 (with it): `bench
+    solver`'s error 16.5 -> 14.6 mm, but fast 34.19 (+1.15 against 33.05, 0.78; 11 of 16
+    worse), walk 14.83."""
     kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), coarse_iterations=5, ftol=1e-4,
               coarse_ftol=1e-2, step_tolerance=1e-3,
               restarts=0,  # the tracker has its own recovery (track.py)
