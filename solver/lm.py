@@ -189,8 +189,9 @@ def levenberg_marquardt(problem, x0, progress=None, max_iterations=None, ftol=No
             history.append(ev.cost)
             moved = math.inf
             if centres is not None:
-                moved = largest_move(centres, problem.primitive_centres(x))
-                centres[:] = problem.primitive_centres(x)
+                now = problem.primitive_centres(x)
+                moved = largest_move(centres, now)
+                centres[:] = now
             stop = termination(actual, cost_before, dx, xf, ftol, o.xtol, moved, o.step_tolerance)
             if progress is not None:
                 report(progress, it / max(1, max_iterations), f"cost {ev.cost:.4g}")
