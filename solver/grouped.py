@@ -241,7 +241,7 @@ def _primitive(geo, i):
             geo[i, 9], geo[i, 10], geo[i, 11], geo[i, 12], geo[i, 13], geo[i, 14])
 
 
-@njit(cache=True, nogil=True, error_model="numpy")  # no zero-division branches: the loops vectorise
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})  # no zero-division branches: the loops vectorise
 def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G, T):
     """Eq. 6-7 of part bp's primitives at the grouped points j0..j1: f, W per bone slot (as
     observation_row sums them: primitive by primitive, from 0) and the radial distance to the
@@ -283,7 +283,7 @@ def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own
             w2[j] += ei * G2[j]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, own, B):
     """The coarse residual (mode 1, residuals._coarse_distance) of part bp at the grouped
     points j0..j1: r = the radial distance to the closest primitive's lone skin (the first
@@ -341,7 +341,7 @@ def _part_coarse(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, r, Wslot, ow
             Wslot[s, j0 + j], Wslot[s + 1, j0 + j], Wslot[s + 2, j0 + j] = B0[j], B1[j], B2[j]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def _segment(P, first, best, bound, sphere, Rw, cw, lw, prim_reach, part_ptr, part_prims):
     """§3.6 for the grouped points P: closest_part_grouped(..., first[j], P[:, j], bound) of
     each, given best[j] = min(bound, the radial distance to part first[j]'s closest primitive)
@@ -409,7 +409,7 @@ def _segment(P, first, best, bound, sphere, Rw, cw, lw, prim_reach, part_ptr, pa
     return part
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def _part_residuals(j0, j1, f, Wslot, n_slots, mode, scale, K, L, U, E):
     """K[:, j] = (r, gradient weight, curvature weight, dr/df, rho, |grad_X r|) of the grouped
     points j0..j1 of one part: _residual's and robust's (with the part's scale), in loops that
@@ -481,7 +481,7 @@ def _part_stats(bp, j0, j1, keep, K, stats, trial_stats):
         trial_stats[bp, 1] += t
 
 
-@njit(cache=True, nogil=True, fastmath={"reassoc"})
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _twist_sums(bp, j0, j1, P, Wslot, K, c0, c1, c2, M, g6, Phi):
     """Part bp's kept rows in twist form summed into M[bp] and g6[bp] (_twist_add's sums over
     the grouped points j0..j1; a point that left the part has zero weights in K)."""
@@ -516,7 +516,7 @@ def _twist_sums(bp, j0, j1, P, Wslot, K, c0, c1, c2, M, g6, Phi):
             M[bp, 1, a, b] += s1
 
 
-@njit(cache=True, nogil=True, fastmath={"reassoc"})
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _dof_sums(bp, j0, j1, P, Wslot, K, terms, dofg, idx, n_parts, nact, n_slots, H, g, stats, Jc, Wm):
     """Part bp's kept rows (_dof_row's, columns of Jc) summed into H[bp], g[bp] and
     stats[bp, 2] (_add_row's sums over the grouped points j0..j1)."""

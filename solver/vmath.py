@@ -23,7 +23,7 @@ ROUND_BITS = int(np.array([ROUND]).view(np.int64)[0])
 EXP_TAYLOR = tuple(1.0 / math.factorial(c) for c in range(14))  # exp's, to r^13
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def exp_neg2(D, E, T, n):
     """E[:n] = exp(-2 D[:n]) for D >= 0, 0 where D >= D_CUTOFF (Eq. 7): exp(x) = 2^k exp(r), k
     the integer nearest x / ln 2, |r| <= ln 2 / 2, exp(r) by its Taylor polynomial to r^13
@@ -55,7 +55,7 @@ LOG_POLY = (6.666666666666735130e-01, 3.999999999940941908e-01, 2.85714287436623
             1.479819860511658591e-01)  # fdlibm's e_log.c Lg1..Lg7
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def log_array(x, out, E, n):
     """out[:n] = log(x[:n]) for finite normal x > 0 (out may be x), fdlibm's e_log.c without
     its branches: x = 2^k m, m in [sqrt(2)/2, sqrt(2)), log m from s = (m - 1) / (m + 1) by its
