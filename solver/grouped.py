@@ -241,7 +241,8 @@ def _primitive(geo, i):
             geo[i, 9], geo[i, 10], geo[i, 11], geo[i, 12], geo[i, 13], geo[i, 14])
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})  # no zero-division branches: the loops vectorise
+# error_model "numpy": no zero-division branches, so the loops vectorise; "contract": fused multiply-adds
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def _part_field(bp, j0, j1, P, geo, idx, o_prims, o_slot, n_slots, f, Wslot, own, D, E, G, T):
     """Eq. 6-7 of part bp's primitives at the grouped points j0..j1: f, W per bone slot (as
     observation_row sums them: primitive by primitive, from 0) and the radial distance to the
