@@ -15,7 +15,8 @@ logarithms by vmath.
 
 The numbers are points_pass's to rounding (~1e-15 relative): the loops multiply by inverse
 radii and take one division where points_pass divides (divisions and square roots bound
-them), sum in another order, and vmath's exp and log are within an ulp of math's; the
+them), fuse multiplies and adds (fastmath "contract", session 29: a 4,000-point pass 453 ->
+418 us), sum in another order, and vmath's exp and log are within an ulp of math's; the
 segmentation is the same but where two parts' distances tie to rounding.
 tests/solver/test_speed_paths.py compares them.
 

@@ -4,7 +4,8 @@ math.exp and math.log are a library call per element, which keeps a loop scalar 
 SVML path needs Intel's library, which Blender does not ship): ~9 ns an element here against
 ~3 for these.  Both are within 1 ulp of math's (tests/solver/test_vmath.py), work on the bits
 of the floats through int64 views of the arrays, and take scratch arrays, so that the loops
-stay free of calls and branches.
+stay free of calls and branches.  They compile with fused multiply-adds (fastmath
+"contract"), which only shortens their roundings.
 """
 
 import math
