@@ -139,8 +139,28 @@ def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, d
     E = np.empty(trunk.shape[0])
     Y = np.empty((trunk.shape[0], 3))
     G = np.empty((trunk.shape[0], 3))
+    # 1 / (largest radius)^2 of each obstacle primitive: d_j >= |c_i - c_j|^2 / max(l_j)^2
+    inv_top2 = np.empty(trunk.shape[0])
+    for t in range(trunk.shape[0]):
+        j = trunk[t]
+        top = max(lw[j, 0], max(lw[j, 1], lw[j, 2]))
+        inv_top2[t] = 1.0 / (top * top)
     for a in range(limb.shape[0]):
         i = limb[a]
+        need = margin * SQRT_D_T * min(lw[i, 0], min(lw[i, 1], lw[i, 2]))
+        # a row only where dist < need, i.e. f > exp(-2 (need / length + sqrt(d_T))^2) (f < 1/2
+        # there): f <= n exp(-2 min_j |c_i - c_j|^2 / max(l_j)^2), from the centres alone,
+        # below half that skips a primitive far from the obstacle without its rotations,
+        # divisions and exponentials -- the same rows (it has none; on `bench solver`'s and
+        # `bench track`'s states 9.7 -> 5.1 us a call, session 30)
+        q = need / length + SQRT_D_T
+        nearest = np.inf
+        for t in range(trunk.shape[0]):
+            j = trunk[t]
+            e0, e1, e2 = cw[i, 0] - cw[j, 0], cw[i, 1] - cw[j, 1], cw[i, 2] - cw[j, 2]
+            nearest = min(nearest, (e0 * e0 + e1 * e1 + e2 * e2) * inv_top2[t])
+        if trunk.shape[0] * math.exp(-2.0 * nearest) <= 0.5 * math.exp(-2.0 * q * q):
+            continue
         f = 0.0
         for t in range(trunk.shape[0]):
             j = trunk[t]
@@ -162,7 +182,6 @@ def hinge_rows(Rw, cw, lw, limb, trunk, bone, anc, kind, w, p, length, margin, d
             depth = math.sqrt(-0.5 * math.log(f))
             dist = length * (depth - SQRT_D_T)
             slope = length / (4.0 * f * depth)
-        need = margin * SQRT_D_T * min(lw[i, 0], min(lw[i, 1], lw[i, 2]))
         if dist >= need:
             continue
         r[m] = need - dist

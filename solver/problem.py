@@ -196,8 +196,15 @@ def tracking_options(**overrides):
     per-sample difference -0.58, standard error 0.56; walk 14.77 -> 14.53, -0.24, 0.20;
     arms 10.80 -> 10.77).  A coarse stage of 3 iterations instead of 5 (with it): `bench
     solver`'s error 16.5 -> 14.6 mm, but fast 34.19 (+1.15 against 33.05, 0.78; 11 of 16
-    worse), walk 14.83."""
-    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), coarse_iterations=5, ftol=1e-4,
+    worse), walk 14.83.  The cost tolerance 3e-3 (was 1e-4, session 30): the iterations it
+    drops change a relative cost by 1e-4..3e-3 and move no named joint measurably (`bench
+    solver`'s 30 frames traced to ftol 1e-4: the stop at 3e-3 leaves the median worst-joint
+    error at 16.50 mm, 6.57 -> 5.90 Eq. 15 iterations, ~7 % faster); fitted MPJPE over capture
+    samples against 1e-4: fast 32.57 -> 33.01 (+0.44, standard error 0.71; 7 of 16 better),
+    walk 15.01 -> 14.59 (-0.42, 0.25; 9 of 12 better), the demo 23.97 -> 24.17 (+0.20, 0.72;
+    10 seeds, 5 better), arms 10.77 -> 10.70; `bench track` unchanged (its solves stop on
+    their budgets and the step tolerance)."""
+    kw = dict(coarse_schedule=((0.03, 0.2),), coarse_hold=((),), coarse_iterations=5, ftol=3e-3,
               coarse_ftol=1e-2, step_tolerance=1e-3,
               restarts=0,  # the tracker has its own recovery (track.py)
               **SEQUENCE_TERMS)

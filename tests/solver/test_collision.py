@@ -51,6 +51,47 @@ def test_collision_jacobian_matches_finite_differences(tracking_model):
     assert np.all(J[:, :6] == 0.0)
 
 
+def _hinges_by_numpy(coll, fr):
+    """The module docstring's r_i = m_i - D(c_i) of every limb primitive of every group, in
+    plain numpy (no bound, no skipping): (group, primitive) -> r_i for those with r_i > 0."""
+    out = {}
+    for q, g in enumerate(coll.groups):
+        for i in g.limb:
+            Y = np.einsum("jkc,jk->jc", fr.prim_R[g.trunk], fr.prim_c[i] - fr.prim_c[g.trunk])
+            f = max(np.exp(-2.0 * ((Y / fr.prim_l[g.trunk]) ** 2).sum(axis=1)).sum(), 1e-300)
+            d_t = np.log(2.0) / 2.0
+            dist = (-g.length * np.log(2.0 * f) / (4.0 * np.sqrt(d_t)) if f >= 0.5
+                    else g.length * (np.sqrt(-0.5 * np.log(f)) - np.sqrt(d_t)))
+            need = coll.margin * g.margin * np.sqrt(d_t) * fr.prim_l[i].min()
+            if dist < need:
+                out[(q, int(i))] = need - dist
+    return out
+
+
+def test_hinge_rows_are_those_of_every_limb_primitive(tracking_model):
+    """The kernel skips primitives whose centre-distance bound puts them far from the obstacle:
+    its rows are still every penetrating primitive's, with the docstring's values, on poses
+    from free of contact to limbs through the body."""
+    model = tracking_model
+    coll, layout = _collisions(model)
+    free = layout.select("pose")
+    rng = np.random.default_rng(5)
+    n_rows = []
+    for k in range(40):
+        x = layout.default_state()
+        x[3:model.n_dof] += rng.uniform(-0.6, 0.6, model.n_dof - 3)
+        if k % 2:
+            x = _with(model, x, ARM_IN_TORSO)
+        x = np.clip(x, layout.lower, layout.upper)
+        fr = frames(model, x, layout)
+        r, _ = coll.rows(fr, free)
+        ref = _hinges_by_numpy(coll, fr)
+        assert r.size == len(ref)
+        np.testing.assert_allclose(r, [ref[key] for key in sorted(ref)], rtol=1e-9, atol=1e-12)
+        n_rows.append(r.size)
+    assert min(n_rows) == 0 and max(n_rows) >= 3  # both kinds of pose were met
+
+
 def test_natural_poses_do_not_collide(tracking_model, known):
     """A walk's swinging arms and the solver tests' known pose are free of penetration."""
     model = tracking_model
@@ -122,7 +163,9 @@ def test_neutral_prior_straightens_an_unobserved_spine(tracking_model, known):
     low = make_observations(synthetic.surface_points(model, known, 2000, rng, noise=0.003, parts=legs))
     off = lm.solve(model, low, start, options=tracking_options(neutral_prior=0.0))
     on = lm.solve(model, low, start, options=tracking_options(neutral_prior=0.03))
-    assert np.abs(off.x[k]).min() > 0.1 and np.abs(off.x[k]).max() > 0.3  # it drifts, unseen
+    # it drifts, unseen: where it ends depends on when the solve stops (ftol 1e-4: -0.39 /
+    # +0.14 after 55 iterations; 3e-3: +0.50 / +0.03 after 18), never straight
+    assert np.abs(off.x[k]).max() > 0.3
     assert np.abs(on.x[k]).max() < 0.1
     truth = _with(model, known, {"spine1.rz": 0.2, "spine2.rz": 0.2})
     full = make_observations(synthetic.surface_points(model, truth, 3000, rng, noise=0.003))

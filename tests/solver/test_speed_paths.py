@@ -654,7 +654,10 @@ def test_spd_solve_equals_lu():
 def test_step_tolerance_stops_when_the_body_stops_moving(tracking_model):
     """Options.step_tolerance: a solve stops (Status.STEP) at the first accepted step that
     moves no primitive's centre more than the tolerance, sooner than the cost test alone on
-    some frames, and ends where the solve run on ends to a fraction of the 5 mm noise."""
+    some frames, and ends where the solve run on ends to a fraction of the 5 mm noise -- with
+    the cost tolerance it was made for (1e-4); with tracking_options' own (3e-3, session 30)
+    the cost test stops these solves first, within 1 mm of the run-on solve but for a wrist
+    3.0 mm off in the last frame (14 iterations instead of 19)."""
     from metaball_mocap.bench.solver_bench import _frame
     from metaball_mocap.solver import lm
     from metaball_mocap.solver.kinematics import named_joint_positions
@@ -666,13 +669,17 @@ def test_step_tolerance_stops_when_the_body_stops_moving(tracking_model):
     sooner = 0
     for _ in range(4):
         _, obs, x0 = _frame(model, layout, rng, 2000)
-        on = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=1e-3))
-        off = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=0.0))
+        on = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=1e-3, ftol=1e-4))
+        off = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=0.0, ftol=1e-4))
+        shipped = lm.solve(model, obs, x0, options=tracking_options())
         run_on = lm.solve(model, obs, x0, options=tracking_options(step_tolerance=0.0, ftol=1e-9,
                                                                    max_iterations=60))
         assert on.converged and on.iterations <= off.iterations
+        assert shipped.converged and shipped.iterations <= on.iterations
         sooner += on.iterations < off.iterations and on.status == lm.Status.STEP
-        gap = np.linalg.norm(named_joint_positions(model, on.x) - named_joint_positions(model, run_on.x),
-                             axis=1)
+        joints = named_joint_positions(model, run_on.x)
+        gap = np.linalg.norm(named_joint_positions(model, on.x) - joints, axis=1)
         assert gap.max() < 2e-3, gap.max()
+        gap = np.linalg.norm(named_joint_positions(model, shipped.x) - joints, axis=1)
+        assert gap.max() < 4e-3, gap.max()
     assert sooner >= 1
