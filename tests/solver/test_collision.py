@@ -6,6 +6,7 @@ import pytest
 from metaball_mocap.bench.track_bench import walk
 from metaball_mocap.solver import lm, synthetic
 from metaball_mocap.solver.collision import Collisions
+from metaball_mocap.solver.field import SQRT_D_SKIN
 from metaball_mocap.solver.kinematics import frames, named_joint_positions
 from metaball_mocap.solver.problem import Options, Problem, make_observations, tracking_options
 from metaball_mocap.solver.state import StateLayout
@@ -59,10 +60,9 @@ def _hinges_by_numpy(coll, fr):
         for i in g.limb:
             Y = np.einsum("jkc,jk->jc", fr.prim_R[g.trunk], fr.prim_c[i] - fr.prim_c[g.trunk])
             f = max(np.exp(-2.0 * ((Y / fr.prim_l[g.trunk]) ** 2).sum(axis=1)).sum(), 1e-300)
-            d_t = np.log(2.0) / 2.0
-            dist = (-g.length * np.log(2.0 * f) / (4.0 * np.sqrt(d_t)) if f >= 0.5
-                    else g.length * (np.sqrt(-0.5 * np.log(f)) - np.sqrt(d_t)))
-            need = coll.margin * g.margin * np.sqrt(d_t) * fr.prim_l[i].min()
+            dist = (-g.length * np.log(2.0 * f) / (4.0 * SQRT_D_SKIN) if f >= 0.5
+                    else g.length * (np.sqrt(-0.5 * np.log(f)) - SQRT_D_SKIN))
+            need = coll.margin * g.margin * SQRT_D_SKIN * fr.prim_l[i].min()
             if dist < need:
                 out[(q, int(i))] = need - dist
     return out
