@@ -30,6 +30,19 @@ fast's left knee was tracked 10-13 cm from the right one in its first 14 frames,
 in truth, 70-150 mm off.  Fitted MPJPE over capture samples with / without the leg rows:
 fast 48.7 / 51.4 mm (16; tracking 49.7 / 52.8), walk 18.9 / 19.0 (12), arms 12.1 / 12.1,
 the ring 6.8 / 6.8; at the full margin walk 20.3 (6 samples), fast 47.7 (8).
+
+The forearms and hands against the thighs (full margin; session 31): the demo's far arm,
+hidden behind the torso, lay on the thighs' and the pelvis's points, claimed 27-70 of them
+a frame -- enough to count as seen (track.TrackOptions.min_support), so it was not held --
+and swung 25-46 cm off towards the cameras in its last 5 frames.  Fitted MPJPE over capture
+samples with / without these rows (per-sample difference, standard error): the demo 22.64
+/ 24.17 mm (-1.53, 0.82; 7 of 10 better), fast 31.81 / 33.01 (-1.21, 1.19; 10 of 16), walk
+14.58 / 14.59 (12), arms 10.70 / 10.70; tracking alone the demo -2.27, fast -2.78.  The true
+poses of the demo, the walk and the arms never violate them, the fast's by up to 7.5 mm
+with its true body (0 with the tracking body).  A hand that starts deep in an observed
+thigh pushes it a little too (tests/solver/test_collision.py); making the thigh's DoFs
+immovable for these rows was measured worse there (the spine and the pelvis's tilt then
+yield instead).
 """
 
 import math
@@ -47,9 +60,12 @@ TRUNK_PARTS = ("pelvis", "torso", "head")
 LEFT_LEG = ("l_thigh", "l_shin", "l_foot")
 RIGHT_LEG = ("r_thigh", "r_shin", "r_foot")
 LEG_MARGIN = 0.5
+FOREARMS = ("l_lower_arm", "l_hand", "r_lower_arm", "r_hand")
+THIGHS = ("l_thigh", "r_thigh")
 # (limb parts, the parts they may not sink into, factor on the margin): the arms and the
-# trunk, each leg and the other
-PAIRS = ((LIMB_PARTS, TRUNK_PARTS, 1.0), (LEFT_LEG, RIGHT_LEG, LEG_MARGIN), (RIGHT_LEG, LEFT_LEG, LEG_MARGIN))
+# trunk, each leg and the other, the forearms and hands and the thighs
+PAIRS = ((LIMB_PARTS, TRUNK_PARTS, 1.0), (LEFT_LEG, RIGHT_LEG, LEG_MARGIN), (RIGHT_LEG, LEFT_LEG, LEG_MARGIN),
+         (FOREARMS, THIGHS, 1.0))
 
 
 class Collisions:

@@ -12,6 +12,8 @@ from metaball_mocap.solver.problem import Options, Problem, make_observations, t
 from metaball_mocap.solver.state import StateLayout
 
 ARM_IN_TORSO = {"l_shoulder.ry": 1.5, "l_shoulder.rz": -1.4, "l_elbow.rz": -1.6}  # forearm through the chest
+# the arm lowered, the hand 6.6 cm deep in the (raised) left thigh, clear of the trunk
+HAND_IN_THIGH = {"l_shoulder.ry": 1.4, "l_shoulder.rz": -0.8, "l_shoulder.rx": 0.3, "l_elbow.rz": -0.4}
 LEFT_ARM = ("l_upper_arm", "l_lower_arm", "l_hand")
 LEFT_LEG = ("l_thigh", "l_shin", "l_foot")
 
@@ -130,6 +132,26 @@ def test_a_hidden_arm_is_pushed_out_of_the_torso(tracking_model, known, weight):
     # the observed body is where it was
     for name in ("head", "r_elbow", "r_wrist", "l_knee", "r_ankle"):
         assert err[name] < 0.015
+
+
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_a_hidden_hand_is_pushed_out_of_the_thigh(tracking_model, known, weight):
+    """No observation sees the left arm, whose hand starts 6.6 cm deep in the left thigh: only
+    the forearm-and-hand against thigh rows move it out (without them it sinks in, claiming
+    the thigh's points).  The demo's far arm, hidden behind the torso, otherwise settled on
+    the thighs' and pelvis's points, claimed 27-70 of them a frame (enough to count as
+    seen: TrackOptions.min_support) and swung 25-46 cm off, towards the cameras."""
+    depth0, depth, err = _hidden_limb(tracking_model, known, LEFT_ARM, HAND_IN_THIGH, weight, 3)
+    assert depth0 > 0.05
+    if weight == 0.0:
+        assert depth > 0.5 * depth0
+    else:
+        assert depth < 0.005  # m: out of the thigh, and not into the trunk instead
+    for name in ("head", "r_elbow", "r_wrist", "r_knee", "r_ankle"):
+        assert err[name] < 0.015
+    # the thigh yields a little to a hand that deep (measured: the knee 15.5 mm, the hip
+    # joint 32 mm through the pelvis's tilt, which the surface barely sees)
+    assert err["l_knee"] < (0.005 if weight == 0.0 else 0.02)
 
 
 @pytest.mark.parametrize("weight", [0.0, 1.0])
