@@ -163,8 +163,9 @@ class Options:
     neutral_prior: float = 0.0
     neutral_joints: tuple = ("spine1", "spine2", "l_clavicle", "r_clavicle")
     # self-penetration (collision.py): a hinge row per arm primitive whose centre is less than
-    # collision_margin of its own skin radius outside the trunk's skin (and per leg primitive
-    # less than half that outside the other leg's skin: collision.PAIRS), weighted by
+    # collision_margin of its own skin radius outside the trunk's skin (per forearm and hand
+    # primitive, outside the thighs' too; per leg primitive, less than half that outside the
+    # other leg's skin: collision.PAIRS), weighted by
     # lambda_collision times the same median diagonal per (0.1 m)^2.  Margin 1 (the skins
     # may touch, not overlap) against 0.5, fitted MPJPE over capture samples: walk 29.9 ->
     # 26.2 mm (16), fast 54.2 -> 52.5 (8), the ring and the arms the same; half a radius of

@@ -269,7 +269,9 @@ class Tracker:
         self.history = [self.layout.check(np.array(state, float, copy=True))]
         self.inlier_ratios = []
         self.distances = []
-        self.data_offset = None  # data centroid - model centroid at the last good frame
+        # (observations, state) of the last good frame, whose data-to-model centroid offset
+        # _recentred needs (_centroid_offset: computed there, in the few frames that recentre)
+        self.last_good = None
 
     def _centroid_offset(self, observations, x):
         """Centroid of the stereo points minus the model's (primitive centres) at state x."""
@@ -281,13 +283,14 @@ class Tracker:
 
     def _recentred(self, observations, predicted):
         """The prediction moved so that the data-to-model centroid offset is the last good one."""
-        if self.data_offset is None:
+        if self.last_good is None:
             return None
+        before = self._centroid_offset(*self.last_good)
         now = self._centroid_offset(observations, predicted)
-        if now is None:
+        if before is None or now is None:
             return None
         x = predicted.copy()
-        x[:3] += now - self.data_offset
+        x[:3] += now - before
         return np.clip(x, self.layout.lower, self.layout.upper)
 
     @property
@@ -494,7 +497,7 @@ class Tracker:
             self.history = (self.history + [best["x"]])[-max(self.options.history, 2):]
             self.inlier_ratios.append(best["ratio"])
             self.distances.append(best["distance"])
-            self.data_offset = self._centroid_offset(observations, best["x"])
+            self.last_good = (observations, best["x"])
         return track
 
 
