@@ -137,7 +137,7 @@ def test_a_hidden_arm_is_pushed_out_of_the_torso(tracking_model, known, weight):
 @pytest.mark.parametrize("weight", [0.0, 1.0])
 def test_a_hidden_hand_is_pushed_out_of_the_thigh(tracking_model, known, weight):
     """No observation sees the left arm, whose hand starts 6.6 cm deep in the left thigh: only
-    the forearm-and-hand against thigh rows move it out (without them it sinks in, claiming
+    the forearm-and-hand against thigh rows move it out (without them it stays in, claiming
     the thigh's points).  The demo's far arm, hidden behind the torso, otherwise settled on
     the thighs' and pelvis's points, claimed 27-70 of them a frame (enough to count as
     seen: TrackOptions.min_support) and swung 25-46 cm off, towards the cameras."""
