@@ -140,7 +140,7 @@ def test_a_hidden_hand_is_pushed_out_of_the_thigh(tracking_model, known, weight)
     the forearm-and-hand against thigh rows move it out (without them it stays in, claiming
     the thigh's points).  The demo's far arm, hidden behind the torso, otherwise settled on
     the thighs' and pelvis's points, claimed 27-70 of them a frame (enough to count as
-    seen: TrackOptions.min_support) and swung 25-46 cm off, towards the cameras."""
+    seen: TrackOptions.min_support) and swung towards the cameras, its wrist 37-47 cm off."""
     depth0, depth, err = _hidden_limb(tracking_model, known, LEFT_ARM, HAND_IN_THIGH, weight, 3)
     assert depth0 > 0.05
     if weight == 0.0:
