@@ -34,14 +34,14 @@ the ring 6.8 / 6.8; at the full margin walk 20.3 (6 samples), fast 47.7 (8).
 The forearms and hands against the thighs (full margin; session 31): the demo's far arm,
 hidden behind the torso, lay on the thighs' and the pelvis's points, claimed 27-70 of them
 a frame -- enough to count as seen (track.TrackOptions.min_support), so it was not held --
-and swung towards the cameras in its last 5 frames, its wrist 37-47 cm off.  Fitted MPJPE over capture
-samples with / without these rows (per-sample difference, standard error): the demo 22.64
-/ 24.17 mm (-1.53, 0.82; 7 of 10 better), fast 31.81 / 33.01 (-1.21, 1.19; 10 of 16), walk
-14.58 / 14.59 (12), arms 10.70 / 10.70; tracking alone the demo -2.27, fast -2.78.  The true
-poses of the demo, the walk and the arms never violate them, the fast's by up to 7.5 mm
-with its true body (0 with the tracking body).  A hand that starts deep in an observed
-thigh pushes it a little too (tests/solver/test_collision.py); making the thigh's DoFs
-immovable for these rows was measured worse there (the spine and the pelvis's tilt then
+and swung towards the cameras in its last 5 frames, its wrist 37-47 cm off.  Fitted MPJPE
+over capture samples with / without these rows (per-sample difference, standard error): the
+demo 22.64 / 24.17 mm (-1.53, 0.82; 7 of 10 better), fast 31.81 / 33.01 (-1.21, 1.19; 10 of
+16), walk 14.58 / 14.59 (12), arms 10.70 / 10.70; tracking alone the demo -2.27, fast -2.78.
+The true poses of the demo, the walk and the arms never violate them, the fast's by up to
+7.5 mm with its true body (0 with the tracking body).  A hand that starts deep in an
+observed thigh pushes it a little too (tests/solver/test_collision.py); making the thigh's
+DoFs immovable for these rows was measured worse there (the spine and the pelvis's tilt then
 yield instead).
 """
 

@@ -269,9 +269,10 @@ class Tracker:
         self.history = [self.layout.check(np.array(state, float, copy=True))]
         self.inlier_ratios = []
         self.distances = []
-        # (observations, state) of the last good frame, whose data-to-model centroid offset
-        # _recentred needs (_centroid_offset: computed there, in the few frames that recentre)
-        self.last_good = None
+        # the last good frame's observations (its state: self.state), whose data-to-model
+        # centroid offset _recentred needs (_centroid_offset: computed there, in the few
+        # frames that recentre)
+        self.last_good_observations = None
 
     def _centroid_offset(self, observations, x):
         """Centroid of the stereo points minus the model's (primitive centres) at state x."""
@@ -283,9 +284,9 @@ class Tracker:
 
     def _recentred(self, observations, predicted):
         """The prediction moved so that the data-to-model centroid offset is the last good one."""
-        if self.last_good is None:
+        if self.last_good_observations is None:
             return None
-        before = self._centroid_offset(*self.last_good)
+        before = self._centroid_offset(self.last_good_observations, self.state)
         now = self._centroid_offset(observations, predicted)
         if before is None or now is None:
             return None
@@ -497,7 +498,7 @@ class Tracker:
             self.history = (self.history + [best["x"]])[-max(self.options.history, 2):]
             self.inlier_ratios.append(best["ratio"])
             self.distances.append(best["distance"])
-            self.last_good = (observations, best["x"])
+            self.last_good_observations = observations
         return track
 
 
