@@ -261,7 +261,8 @@ def _subsample(observations, n, rng):
 
 def initial_state(model, seq, frame_obs, init_path, warnings):
     """Start state: from the init file (clicks / 3-D joints: rough skeleton scale and
-    posture, §3.1) at the file's frame, or automatic at the first frame for a subject who
+    posture, §3.1; with 4 or more joints also the segments they measure,
+    joint_fit.fit_pose_and_proportions) at the file's frame, or automatic at the first frame for a subject who
     starts upright.  `frame_obs`: solver Observations of the tracked frames, first first.
     Returns (state, info) with info["frame"] the sequence frame the state belongs to (None:
     the first tracked frame)."""
@@ -275,8 +276,10 @@ def initial_state(model, seq, frame_obs, init_path, warnings):
         init = init_file.load(init_path, seq.rig, model.named_joint_names, seq.n_frames)
         warnings.extend(f"{init_path}: {w}" for w in init.warnings)
         if init.joints:
-            free = "pose+scale" if len(init.joints) >= 4 else "pose"
-            x, rms = joint_fit.fit_pose_to_joints(model, x0, init.joints, free=free, init_root=True)
+            if len(init.joints) >= 4:
+                x, rms = joint_fit.fit_pose_and_proportions(model, x0, init.joints)
+            else:
+                x, rms = joint_fit.fit_pose_to_joints(model, x0, init.joints, free="pose", init_root=True)
             return x, {
                 "method": "file",
                 "frame": init.frame,

@@ -194,6 +194,87 @@ def align_root(model, state, T, mask, layout=None):
     return x
 
 
+# Between adults of one stature, segment lengths and widths differ by about 5 % (one SD;
+# the coefficients of variation of segment-to-stature ratios in anthropometric surveys are
+# 3-6 %): the spread of a body's proportions around the model's, at one global scale.
+PROPORTION_SD = 0.05
+# the least target noise (m per axis) `fit_pose_and_proportions` assumes
+NOISE_FLOOR = 0.002
+
+
+def rigid_pairs(model, poses=8):
+    """[(i, j, k, c)]: named joints i < j whose distance is c * (skeleton parameter k) in
+    every pose (the two ends of a limb segment, the hips; not the shoulders, whose distance
+    the clavicles change), found on `poses` random poses within the joint limits; kept per
+    model."""
+    cached = getattr(model, "_rigid_pairs", None)
+    if cached is not None:
+        return cached
+    layout = StateLayout(model)
+    sk = layout.slices["skeleton"]
+    x0 = layout.default_state()
+    rng = np.random.default_rng(0)
+    j = np.arange(6, layout.n_pose)
+    X = []
+    for _ in range(poses):
+        x = x0.copy()
+        x[j] = rng.uniform(np.maximum(layout.lower[j], -np.pi), np.minimum(layout.upper[j], np.pi))
+        X.append(named_joint_positions(model, x, layout))
+    X = np.array(X)
+    D = np.linalg.norm(X[:, :, None] - X[:, None, :], axis=3)
+    d0 = D[0]
+    rigid = D.std(axis=0) <= 1e-9 * np.maximum(d0, 1e-3)
+    moved = []
+    for k in range(sk.stop - sk.start):
+        x = x0.copy()
+        x[sk.start + k] *= 1.01
+        J = named_joint_positions(model, x, layout)
+        moved.append(np.linalg.norm(J[:, None] - J[None], axis=2))
+    pairs = []
+    n = d0.shape[0]
+    for a in range(n):
+        for b in range(a + 1, n):
+            if not rigid[a, b] or d0[a, b] < 1e-6:
+                continue
+            ks = [k for k in range(len(moved)) if abs(moved[k][a, b] - d0[a, b]) > 1e-9]
+            # one parameter, in proportion: a closed-form measurement of it
+            if len(ks) == 1 and abs(moved[ks[0]][a, b] - 1.01 * d0[a, b]) <= 1e-9:
+                k = ks[0]
+                pairs.append((a, b, k, d0[a, b] / x0[sk.start + k]))
+    model._rigid_pairs = pairs
+    return pairs
+
+
+def fit_pose_and_proportions(model, state, targets):
+    """§3.1's rough skeleton from 3-D joints: pose and one global scale ("pose+scale"), then
+    each skeleton parameter that the distance between two given joints measures (a limb
+    segment, the hip width: rigid_pairs) as a MAP estimate -- its measured distances, each
+    with the noise sqrt(2) sigma (sigma per axis: the scale fit's residual, at least
+    NOISE_FLOOR), against the scaled value with the proportions' spread PROPORTION_SD -- and
+    the pose again at that skeleton.  Parameters no pair measures (the spine's split, the
+    shoulder width) keep the global scale.  Returns (state, residual rms in metres)."""
+    x, rms = fit_pose_to_joints(model, state, targets, free="pose+scale", init_root=True)
+    T, mask = targets_array(model, targets)
+    sigma_d2 = 2.0 * max(rms / np.sqrt(3.0), NOISE_FLOOR) ** 2
+    layout = StateLayout(model)
+    sk = layout.slices["skeleton"]
+    info = {}  # skeleton parameter -> (sum c m / var, sum c^2 / var)
+    for a, b, k, c in rigid_pairs(model):
+        if mask[a] and mask[b]:
+            m = float(np.linalg.norm(T[a] - T[b]))
+            num, den = info.get(k, (0.0, 0.0))
+            info[k] = (num + c * m / sigma_d2, den + c * c / sigma_d2)
+    if not info:
+        return x, rms
+    x = x.copy()
+    for k, (num, den) in info.items():
+        scaled = x[sk.start + k]
+        w = 1.0 / (PROPORTION_SD * scaled) ** 2
+        x[sk.start + k] = (num + w * scaled) / (den + w)
+    x = np.clip(x, layout.lower, layout.upper)
+    return fit_pose_to_joints(model, x, targets, free="pose", init_root=False)
+
+
 def fit_pose_to_joints(model, state, targets, free="pose", weights=None, prior=1e-3, loss="linear",
                        f_scale=0.05, init_root="auto", max_nfev=200, tol=1e-10, return_info=False):
     """Fit the state's free entries so the model's named joints reach `targets`.

@@ -153,6 +153,35 @@ def test_automatic_initialisation_finds_an_upright_subject_on_the_demo():
     assert facing < accuracy_bench.AUTO_INIT_MAX_FACING, facing
 
 
+def test_init_file_gives_the_demo_subjects_proportions():
+    """The demo's init.json (its true frame-0 joints + 4 mm noise per axis): one global
+    scale leaves its hips 4 % too wide and its upper arms 3.7 % too short (the subject's
+    proportions are not the model's); initial_state's per-segment estimate
+    (joint_fit.fit_pose_and_proportions) puts every bone the accuracy bench scores within
+    1.5 % of ground_truth/body.json."""
+    from metaball_mocap.bench import accuracy_bench
+    from metaball_mocap.capture import sequence
+    from metaball_mocap.solver import joint_fit
+    from metaball_mocap.solver.state import StateLayout
+
+    model = body.default_body("tracking")
+    layout = StateLayout(model)
+    truth = {p["name"]: p["value"] for p in json.loads((DEMO / "ground_truth" / "body.json").read_text())[
+        "skeleton_parameters"]}
+    warnings = []
+    x, info = pipeline.initial_state(model, sequence.open(str(DEMO)), [], str(DEMO / "init.json"), warnings)
+    assert info["method"] == "file" and not warnings
+    scaled, _ = joint_fit.fit_pose_to_joints(model, layout.default_state(), {
+        n: v for n, v in json.loads((DEMO / "init.json").read_text())["points3d"].items()},
+        free="pose+scale", init_root=True)
+
+    def error(state, name):
+        return abs(state[layout.index(f"skeleton.{name}")] / truth[name] - 1)
+
+    assert error(scaled, "hip_width") > 0.035 and error(scaled, "upper_arm_length") > 0.03
+    assert max(error(x, b) for b in accuracy_bench.BONES) < 0.015
+
+
 def test_bench_sequence_at_a_working_resolution(tmp_path, monkeypatch):
     """A bench sequence listed in WORKING_SCALE gets SEQ/capture.toml with its working_scale,
     which capture.sequence.open then reads (the 1080x1920 ring runs at 540x960)."""

@@ -89,6 +89,60 @@ def test_rough_skeleton_scale(model):
     assert rms < 2e-3
 
 
+def test_proportions_from_noisy_joints(model):
+    """Bodies 6 % wider at the hips and with 5 % shorter upper arms than the model's
+    proportions, at 1.05 its scale, their 16 joints given with 4 mm noise per axis (the
+    demo's init.json; the hip width's own noise is then ~3 %), 8 random poses: one global
+    scale leaves those bones 5-6 % off; the MAP estimate from the distances between joints
+    (fit_pose_and_proportions) brings them within 1.5 % on average and 3.5 % at worst, and
+    keeps what no such distance measures (the spine's split, the shoulder width) at the
+    global scale."""
+    layout = StateLayout(model)
+    sk = layout.slices["skeleton"]
+    names = [n.split(".", 1)[1] for n in layout.names[sk]]
+    changed = {"hip_width": 1.06, "upper_arm_length": 0.95}
+    errors = []
+    for seed in range(8):
+        truth = random_pose(model, 10 + seed, spread=0.3)
+        truth[sk] *= 1.05
+        for name, factor in changed.items():
+            truth[sk][names.index(name)] *= factor
+        rng = np.random.default_rng(seed)
+        noise = rng.normal(0.0, 0.004, (len(model.named_joint_names), 3))
+        T = named_joint_positions(model, truth, layout) + noise
+        start = layout.default_state()
+        scaled, _ = jf.fit_pose_to_joints(model, start, T, free="pose+scale", init_root=True)
+        x, rms = jf.fit_pose_and_proportions(model, start, T)
+        for name in changed:
+            k = names.index(name)
+            assert abs(scaled[sk][k] / truth[sk][k] - 1) > 0.04, (seed, name)
+            errors.append(abs(x[sk][k] / truth[sk][k] - 1))
+        for name in ("pelvis_height", "lumbar_length", "shoulder_width"):
+            k = names.index(name)
+            assert x[sk][k] == pytest.approx(scaled[sk][k], rel=1e-12), (seed, name)
+        assert rms < 0.006
+        assert np.all(x >= layout.lower) and np.all(x <= layout.upper)
+    assert np.mean(errors) < 0.015 and max(errors) < 0.035, errors
+
+
+def test_rigid_pairs_are_the_segments_and_the_hips(model):
+    """The joint pairs whose distance is a skeleton parameter in every pose."""
+    layout = StateLayout(model)
+    names = model.named_joint_names
+    skn = [n.split(".", 1)[1] for n in layout.names[layout.slices["skeleton"]]]
+    pairs = {(names[a], names[b]): skn[k] for a, b, k, _c in jf.rigid_pairs(model)}
+    assert pairs[("l_shoulder", "l_elbow")] == "upper_arm_length"
+    assert pairs[("r_elbow", "r_wrist")] == "lower_arm_length"
+    assert pairs[("l_hip", "l_knee")] == "thigh_length"
+    assert pairs[("r_knee", "r_ankle")] == "shin_length"
+    assert pairs[("l_hip", "r_hip")] == "hip_width"
+    assert ("l_shoulder", "r_shoulder") not in pairs  # the clavicles move them
+    x = random_pose(model, 3, spread=0.8)
+    X = named_joint_positions(model, x, layout)
+    for a, b, k, c in jf.rigid_pairs(model):
+        assert np.linalg.norm(X[a] - X[b]) == pytest.approx(c * x[layout.slices["skeleton"]][k], rel=1e-9)
+
+
 def test_robust_loss_rejects_an_outlier(model):
     layout = StateLayout(model)
     truth = random_pose(model, 7, spread=0.3)
