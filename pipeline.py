@@ -261,9 +261,10 @@ def _subsample(observations, n, rng):
 
 def initial_state(model, seq, frame_obs, init_path, warnings):
     """Start state: from the init file (clicks / 3-D joints: rough skeleton scale and
-    posture, §3.1; with 4 or more joints also the segments they measure,
-    joint_fit.fit_pose_and_proportions) at the file's frame, or automatic at the first frame for a subject who
-    starts upright.  `frame_obs`: solver Observations of the tracked frames, first first.
+    posture, §3.1; from 4 joints on also the segments they measure,
+    joint_fit.fit_pose_and_proportions) at the file's frame, or automatic at the first
+    frame for a subject who starts upright.  `frame_obs`: solver Observations of the
+    tracked frames, first first.
     Returns (state, info) with info["frame"] the sequence frame the state belongs to (None:
     the first tracked frame)."""
     from .capture import init_file

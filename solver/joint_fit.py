@@ -33,6 +33,7 @@ from scipy.optimize import least_squares
 
 from ..errors import SolverError
 from .kinematics import frames, named_joint_positions
+from .problem import _per_model
 from .state import StateLayout
 
 ROTATION = 0
@@ -207,9 +208,10 @@ def rigid_pairs(model, poses=8):
     every pose (the two ends of a limb segment, the hips; not the shoulders, whose distance
     the clavicles change), found on `poses` random poses within the joint limits; kept per
     model."""
-    cached = getattr(model, "_rigid_pairs", None)
-    if cached is not None:
-        return cached
+    return _per_model(model, "_rigid_pairs_cache", poses, lambda: _rigid_pairs(model, poses))
+
+
+def _rigid_pairs(model, poses):
     layout = StateLayout(model)
     sk = layout.slices["skeleton"]
     x0 = layout.default_state()
@@ -241,7 +243,6 @@ def rigid_pairs(model, poses=8):
             if len(ks) == 1 and abs(moved[ks[0]][a, b] - 1.01 * d0[a, b]) <= 1e-9:
                 k = ks[0]
                 pairs.append((a, b, k, d0[a, b] / x0[sk.start + k]))
-    model._rigid_pairs = pairs
     return pairs
 
 
