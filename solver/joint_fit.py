@@ -33,7 +33,7 @@ from scipy.optimize import least_squares
 
 from ..errors import SolverError
 from .kinematics import frames, named_joint_positions
-from .problem import _per_model
+from .problem import _layout, _per_model
 from .state import StateLayout
 
 ROTATION = 0
@@ -212,7 +212,7 @@ def rigid_pairs(model, poses=8):
 
 
 def _rigid_pairs(model, poses):
-    layout = StateLayout(model)
+    layout = _layout(model)
     sk = layout.slices["skeleton"]
     x0 = layout.default_state()
     rng = np.random.default_rng(0)
@@ -257,7 +257,7 @@ def fit_pose_and_proportions(model, state, targets):
     x, rms = fit_pose_to_joints(model, state, targets, free="pose+scale", init_root=True)
     T, mask = targets_array(model, targets)
     sigma_d2 = 2.0 * max(rms / np.sqrt(3.0), NOISE_FLOOR) ** 2
-    layout = StateLayout(model)
+    layout = _layout(model)
     sk = layout.slices["skeleton"]
     info = {}  # skeleton parameter -> (sum c m / var, sum c^2 / var)
     for a, b, k, c in rigid_pairs(model):
