@@ -37,9 +37,10 @@ from numba import njit
 from ..errors import Cancelled, SolverError
 from ..progress import call
 from . import lm, parallel
+from .field import part_distances
 from .kinematics import dof_ancestors, frames, named_joint_positions
 from .prediction import HISTORY, constant_velocity
-from .problem import Options, Problem, make_observations, tracking_options
+from .problem import Options, tracking_options
 from .state import StateLayout
 
 TRACKED, RECOVERED, LOST = "tracked", "recovered", "lost"
@@ -377,10 +378,12 @@ class Tracker:
         index = index[lm.clustered(observations.points[index], o.reacquire_cell)]
         if index.size < o.reacquire_points:
             return none
-        probe = Problem(self.model, make_observations(observations.points[index]), "pose",
-                        replace(o.solver, restarts=1, restart_near=o.reacquire_near))
-        probe.start(c["x"])
-        d = probe.evaluate(c["x"], want=False).stats["point_distance"]
+        # the segmentation's radial distance to the closest part (§3.6, field.closest_part's)
+        fr = frames(self.model, c["x"], self.layout)
+        d = np.empty((index.size, self.model.n_parts))
+        part_distances(np.ascontiguousarray(observations.points[index]), fr.prim_R, fr.prim_c, fr.prim_l,
+                       self.model.arrays.prim_part, d)
+        d = d.min(axis=1)
         return index[(d > o.reacquire_gap) & (d <= o.reacquire_near)]
 
     def _reacquire(self, observations, best):
