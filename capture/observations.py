@@ -50,7 +50,11 @@ class Params:
     # (2 each); the tracking better on all of them (ring 11.6 -> 8.0, without masks 15.7 ->
     # 11.0, walk 23.1 -> 21.3, fast 41.1 -> 39.9)
     rays_per_camera: int = 400
-    background_rays_per_camera: int = 300  # rays through background pixels next to the silhouette
+    # rays through background pixels next to the silhouette (free space: the tracker and the
+    # fit keep every part off them, solver.problem.SEQUENCE_TERMS).  1,000 against 300, fitted
+    # MPJPE over capture samples (session 34): the demo 22.21 -> 21.54 mm (10 seeds), fast
+    # 31.97 -> 31.63, walk 13.73 -> 13.89
+    background_rays_per_camera: int = 1000
     background_band: list = (3, 150)   # pixels: [min, max] distance of those pixels from the mask
     background: str = "auto"           # "auto" (clean plate, else median), "none"
     background_frames: int = 25        # frames sampled for the median background

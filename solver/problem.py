@@ -60,9 +60,10 @@ class Options:
     # against exempt (README "Results", session 18): fast 44.76 -> 43.13 mm (16 samples),
     # walk 19.21 -> 18.77 (12)
     free_space_own: float = 0.04  # m
-    # background rays: "auto" = only in frames without stereo points (with points, the free
-    # space in front of them suffices, and background rays next to the silhouette fight the
-    # tracking model's coarser shape: demo MPJPE 62 -> 154 mm with them), "on", "off"
+    # background rays: "auto" = only in frames without stereo points (with points the free
+    # space in front of them was thought to suffice, and in an early tracker background
+    # rays next to the silhouette fought the tracking model's coarser shape: demo MPJPE 62 ->
+    # 154 mm with them), "on" (the tracker and the fit: SEQUENCE_TERMS), "off"
     background_rays: str = "auto"
     # visibility (visibility.py): per point and silhouette ray, which body parts the start
     # state shows visible on its line of sight (another part in front, by more than
@@ -179,9 +180,17 @@ class Options:
 SEED_CELL = 0.1  # m: Problem.seed_segmentation's grid
 
 
-# Eq. 15/16 in their distance form, the neutral prior on the spine and clavicles and the
-# self-penetration rows: the data terms of both tracking and the global fit
-SEQUENCE_TERMS = dict(field_residual="distance", neutral_prior=0.03, lambda_collision=1.0)
+# Eq. 15/16 in their distance form, the neutral prior on the spine and clavicles, the
+# self-penetration rows and the background rays in every frame: the data terms of both
+# tracking and the global fit.  Background rays "on" (1,000 a camera) against "auto" (300),
+# fitted MPJPE over capture samples (per-sample difference, standard error; session 34):
+# the demo 23.87 -> 21.54 mm (-2.34, 0.49; 10 seeds, all better; the far arm, hidden behind
+# the torso from both cameras: seed 0, 300 rays, wrist 112 -> 99 mm off), walk 14.54 -> 13.89
+# (-0.64, 0.44; 8 of 12 better), fast 31.22 -> 31.63 (+0.41, 1.07; 7 of 16 better), arms
+# 11.28 -> 11.32.  "on" in the tracker alone: the demo 22.54, walk 14.38, fast 32.05; with
+# 300 rays: the demo 22.21, walk 13.73, fast 31.97
+SEQUENCE_TERMS = dict(field_residual="distance", neutral_prior=0.03, lambda_collision=1.0,
+                      background_rays="on")
 
 
 def tracking_options(**overrides):

@@ -126,11 +126,12 @@ def test_no_bias_when_the_model_is_right(tracking_model, known, perturbed):
     assert errors[1.0].mean() <= errors[0.0].mean() + 0.002
 
 
-@pytest.mark.parametrize("mode", [0, 1])
+@pytest.mark.parametrize("mode", [0, 1, 2])
 def test_background_ray_gradient(tracking_model, known, mode, gradient_error):
     """Rays through background pixels (kind 1 segments): analytic gradient = central differences,
-    in the Eq. 15 stage (mode 0) and the metric coarse stages (mode 1); with points, background
-    rays are used only when asked for (Options.background_rays)."""
+    in the Eq. 15 stage (mode 0), the metric coarse stages (mode 1) and Eq. 15's distance form
+    (mode 2, the tracker's and the fit's); with points, background rays are used only when
+    asked for (Options.background_rays)."""
     from metaball_mocap.solver.kinematics import frames
 
     rng = np.random.default_rng(0)
@@ -177,3 +178,27 @@ def test_a_part_does_not_hold_points_it_hides(tracking_model, known):
     assert counts[-1.0, "near"] == counts[OPTIONS.free_space_own, "near"] == 0
     assert counts[-1.0, "far"] < 0.1 * len(far)  # measured 94 of 1,792 (the trunk in front)
     assert counts[OPTIONS.free_space_own, "far"] > 0.35 * len(far)  # measured 763
+
+
+def test_sequences_use_background_rays_with_stereo_points(tracking_model, known):
+    """The tracker's and the global fit's options (SEQUENCE_TERMS: background_rays "on")
+    count rays through background pixels also in frames with stereo points; the defaults
+    ("auto") only in frames without.  Fitted MPJPE over capture samples with 1,000 rays a
+    camera (capture.observations.Params), against "auto" with 300 (README "Results",
+    session 34): the demo 23.87 -> 21.54 mm (10 seeds, all better), walk 14.54 -> 13.89."""
+    from metaball_mocap.solver.kinematics import frames
+    from metaball_mocap.solver.problem import fitting_options, tracking_options
+
+    rng = np.random.default_rng(0)
+    points = synthetic.surface_points(tracking_model, known, 800, rng)
+    targets = frames(tracking_model, known).prim_c[rng.integers(0, tracking_model.n_primitives, 200)]
+    U = targets + rng.normal(0, 0.03, (200, 3)) - CAMERA
+    obs = make_observations(points, background_origins=np.repeat(CAMERA[None], 200, axis=0),
+                            background_directions=U)
+    counts = {}
+    for name, options in (("tracking", tracking_options()), ("fitting", fitting_options()),
+                          ("default", Options())):
+        problem = Problem(tracking_model, obs, "pose", options)
+        problem.start(known)
+        counts[name] = int(problem.evaluate(known).free_space_counts.sum())
+    assert counts["tracking"] > 50 and counts["fitting"] > 50 and counts["default"] == 0
