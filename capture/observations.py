@@ -51,10 +51,12 @@ class Params:
     # 11.0, walk 23.1 -> 21.3, fast 41.1 -> 39.9)
     rays_per_camera: int = 400
     # rays through background pixels next to the silhouette (free space: the tracker and the
-    # fit keep every part off them, solver.problem.SEQUENCE_TERMS).  1,000 against 300, fitted
-    # MPJPE over capture samples (session 34): the demo 22.21 -> 21.54 mm (10 seeds), fast
-    # 31.97 -> 31.63, walk 13.73 -> 13.89
-    background_rays_per_camera: int = 1000
+    # fit keep every part off them, solver.problem.SEQUENCE_TERMS).  Fitted MPJPE over capture
+    # samples (session 34), 300 / 1,000 / 2,000 a camera: the demo (10 seeds) 22.21 / 21.54 /
+    # 21.68 mm, fast (16) 31.97 / 31.63 / 28.40 (2,000 against 1,000: -3.23, standard error
+    # 1.07; 13 better), walk (12) 13.73 / 13.89 / 13.34; the demo's tracking 105 -> 111 ms a
+    # frame from 1,000 to 2,000
+    background_rays_per_camera: int = 2000
     background_band: list = (3, 150)   # pixels: [min, max] distance of those pixels from the mask
     background: str = "auto"           # "auto" (clean plate, else median), "none"
     background_frames: int = 25        # frames sampled for the median background

@@ -182,13 +182,14 @@ SEED_CELL = 0.1  # m: Problem.seed_segmentation's grid
 
 # Eq. 15/16 in their distance form, the neutral prior on the spine and clavicles, the
 # self-penetration rows and the background rays in every frame: the data terms of both
-# tracking and the global fit.  Background rays "on" (1,000 a camera) against "auto" (300),
+# tracking and the global fit.  Background rays "on" (2,000 a camera) against "auto" (300),
 # fitted MPJPE over capture samples (per-sample difference, standard error; session 34):
-# the demo 23.87 -> 21.54 mm (-2.34, 0.49; 10 seeds, all better; the far arm, hidden behind
-# the torso from both cameras: seed 0, 300 rays, wrist 112 -> 99 mm off), walk 14.54 -> 13.89
-# (-0.64, 0.44; 8 of 12 better), fast 31.22 -> 31.63 (+0.41, 1.07; 7 of 16 better), arms
-# 11.28 -> 11.32.  "on" in the tracker alone: the demo 22.54, walk 14.38, fast 32.05; with
-# 300 rays: the demo 22.21, walk 13.73, fast 31.97
+# the demo 23.87 -> 21.68 mm (-2.20, 0.50; 10 seeds, all better; the far arm, hidden behind
+# the torso from both cameras: seed 0, 300 rays, wrist 112 -> 99 mm off), walk 14.54 -> 13.34
+# (-1.19, 0.38; 9 of 12 better), fast 31.22 -> 28.40 (-2.81, 1.02; 13 of 16 better), arms
+# 11.28 -> 11.37.  "on" in the tracker alone (300 rays): the demo 22.54, walk 14.38, fast
+# 32.05; in both with 300: the demo 22.21, walk 13.73, fast 31.97; with 1,000: 21.54, 13.89,
+# 31.63 (capture.observations.Params.background_rays_per_camera)
 SEQUENCE_TERMS = dict(field_residual="distance", neutral_prior=0.03, lambda_collision=1.0,
                       background_rays="on")
 

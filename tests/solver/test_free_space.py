@@ -183,9 +183,10 @@ def test_a_part_does_not_hold_points_it_hides(tracking_model, known):
 def test_sequences_use_background_rays_with_stereo_points(tracking_model, known):
     """The tracker's and the global fit's options (SEQUENCE_TERMS: background_rays "on")
     count rays through background pixels also in frames with stereo points; the defaults
-    ("auto") only in frames without.  Fitted MPJPE over capture samples with 1,000 rays a
+    ("auto") only in frames without.  Fitted MPJPE over capture samples with 2,000 rays a
     camera (capture.observations.Params), against "auto" with 300 (README "Results",
-    session 34): the demo 23.87 -> 21.54 mm (10 seeds, all better), walk 14.54 -> 13.89."""
+    session 34): the demo 23.87 -> 21.68 mm (10 seeds, all better), walk 14.54 -> 13.34,
+    fast 31.22 -> 28.40."""
     from metaball_mocap.solver.kinematics import frames
     from metaball_mocap.solver.problem import fitting_options, tracking_options
 
