@@ -126,21 +126,26 @@ def test_no_bias_when_the_model_is_right(tracking_model, known, perturbed):
     assert errors[1.0].mean() <= errors[0.0].mean() + 0.002
 
 
+def skin_and_crossing_rays(model, x):
+    """800 skin points at pose x and 200 "background" rays from CAMERA aimed within ~3 cm of
+    primitive centres (most cross the skin)."""
+    from metaball_mocap.solver.kinematics import frames
+
+    rng = np.random.default_rng(0)
+    points = synthetic.surface_points(model, x, 800, rng)
+    targets = frames(model, x).prim_c[rng.integers(0, model.n_primitives, 200)]
+    U = targets + rng.normal(0, 0.03, (200, 3)) - CAMERA
+    return make_observations(points, background_origins=np.repeat(CAMERA[None], 200, axis=0),
+                             background_directions=U)
+
+
 @pytest.mark.parametrize("mode", [0, 1, 2])
 def test_background_ray_gradient(tracking_model, known, mode, gradient_error):
     """Rays through background pixels (kind 1 segments): analytic gradient = central differences,
     in the Eq. 15 stage (mode 0), the metric coarse stages (mode 1) and Eq. 15's distance form
     (mode 2, the tracker's and the fit's); with points, background rays are used only when
     asked for (Options.background_rays)."""
-    from metaball_mocap.solver.kinematics import frames
-
-    rng = np.random.default_rng(0)
-    points = synthetic.surface_points(tracking_model, known, 800, rng)
-    targets = frames(tracking_model, known).prim_c[rng.integers(0, tracking_model.n_primitives, 200)]
-    targets = targets + rng.normal(0, 0.03, (200, 3))
-    U = targets - CAMERA
-    obs = make_observations(points, background_origins=np.repeat(CAMERA[None], 200, axis=0),
-                            background_directions=U)
+    obs = skin_and_crossing_rays(tracking_model, known)
     problem = Problem(tracking_model, obs, "pose", Options(background_rays="on"))
     problem.mode = mode
     problem.start(known)
@@ -187,15 +192,9 @@ def test_sequences_use_background_rays_with_stereo_points(tracking_model, known)
     camera (capture.observations.Params), against "auto" with 300 (README "Results",
     session 34): the demo 23.87 -> 21.68 mm (10 seeds, all better), walk 14.54 -> 13.34,
     fast 31.22 -> 28.40."""
-    from metaball_mocap.solver.kinematics import frames
     from metaball_mocap.solver.problem import fitting_options, tracking_options
 
-    rng = np.random.default_rng(0)
-    points = synthetic.surface_points(tracking_model, known, 800, rng)
-    targets = frames(tracking_model, known).prim_c[rng.integers(0, tracking_model.n_primitives, 200)]
-    U = targets + rng.normal(0, 0.03, (200, 3)) - CAMERA
-    obs = make_observations(points, background_origins=np.repeat(CAMERA[None], 200, axis=0),
-                            background_directions=U)
+    obs = skin_and_crossing_rays(tracking_model, known)
     counts = {}
     for name, options in (("tracking", tracking_options()), ("fitting", fitting_options()),
                           ("default", Options())):
