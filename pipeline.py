@@ -450,7 +450,7 @@ def run(sequence_dir, options=None, progress=None):
         states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in tracks]
         subsampled = fit_observations(observations, o.fit_points)
         result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
-                                      progress=stage("fit"))
+                                      progress=stage("fit"), unseen=[t.held for t in tracks])
         result.model, result.states = shape_model, result.fit.states
         timings["fitting_s"] = time.perf_counter() - t2
         if second_pass:
@@ -466,11 +466,12 @@ def run(sequence_dir, options=None, progress=None):
             t4 = time.perf_counter()
             states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in again]
             second = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
-                                      progress=stage("fit again"))
+                                      progress=stage("fit again"), unseen=[t.held for t in again])
             timings["second_fitting_s"] = time.perf_counter() - t4
             # kept if it explains the data better (the paper's choice by residual, §3.5, for a
             # whole pass): both fits' data costs with the first's weights (data_costs)
-            costs = data_costs(shape_model, subsampled, result.fit.states, second.states)
+            costs = data_costs(shape_model, subsampled, result.fit.states, second.states,
+                               [t.held for t in tracks])
             result.second_pass = {"kept": costs[1] < costs[0], "first_data_cost": costs[0],
                                   "second_data_cost": costs[1]}
             result.first_fit, result.first_tracks = result.fit, result.tracks
@@ -480,16 +481,22 @@ def run(sequence_dir, options=None, progress=None):
     return result
 
 
-def data_costs(model, observations, first, second):
+def data_costs(model, observations, first, second, unseen=None):
     """The global fit's data cost (problem.fitting_options) of two sets of per-frame states
-    of `model`, each frame's Eq. 13 coefficients and regulariser weights fixed at `first`:
+    of `model`, each frame's Eq. 13 coefficients and regulariser weights fixed at `first`,
+    and the parts moved by the DoFs unseen[f] taking no silhouette rays (fit.fit_sequence):
     the two fits judged by the same measure."""
+    from .solver.fit import unseen_parts
+    from .solver.kinematics import dof_support
     from .solver.problem import Problem, fitting_options
+    from .solver.state import StateLayout
 
     options = fitting_options()
+    layout, support = StateLayout(model), dof_support(model)
+    unseen = unseen if unseen is not None else [()] * len(first)
     costs = np.zeros(2)
-    for obs, a, b in zip(observations, first, second, strict=True):
-        problem = Problem(model, obs, "pose", options)
+    for obs, a, b, names in zip(observations, first, second, unseen, strict=True):
+        problem = Problem(model, obs, "pose", options, unseen_parts(support, layout, names))
         problem.start(a)  # its pass at `a` is the one evaluate(a) takes (Problem.start)
         costs += [problem.evaluate(a).cost, problem.evaluate(b, want=False).cost]
     return float(costs[0]), float(costs[1])

@@ -44,6 +44,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
             level, indices, S, status = stored
             distances = build.stored_distances(arm)
             ratios = build.stored_ratios(arm)
+            held = build.stored_held(arm)  # the limbs no observation saw take no silhouette rays
             seq = open_sequence(scene.mocap.sequence.directory)
             source = body.default_body(level)
             shape = body.default_body("shape")
@@ -58,7 +59,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
                 options = pipeline.fit_options(pipeline.Options(fit_iterations=settings.iterations,
                                                                 smoothness=settings.smoothness), len(indices))
                 result = fit.fit_sequence(shape, obs, states, options,
-                                          progress=lambda f, msg="": wm.progress_update(f))
+                                          progress=lambda f, msg="": wm.progress_update(f), unseen=held)
             finally:
                 wm.progress_end()
             fitted = [np.asarray(x, float) for x in result.states]
@@ -66,7 +67,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
             build.build_body(arm, shape, fitted[0], scene=scene)
             build.write_states(arm, shape, [build.scene_frame(i) for i in indices], fitted)
             build.store_states(arm, shape, indices, fitted, level="shape", statuses=status,
-                               distances=distances, ratios=ratios)
+                               distances=distances, ratios=ratios, held=held)
             arm["mocap_init_state"] = fitted[0].tolist()
             build.set_markers(scene, indices, [build.STATUS_NAMES.get(c, "lost") for c in status])
             scene.frame_set(build.scene_frame(indices[0]))

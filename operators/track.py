@@ -85,8 +85,9 @@ class TrackSession:
             _level, indices, S, status = stored
             distances = build.stored_distances(self.arm)
             ratios = build.stored_ratios(self.arm)
-            self.previous = {i: (np.array(x, float), c, d, r)
-                             for i, x, c, d, r in zip(indices, S, status, distances, ratios, strict=True)}
+            held = build.stored_held(self.arm)
+            self.previous = {i: (np.array(x, float), c, d, r, h) for i, x, c, d, r, h
+                             in zip(indices, S, status, distances, ratios, held, strict=True)}
         settings = scene.mocap.track
         # the tracker of ./mocap track, with the panel's weights of the two observation types
         # (lambda_type of Eq. 13)
@@ -251,14 +252,16 @@ class TrackSession:
         return x
 
     def _merged(self):
-        """(indices, states, statuses, distances, ratios) of the earlier run's frames and this
-        run's (which replace them), in order."""
+        """(indices, states, statuses, distances, ratios, held DoFs) of the earlier run's frames
+        and this run's (which replace them), in order."""
         from ..scene import build
 
-        rows = {i: (x, build.STATUS_NAMES.get(c, "lost"), d, r) for i, (x, c, d, r) in self.previous.items()}
-        rows.update({r.index: (r.state, r.status, r.distance, r.inlier_ratio) for r in self.results})
+        rows = {i: (x, build.STATUS_NAMES.get(c, "lost"), d, r, h)
+                for i, (x, c, d, r, h) in self.previous.items()}
+        rows.update({r.index: (r.state, r.status, r.distance, r.inlier_ratio, list(r.held))
+                     for r in self.results})
         indices = sorted(rows)
-        return (indices,) + tuple([rows[i][k] for i in indices] for k in range(4))
+        return (indices,) + tuple([rows[i][k] for i in indices] for k in range(5))
 
     def _status(self):
         import math
@@ -292,11 +295,11 @@ class TrackSession:
                 animation.assign_action(self.arm, self.old_action)
             self.summary = "no frame tracked"
             return self.summary
-        indices, states, statuses, distances, ratios = self._merged()
+        indices, states, statuses, distances, ratios, held = self._merged()
         frames = [build.scene_frame(i) for i in indices]
         build.write_states(self.arm, self.model, frames, [self.armature_state(x) for x in states])
         build.store_states(self.arm, self.tracking, indices, states, level="tracking", statuses=statuses,
-                           distances=distances, ratios=ratios)
+                           distances=distances, ratios=ratios, held=held)
         build.set_markers(self.scene, indices, statuses)
         self.scene.frame_set(build.scene_frame(indices[0]))
         s = self.scene.mocap.track

@@ -439,12 +439,13 @@ def build_body(arm, model, x, *, scene=None, family=BODY_FAMILY):
 
 
 def store_states(arm, model, seq_frames, states, tracks=None, level=None, statuses=None,
-                 distances=None, ratios=None):
+                 distances=None, ratios=None, held=None):
     """Keep the per-frame full states on the armature (ID properties) for `mocap.fit`:
     ``mocap_frames`` (sequence indices), ``mocap_states`` (flat, ``mocap_state_size`` per
     frame, of the ``mocap_states_level`` model), ``mocap_status`` (STATUS_CODES) and
-    ``mocap_distance`` (m, -1 unknown), ``mocap_inlier_ratio`` (-1 unknown).  `tracks`
-    (FrameTracks) or `statuses` / `distances` / `ratios`."""
+    ``mocap_distance`` (m, -1 unknown), ``mocap_inlier_ratio`` (-1 unknown), ``mocap_held``
+    (the DoFs no observation saw, FrameTrack.held: "," between names, ";" between frames).
+    `tracks` (FrameTracks) or `statuses` / `distances` / `ratios` / `held`."""
     S = np.asarray(states, float)
     arm["mocap_states_level"] = level or model.level
     arm["mocap_state_size"] = int(S.shape[1])
@@ -454,6 +455,7 @@ def store_states(arm, model, seq_frames, states, tracks=None, level=None, status
         statuses = [t.status for t in tracks]
         distances = [t.distance for t in tracks]
         ratios = [t.inlier_ratio for t in tracks]
+        held = [t.held for t in tracks]
     if statuses is not None:
         arm["mocap_status"] = [STATUS_CODES.get(s, s) if isinstance(s, str) else int(s) for s in statuses]
     if distances is not None:
@@ -462,6 +464,10 @@ def store_states(arm, model, seq_frames, states, tracks=None, level=None, status
         arm["mocap_inlier_ratio"] = [float(r) if np.isfinite(r) else -1.0 for r in ratios]
     elif "mocap_inlier_ratio" in arm:
         del arm["mocap_inlier_ratio"]
+    if held is not None:
+        arm["mocap_held"] = ";".join(",".join(names) for names in held)
+    elif "mocap_held" in arm:
+        del arm["mocap_held"]
 
 
 def stored_states(arm):
@@ -489,6 +495,15 @@ def stored_distances(arm):
 def stored_ratios(arm):
     """Per stored frame: the inlier ratio, -1 unknown."""
     return _stored_list(arm, "mocap_inlier_ratio")
+
+
+def stored_held(arm):
+    """Per stored frame: the names of the DoFs no observation saw ([] unknown)."""
+    n = len(arm["mocap_frames"]) if arm is not None and "mocap_frames" in arm else 0
+    rows = str(arm["mocap_held"]).split(";") if arm is not None and "mocap_held" in arm else []
+    if len(rows) != n:
+        return [[] for _ in range(n)]
+    return [[name for name in row.split(",") if name] for row in rows]
 
 
 STATUS_NAMES = {v: k for k, v in STATUS_CODES.items()}

@@ -46,6 +46,7 @@ from ..errors import SolverError
 from ..progress import call
 from . import parallel
 from .joint_fit import named_joint_jacobian, single_blas_thread
+from .kinematics import dof_support
 from .lm import Status, step_limits, update_damping
 from .problem import Options, Problem, fitting_options
 from .state import StateLayout
@@ -405,9 +406,12 @@ class _Sequence:
     """Per-frame problems (built once, reused by every iteration) and the block-arrow
     normal equations of the data term."""
 
-    def __init__(self, model, observations, states, options):
+    def __init__(self, model, observations, states, options, unseen=None):
         self.model, self.o = model, options
         self.layout = StateLayout(model)
+        support = dof_support(model) if unseen is not None else None
+        self.unseen = [unseen_parts(support, self.layout, u) for u in unseen] if unseen is not None \
+            else [()] * len(states)
         self.n_pose = self.layout.n_pose
         self.shared = self.layout.select(list(options.shared))
         if np.any(self.shared < self.n_pose):
@@ -433,7 +437,7 @@ class _Sequence:
         pose = np.arange(self.n_pose)
         for f in range(self.F):
             free = np.concatenate([pose, self.shared]) if f in inf else pose
-            self.problems[f] = Problem(self.model, self.observations[f], free, self.o.solver)
+            self.problems[f] = Problem(self.model, self.observations[f], free, self.o.solver, self.unseen[f])
         parallel.map_ordered(lambda f: self.problems[f].start(self.state(f)), range(self.F))
 
     def evaluate(self, X, s, want=True, segment=True):
@@ -515,19 +519,31 @@ def select_informative_frames(seq, k):
     return sorted(chosen)
 
 
-def fit_sequence(model, observations, states, options=None, progress=None):
+def fit_sequence(model, observations, states, options=None, progress=None, unseen=None):
     """Fit all frames at once: `observations[f]` (solver Observations) and start `states[f]`
     (full state vectors of `model`, e.g. the tracking result moved to the shape model with
-    `transfer_state`).  Returns a FitResult; bad data is a status, never an exception.
-    Dense linear algebra runs on one BLAS thread (small blocks; threads only spin)."""
+    `transfer_state`).  `unseen[f]` (optional): names of the joint DoFs no observation of
+    frame f saw (track.FrameTrack.held); the body parts they move take no silhouette rays
+    there (Problem.unseen_parts).  Returns a FitResult; bad data is a status, never an
+    exception.  Dense linear algebra runs on one BLAS thread (small blocks; threads only
+    spin)."""
     with single_blas_thread():
-        return _fit_sequence(model, observations, states, options or FitOptions(), progress)
+        return _fit_sequence(model, observations, states, options or FitOptions(), progress, unseen)
 
 
-def _fit_sequence(model, observations, states, o, progress):
+def unseen_parts(support, layout, names):
+    """The body parts that the DoFs `names` move (support: kinematics.dof_support)."""
+    if not names:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(support[[layout.index(n) for n in names]].max(axis=0) > 0)
+
+
+def _fit_sequence(model, observations, states, o, progress, unseen=None):
     if len(observations) != len(states) or not states:
         raise SolverError(f"fit_sequence: {len(observations)} observation sets for {len(states)} states")
-    seq = _Sequence(model, observations, states, o)
+    if unseen is not None and len(unseen) != len(states):
+        raise SolverError(f"fit_sequence: {len(unseen)} lists of unseen DoFs for {len(states)} states")
+    seq = _Sequence(model, observations, states, o, unseen)
     n, F, n_s = seq.n_pose, seq.F, seq.shared.size
     if 0 < o.informative_frames < F:
         informative = select_informative_frames(seq, o.informative_frames)

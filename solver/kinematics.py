@@ -151,6 +151,16 @@ def dof_ancestors(model):
     return below
 
 
+def dof_support(model):
+    """support[k, p]: pose DoF k moves body part p (a primitive of p hangs below DoF k)."""
+    a = model.arrays
+    below = dof_ancestors(model)
+    support = np.zeros((model.n_dof, model.n_parts))
+    for i in range(model.n_primitives):
+        support[below[a.prim_bone[i]], a.prim_part[i]] = 1.0
+    return support
+
+
 def named_joint_positions(model, x, layout=None, fr=None):
     """World positions [n_named, 3] of the named joints (order `model.named_joint_names`)."""
     layout = layout or StateLayout(model)

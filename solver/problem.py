@@ -479,10 +479,13 @@ class Problem:
     """The per-frame problem for `model`, `observations` and free parameters `free`
     (anything `StateLayout.select` takes: "pose", "fit", ...)."""
 
-    def __init__(self, model, observations, free="pose", options=None):
+    def __init__(self, model, observations, free="pose", options=None, unseen_parts=()):
         self.model = model
         self.obs = observations
         self.options = options or Options()
+        # body parts no observation of this frame sees (a limb the tracker held: track.py),
+        # which take no silhouette rays (see _visibility)
+        self.unseen_parts = np.unique(np.asarray(unseen_parts, np.int64))
         self.layout = _layout(model)
         self.free = _selection(self.layout, free)
         self.terms, self._terms, self._idx = _terms(model, self.layout, self.free)
@@ -761,11 +764,24 @@ class Problem:
         self._fresh = (self._pass_key(x), sp, sr, normal)
 
     def _visibility(self, x):
-        """Visibility weights of every point and ray at the start state (visibility.py)."""
+        """Visibility weights of every point and ray at the start state (visibility.py), and
+        none of any ray for an unseen part (Problem.unseen_parts).  A limb hidden behind the
+        trunk from every camera is closest to some of the trunk's outline rays; given them,
+        Eq. 16 pulls it onto that outline, where it takes more: the global fit drew the demo's
+        hidden far arm out to the silhouette's edge, 100-200 mm from where it was, even from
+        its true pose (session 35).  Such a ray goes to the closest part that is not unseen
+        (the segmentation's "prefer a part visible there"), or to none."""
         o, obs = self.options, self.obs
         self._vis_p = self._vis_r = self._no_vis
-        if not o.visibility:
-            return
+        if o.visibility:
+            self._visibility_weights(x)
+        if self.unseen_parts.size and obs.ray_origins.shape[0]:
+            if self._vis_r.shape[0] == 0:
+                self._vis_r = np.ones((obs.ray_origins.shape[0], self.model.n_parts))
+            self._vis_r[:, self.unseen_parts] = 0.0
+
+    def _visibility_weights(self, x):
+        o, obs = self.options, self.obs
         # hidden parts are marked by a weight below 1, even with no down-weighting asked for
         floor = min(o.visibility_floor, 1.0 - 1e-9)
         if obs.point_viewpoints is not None and obs.points.shape[0]:

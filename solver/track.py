@@ -20,7 +20,8 @@ Each frame gets a status:
 Joint DoFs that no observation sees keep their last value (TrackOptions.min_support);
 once a whole sequence is tracked, `bridge_held` fills each such run between the frames
 that saw the DoF on either side, from the principal components of the rest of the motion
-(PCA gap filling; linear interpolation where they predict nothing).
+(PCA gap filling; linear interpolation where they predict nothing).  The global fit is
+told which DoFs were held (fit.fit_sequence's `unseen`).
 
 Lost frames do not enter the prediction history, so the next frame is predicted from the
 last good ones.  `Tracker` is step-wise (the Blender operator drives it frame by frame and
@@ -38,7 +39,7 @@ from ..errors import Cancelled, SolverError
 from ..progress import call
 from . import lm, parallel
 from .field import part_distances
-from .kinematics import dof_ancestors, frames, named_joint_positions
+from .kinematics import dof_support, frames, named_joint_positions
 from .prediction import HISTORY, constant_velocity
 from .problem import Options, tracking_options
 from .state import StateLayout
@@ -160,16 +161,6 @@ class FrameTrack:
     held: list = field(default_factory=list)   # DoF names held at the last value (no data)
     # DoF names whose value bridge_held interpolated (held here, seen before and after)
     interpolated: list = field(default_factory=list)
-
-
-def dof_support(model):
-    """support[k, p]: pose DoF k moves body part p (a primitive of p hangs below DoF k)."""
-    a = model.arrays
-    below = dof_ancestors(model)
-    support = np.zeros((model.n_dof, model.n_parts))
-    for i in range(model.n_primitives):
-        support[below[a.prim_bone[i]], a.prim_part[i]] = 1.0
-    return support
 
 
 def limb_tables(model, layout, support):

@@ -92,7 +92,9 @@ def test_panels_show_status_once_tracked(blender):
     scene.mocap.sequence.directory, scene.mocap.sequence.loaded = "/nowhere", True
     build.write_states(arm, model, [1, 2], [x, x])
     build.store_states(arm, model, [0, 1], [x, x], level="tracking", statuses=["tracked", "lost"],
-                       distances=[0.01, np.inf])
+                       distances=[0.01, np.inf], held=[["l_elbow.rz", "l_wrist.ry"], []])
+    # the DoFs no observation saw, for the fit (its unseen parts take no silhouette rays)
+    assert build.stored_held(arm) == [["l_elbow.rz", "l_wrist.ry"], []]
     t = scene.mocap.track
     t.frames_tracked, t.frames_lost, t.last_residual = 1, 1, 0.0123
     log = _draw_all(bpy)

@@ -49,6 +49,7 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
     from metaball_mocap.scene import animation, build, collection, export
     from metaball_mocap.solver import body
     from metaball_mocap.solver.kinematics import named_joint_positions, pose_transforms
+    from metaball_mocap.solver.state import StateLayout
 
     bpy = blender
     scene = bpy.context.scene
@@ -97,6 +98,8 @@ def test_import_body_track_fit_export(blender, sequence, tmp_path):
     assert set(counts.values()) == {FRAMES}
     level, indices, S, status = _stored(arm)
     assert level == "tracking" and indices == list(range(FRAMES)) and S.shape[0] == FRAMES
+    held = build.stored_held(arm)  # per frame, the DoFs the tracker held (for the fit)
+    assert len(held) == FRAMES and all(set(h) <= set(StateLayout(tracking).names) for h in held)
     t = scene.mocap.track
     assert t.frames_tracked + t.frames_recovered + t.frames_lost == FRAMES
     assert 0 < t.last_residual < 0.05

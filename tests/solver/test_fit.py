@@ -183,3 +183,57 @@ def test_the_anchor_holds_the_poses_at_their_start_and_lets_the_body_fit(sequenc
     stiff = fits[1e4]
     assert stiff.data_cost < stiff.initial_data_cost  # the body alone still fits
     assert np.abs(stiff.states[0][shared] - start[0][shared]).max() > 1e-3
+
+
+def _arm_behind_the_trunk(model, swing):
+    """A profile view (camera at the subject's right) of both arms hanging, the left one
+    (swung `swing` rad) hidden behind the trunk: stereo points on every other part, and
+    silhouette rays tangent to the trunk, the head, the right arm and the legs."""
+    layout = StateLayout(model)
+    x = layout.default_state()
+    for name, value in (("l_shoulder.ry", 1.3), ("r_shoulder.ry", -1.3), ("l_shoulder.rx", swing),
+                        ("l_elbow.rz", -0.3)):
+        x[layout.index(name)] = value
+    x = np.clip(x, layout.lower, layout.upper)
+    camera = x[:3] + np.array([-3.5, 0.0, 0.2])
+    rng = np.random.default_rng(0)
+    arm = ["l_upper_arm", "l_lower_arm", "l_hand"]
+    points = synthetic.surface_points(model, x, 3000, rng, noise=0.003, camera=camera,
+                                      parts=[p for p in model.part_names if p not in arm])
+    rays = [synthetic.silhouette_rays(model, x, p, camera, 40, rng)
+            for p in ("torso", "pelvis", "head", "r_upper_arm", "r_lower_arm", "r_thigh", "l_thigh")]
+    obs = make_observations(points=points, ray_origins=np.concatenate([o for o, _ in rays]),
+                            ray_directions=np.concatenate([u for _, u in rays]))
+    held = [n for n in layout.names[6:layout.n_pose]
+            if n.split(".")[0] in ("l_shoulder", "l_elbow", "l_wrist")]
+    return x, obs, held, [model.part_names.index(p) for p in arm]
+
+
+def test_a_limb_no_observation_sees_takes_no_silhouette_rays_in_the_fit():
+    """The demo's failure (session 35): a limb hidden behind the trunk from every camera is
+    the closest part to some of the trunk's outline rays, and Eq. 16 pulls it onto that
+    outline.  Fitted from its own true pose, the hidden left arm's wrist moves > 10 cm;
+    with the DoFs the tracker held (`unseen`: FrameTrack.held), the parts they move take no
+    silhouette rays (problem.Problem.unseen_parts) and it stays within 4 cm (the rest of the
+    body moves ~2 cm, the fit's blended field against the lone parts' points)."""
+    from metaball_mocap.solver.problem import Problem, fitting_options
+
+    model = body.default_body("tracking")
+    x, obs, held, arm = _arm_behind_the_trunk(model, 0.0)
+    for unseen, taken in ((False, True), (True, False)):
+        problem = Problem(model, obs, "pose", fitting_options(), arm if unseen else ())
+        problem.start(x)
+        ev = problem.evaluate(x)
+        on_arm = np.isin(ev.ray_part, arm) & (ev.stats["ray_weight"] > 0)
+        assert (on_arm.sum() >= 10) == taken, on_arm.sum()
+    wrist = list(model.named_joint_names).index("l_wrist")
+    moved = {}
+    for unseen in (None, [held, held]):
+        result = fit.fit_sequence(model, [obs, obs], [x, x], fit.FitOptions(max_iterations=30, shared=()),
+                                  unseen=unseen)
+        moved[unseen is not None] = np.linalg.norm(
+            kinematics.named_joint_positions(model, result.states[0])[wrist]
+            - kinematics.named_joint_positions(model, x)[wrist])
+    assert moved[False] > 0.1 and moved[True] < 0.04, moved
+    with pytest.raises(SolverError, match="unseen"):
+        fit.fit_sequence(model, [obs, obs], [x, x], unseen=[held])
