@@ -487,16 +487,13 @@ def data_costs(model, observations, first, second, unseen=None):
     and the parts moved by the DoFs unseen[f] taking no silhouette rays (fit.fit_sequence):
     the two fits judged by the same measure."""
     from .solver.fit import unseen_parts
-    from .solver.kinematics import dof_support
     from .solver.problem import Problem, fitting_options
-    from .solver.state import StateLayout
 
     options = fitting_options()
-    layout, support = StateLayout(model), dof_support(model)
-    unseen = unseen if unseen is not None else [()] * len(first)
     costs = np.zeros(2)
-    for obs, a, b, names in zip(observations, first, second, unseen, strict=True):
-        problem = Problem(model, obs, "pose", options, unseen_parts(support, layout, names))
+    for obs, a, b, parts in zip(observations, first, second, unseen_parts(model, unseen, len(first)),
+                                strict=True):
+        problem = Problem(model, obs, "pose", options, parts)
         problem.start(a)  # its pass at `a` is the one evaluate(a) takes (Problem.start)
         costs += [problem.evaluate(a).cost, problem.evaluate(b, want=False).cost]
     return float(costs[0]), float(costs[1])

@@ -409,9 +409,7 @@ class _Sequence:
     def __init__(self, model, observations, states, options, unseen=None):
         self.model, self.o = model, options
         self.layout = StateLayout(model)
-        support = dof_support(model) if unseen is not None else None
-        self.unseen = [unseen_parts(support, self.layout, u) for u in unseen] if unseen is not None \
-            else [()] * len(states)
+        self.unseen = unseen_parts(model, unseen, len(states))
         self.n_pose = self.layout.n_pose
         self.shared = self.layout.select(list(options.shared))
         if np.any(self.shared < self.n_pose):
@@ -531,11 +529,14 @@ def fit_sequence(model, observations, states, options=None, progress=None, unsee
         return _fit_sequence(model, observations, states, options or FitOptions(), progress, unseen)
 
 
-def unseen_parts(support, layout, names):
-    """The body parts that the DoFs `names` move (support: kinematics.dof_support)."""
-    if not names:
-        return np.zeros(0, np.int64)
-    return np.flatnonzero(support[[layout.index(n) for n in names]].max(axis=0) > 0)
+def unseen_parts(model, unseen, n_frames):
+    """Per frame, the body parts that the DoFs unseen[f] (names) move (kinematics.dof_support);
+    none in any frame when `unseen` is None."""
+    if unseen is None:
+        return [np.zeros(0, np.int64)] * n_frames
+    layout, support = StateLayout(model), dof_support(model)
+    return [np.flatnonzero(support[[layout.index(n) for n in names]].max(axis=0) > 0) if names
+            else np.zeros(0, np.int64) for names in unseen]
 
 
 def _fit_sequence(model, observations, states, o, progress, unseen=None):
