@@ -194,7 +194,7 @@ def solver_observations(obs, rig=None):
     return make_observations(points=obs.points, ray_origins=origins, ray_directions=directions,
                              point_viewpoints=point_viewpoints(obs, rig) if rig is not None else None,
                              background_origins=background_origins,
-                             background_directions=background_directions)
+                             background_directions=background_directions, point_colours=obs.colours)
 
 
 def _stacked_rays(per_camera):
@@ -241,13 +241,26 @@ def point_viewpoints(obs, rig):
     return V
 
 
-def fit_observations(observations, n):
+def fit_observations(observations, n, model=None, states=None):
     """The global fit's observations (Options.fit_points): each frame's stereo points
     subsampled to at most `n` by one seeded draw over the frames in order, so every caller
     (run, the Blender fit operator, bench.accuracy_bench.fit_from_truth) fits the same
-    points; every silhouette ray is kept."""
+    points; every silhouette ray is kept.  Given a `model` and each frame's state in it
+    (`states`: the tracking's), each point also gets the body parts its colour allows
+    (solver.appearance, learnt from every frame's points at those states).  `observations`
+    may be a generator: it is read once."""
+    from .solver import appearance
+
     rng = np.random.default_rng(0)
-    return [_subsample(obs, n, rng) for obs in observations]
+    learnt = None if model is None or states is None else appearance.Appearance(model.n_parts)
+    subsampled = []
+    for k, obs in enumerate(observations):
+        if learnt is not None:
+            appearance.learn(model, [states[k]], [obs], appearance=learnt)
+        subsampled.append(_subsample(obs, n, rng))
+    if learnt is None:
+        return subsampled
+    return [appearance.with_point_parts(obs, learnt) for obs in subsampled]
 
 
 def _subsample(observations, n, rng):
@@ -448,7 +461,7 @@ def run(sequence_dir, options=None, progress=None):
         t2 = time.perf_counter()
         shape_model = body.default_body("shape")
         states = [fit.transfer_state(tracking_model, shape_model, t.state) for t in tracks]
-        subsampled = fit_observations(observations, o.fit_points)
+        subsampled = fit_observations(observations, o.fit_points, tracking_model, [t.state for t in tracks])
         result.fit = fit.fit_sequence(shape_model, subsampled, states, fit_options(o, len(frames)),
                                       progress=stage("fit"), unseen=[t.held for t in tracks])
         result.model, result.states = shape_model, result.fit.states

@@ -300,7 +300,8 @@ def fit_from_truth(folder, result, options=None):
     """The global fit started at the truth: every frame's true pose and the true body
     (SEQ/ground_truth/), fitted to the observations of pipeline result `result` (the same
     per-frame subsample the pipeline's fit draws) with the pipeline's fit options (`options`:
-    pipeline.Options fields).  The tracking can at best hand the fit the truth, so its MPJPE
+    pipeline.Options fields) and its tracker's held DoFs (fit.fit_sequence's `unseen`).  The
+    tracking can at best hand the fit the truth, so its MPJPE
     is the floor of the fitted MPJPE: what the capture and the fit's terms allow (README
     "Results", session 22).  {"mpjpe_mm", "seen_mpjpe_mm", "unseen_mpjpe_mm",
     "start_mpjpe_mm" (the truth itself: 0), "per_joint_mm", "seconds"}."""
@@ -315,8 +316,11 @@ def fit_from_truth(folder, result, options=None):
     data = np.load(os.path.join(folder, "ground_truth", "motion.npz"))
     row = {int(i): k for k, i in enumerate(data["frames"])}
     start = [np.asarray(data["states"][row[i]], float) for i in result.frames]
-    observations = pipeline.fit_observations(result.observations, o.fit_points)  # the pipeline's own
-    fitted = fit.fit_sequence(model, observations, start, pipeline.fit_options(o, len(result.frames)))
+    # the pipeline's own points, their parts' colours learnt at the true states
+    observations = pipeline.fit_observations(result.observations, o.fit_points, model, start)
+    # the limbs the run's tracker held take no silhouette rays, as in the run's own fit
+    fitted = fit.fit_sequence(model, observations, start, pipeline.fit_options(o, len(result.frames)),
+                              unseen=[t.held for t in result.tracks])
     s = joint_scores(dataclasses.replace(result, model=model, states=fitted.states, fit=None), folder,
                      truth_seen(folder, result.rig))
     joints, names = truth_joints(folder)

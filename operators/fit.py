@@ -51,7 +51,7 @@ class MOCAP_OT_fit(bpy.types.Operator):
             states = [x if source is shape else fit.transfer_state(source, shape, x) for x in S]
             frame_obs = (observations.frame_observations(seq, i) for i in indices)
             obs = pipeline.fit_observations((pipeline.solver_observations(f, seq.rig) for f in frame_obs),
-                                            settings.points_per_frame)
+                                            settings.points_per_frame, source, S)
             wm = context.window_manager
             wm.progress_begin(0.0, 1.0)
             try:

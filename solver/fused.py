@@ -12,9 +12,9 @@ in levenberg_marquardt's order with its kernels: the same numbers bit for bit
 (tests/solver/test_speed_paths.py).
 
 It applies to a Problem whose every pass is a grouped points pass (grouped.applies: pose or
-skeleton columns, no visibility weights, no blended field) over stereo points alone (no
-silhouette rays, no free-space segments), without model_to_data or fuzzy segmentation, and
-to a loop without a progress callback.
+skeleton columns, no visibility weights but the 0/1 of the points' colours, no blended
+field) over stereo points alone (no silhouette rays, no free-space segments), without
+model_to_data or fuzzy segmentation, and to a loop without a progress callback.
 """
 
 import numpy as np
@@ -39,8 +39,8 @@ def applies(problem, progress):
     return (progress is None and _problem.GROUPED and obs.points.shape[0] > 0
             and obs.ray_origins.shape[0] == 0 and problem._fs_O.shape[0] == 0
             and problem._pt["assign2"].size == 0 and not (problem.mode == 1 and o.model_to_data > 0)
-            and grouped.applies(problem._grouped_terms, True, True, False, problem.mode, problem._vis_p,
-                                problem._blend))
+            and grouped.applies(problem._grouped_terms, True, True, False, problem.mode,
+                                problem._vis_weighted, problem._blend))
 
 
 def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol, centres=None):
@@ -70,7 +70,7 @@ def run(problem, x, ev, D, mu, nu, lo, hi, limit, max_iterations, ftol, centres=
         problem.obs.points, problem._terms, problem._idx, n_parts, a.prim_part, float(problem.reject),
         float(problem._search_bound()), problem.part_scale, problem.mode, P["assign"], P["resid"],
         P["weight"], P["dist"], P["geo"], problem._Hp, problem._gp, problem._Hr, problem._gr, problem._Hf,
-        problem._gf,
+        problem._gf, problem._vis_p,
         # the weights and the regularisers
         problem.terms.part_cols, problem.terms.part_nact, bool(o.part_weighting), float(problem.coef_points),
         float(problem.coef_rays), float(problem.coef_points * o.lambda_free_space),
@@ -116,7 +116,7 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
              prim_c0, prim_c1, prim_skel, prim_shape, n_dof, sl, part_ptr, part_prims, R, p, w, tdir, Rw, cw,
              lw, c1w, reach, geo, dofg, sphere,
              X, terms, idx, n_parts, prim_part, reject, search, part_scale, mode, assign, resid, weight, dist,
-             geo_dist, Hp, gp, Hr, gr, Hf, gf,
+             geo_dist, Hp, gp, Hr, gr, Hf, gf, visible,
              part_cols, part_nact, part_weighting, coef_points, coef_rays, coef_free,
              w_collision, limbs, limb_ptr, trunks, trunk_ptr, bone, anc, kind, lengths, margins, dofs,
              w_neutral, neutral_cols, neutral_state,
@@ -125,7 +125,7 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
     """levenberg_marquardt's iterations (see `run`, and lm.py for each step)."""
     nf = free.shape[0]
     none3 = np.zeros((n_parts, 3))  # the rays' and free space's stats: none
-    no_rows, no_vis, no_stats = np.zeros((0, Hp.shape[1])), np.zeros((0, n_parts)), np.zeros((0, 3))
+    no_rows, no_stats = np.zeros((0, Hp.shape[1])), np.zeros((0, 3))
     no_H, no_g = np.zeros((0, 0)), np.zeros(0)
     sc = np.empty((3, n_parts))
     r_col, J_col = np.empty(limbs.shape[0]), np.zeros((limbs.shape[0], nf))
@@ -171,13 +171,13 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
             spec_before = assign.copy()
             grouped.grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw,
                                         prim_part, reach, sphere, reject, search, part_scale, mode, assign,
-                                        resid, weight, dist, geo_dist, Hp, gp, sp, judged)
+                                        resid, weight, dist, geo_dist, Hp, gp, sp, visible, judged)
             speculation = True
             spec_sp = sp
         else:
             points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, cw, lw, prim_part, reach,
                         sphere, False, reject, search, part_scale, False, mode, assign, resid, weight, dist,
-                        geo_dist, Hp, gp, sp, no_rows, no_vis, no_stats, False)
+                        geo_dist, Hp, gp, sp, no_rows, visible, no_stats, False)
             judged = sp
         cost_t = normal_equations(judged, none3, none3, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact,
                                   part_weighting, coef_points, coef_rays, coef_free, False, no_H, no_g, sc)
@@ -204,7 +204,8 @@ def _iterate(dof_parent, dof_kind, dof_axis, dof_rot_ini, dof_offset, dof_dir, d
                 sp = np.zeros((n_parts, 3))
                 grouped.grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw,
                                             prim_part, reach, sphere, reject, search, part_scale, mode,
-                                            assign, resid, weight, dist, geo_dist, Hp, gp, sp, no_stats)
+                                            assign, resid, weight, dist, geo_dist, Hp, gp, sp, visible,
+                                            no_stats)
             H, g = np.zeros((nf, nf)), np.zeros(nf)
             cost = normal_equations(sp, none3, none3, Hp, gp, Hr, gr, Hf, gf, part_cols, part_nact,
                                     part_weighting, coef_points, coef_rays, coef_free, True, H, g, sc)

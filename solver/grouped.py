@@ -21,8 +21,11 @@ segmentation is the same but where two parts' distances tie to rounding.
 tests/solver/test_speed_paths.py compares them.
 
 It applies when the pass segments and wants the normal equations in twist form (no stored
-rows), without visibility weights or the blended field, and every column is a DoF or a
-skeleton parameter of D_ini (pose or skeleton, no primitive terms): `applies`.
+rows), without the blended field or fractional visibility weights (weights of 0 or 1, the
+parts a point's colour allows, appearance.py, it honours as points_pass does: a point whose
+closest part it may not belong to goes to the closest it may, within the rejection
+distance), and every column is a DoF or a skeleton parameter of D_ini (pose or skeleton, no
+primitive terms): `applies`.
 """
 
 import math
@@ -30,7 +33,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .field import SQRT_D_SKIN
+from .field import SQRT_D_SKIN, closest_part
 from .residuals import (
     FAR_DISTANCE,
     MAX_SLOTS,
@@ -51,20 +54,22 @@ def applies_to_terms(terms):
     return bool(np.all(terms[:, 0] <= SKEL_DOF))
 
 
-def applies(terms_apply, segment, want, rows_stored, mode, visible, blend):
+def applies(terms_apply, segment, want, rows_stored, mode, weighted, blend):
     """Whether grouped_points_pass computes this pass (see the module doc); terms_apply:
-    applies_to_terms of the pass's terms."""
-    return terms_apply and segment and want and not rows_stored and visible.shape[0] == 0 and not blend
+    applies_to_terms of the pass's terms; weighted: the points have visibility weights other
+    than 0 and 1."""
+    return terms_apply and segment and want and not rows_stored and not weighted and not blend
 
 
 @njit(cache=True, nogil=True)
 def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part, prim_reach, sphere, reject,
                         search, part_scale, mode, assign, resid, weight, dist, geo_dist, H, g, stats,
-                        trial_stats):
+                        visible, trial_stats):
     """residuals.points_pass(X, geo, dofg, terms, idx, n_parts, radii, shape, Rw, ..., segment=True,
     reject, search, part_scale, want=True, mode, assign, resid, weight, dist, geo_dist, H, g,
-    stats, rows=none, visible=none, trial_stats) where `applies` (its columns read neither
-    radii nor shape); trial_stats with n_parts rows makes it a speculative trial's pass."""
+    stats, rows=none, visible, trial_stats) where `applies` (its columns read neither radii
+    nor shape; visible: [n, n_parts] of 0 and 1, or no rows); trial_stats with n_parts rows
+    makes it a speculative trial's pass."""
     n = X.shape[0]
     n_prims = geo.shape[0]
     o_prims = 2 * (n_parts + 1)
@@ -81,6 +86,9 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
     for bp in range(n_parts):
         first[start[bp]:start[bp + 1]] = bp
     part = _segment(P, first, own, search, sphere, Rw, cw, lw, prim_reach, idx, part_prims)
+    use_visible = visible.shape[0] == n
+    if use_visible:
+        _visible_parts(P, order, part, own, visible, reject, Rw, cw, lw, prim_part, prim_reach)
     new_part = np.empty(n, np.int64)
     keep = np.zeros(m, np.bool_)  # grouped point j keeps its part
     for j in range(n):
@@ -116,9 +124,13 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
         n_slots = idx[o_nact + n_parts + bp]
         j0, j1 = start[bp], start[bp + 1]
         _part_residuals(j0, j1, f, Wslot, n_slots, mode, part_scale[bp], K, L, U, Ei)
+        if use_visible:
+            _visible_rows(bp, j0, j1, order, visible, K)
         _part_stats(bp, j0, j1, keep, K, stats, trial_stats if speculative else no_trial)
         j0, j1 = start2[bp], start2[bp + 1]
         _part_residuals(j0, j1, f2, Wslot2, n_slots, mode, part_scale[bp], K2, L, U, Ei)
+        if use_visible:
+            _visible_rows(bp, j0, j1, order2, visible, K2)
         _part_stats(bp, j0, j1, all_kept, K2, stats, no_trial)
     for o in range(n):
         if new_part[o] < 0:
@@ -140,6 +152,32 @@ def grouped_points_pass(X, geo, dofg, terms, idx, n_parts, Rw, cw, lw, prim_part
                                    (P2, Wslot2, K2, start2[bp], start2[bp + 1])):
             _part_rows(bp, j0, j1, Pk, Wk, Kk, terms, dofg, geo, idx, n_parts, H, g, stats, M, g6, Jc, Wsum)
     _twist_finish(H, g, stats, M, g6, terms, idx, geo, dofg, n_parts, n_prims)
+
+
+@njit(cache=True, nogil=True)
+def _visible_parts(P, order, part, best, visible, reject, Rw, cw, lw, prim_part, prim_reach):
+    """points_pass's "prefer a part visible there": a grouped point j whose closest part
+    part[j] it may not belong to (visible[its point, part] < 1) goes to the closest part it
+    may belong to, if that is within `reject` (best[j] becomes its distance)."""
+    y = np.empty(3)
+    for j in range(P.shape[1]):
+        bp = part[j]
+        if bp >= 0 and visible[order[j], bp] < 1.0:
+            b2, d2 = closest_part(Rw, cw, lw, prim_part, prim_reach, P[0, j], P[1, j], P[2, j], y,
+                                  visible[order[j]])
+            if b2 >= 0 and d2 <= reject:
+                part[j], best[j] = b2, d2
+
+
+@njit(cache=True, nogil=True)
+def _visible_rows(bp, j0, j1, order, visible, K):
+    """The visibility weights of the grouped points j0..j1 on part bp (points_pass's _finish):
+    their gradient and curvature weights and rho times visible[point, bp]."""
+    for j in range(j0, j1):
+        v = visible[order[j], bp]
+        K[1, j] *= v
+        K[2, j] *= v
+        K[4, j] *= v
 
 
 @njit(cache=True, nogil=True)

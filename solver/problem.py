@@ -389,23 +389,33 @@ class Observations:
     # [k, 3] rays through background pixels (free space: no skin on them), or None
     background_origins: np.ndarray = None
     background_directions: np.ndarray = None
+    # [n, 3] RGB (0-255) of each stereo point, or None
+    point_colours: np.ndarray = None
+    # [n, n_parts] 0/1: the body parts each point may belong to (appearance.py: its colour
+    # rules the others out), or None (any part)
+    point_parts: np.ndarray = None
 
     @property
     def n(self):
         return self.points.shape[0] + self.ray_origins.shape[0]
 
     def point_subset(self, index):
-        """The same observations with only the stereo points `index` (and their viewpoints)."""
-        V = self.point_viewpoints
+        """The same observations with only the stereo points `index` (and their viewpoints,
+        colours and allowed parts)."""
+        def rows(a):
+            return None if a is None else np.ascontiguousarray(a[index])
+
         return dataclasses.replace(self, points=np.ascontiguousarray(self.points[index]),
-                                   point_viewpoints=None if V is None else np.ascontiguousarray(V[index]))
+                                   point_viewpoints=rows(self.point_viewpoints),
+                                   point_colours=rows(self.point_colours), point_parts=rows(self.point_parts))
 
 
 def make_observations(points=None, ray_origins=None, ray_directions=None, point_viewpoints=None,
-                      background_origins=None, background_directions=None):
+                      background_origins=None, background_directions=None, point_colours=None):
     """Validate shapes, drop (and count) rows with NaN/inf or zero-length ray directions.
     point_viewpoints: optional [n, 3] camera centre of each point; background_*: optional
-    rays through background pixels (both feed the free-space term)."""
+    rays through background pixels (both feed the free-space term); point_colours: optional
+    [n, 3] RGB of each point (appearance.py)."""
     def arr(v, what):
         if v is None:
             return np.zeros((0, 3))
@@ -436,9 +446,15 @@ def make_observations(points=None, ray_origins=None, ray_directions=None, point_
         raise InputError(f"background ray origins {BO.shape} and directions {BU.shape} differ in shape")
     bnorm = np.linalg.norm(BU, axis=1) if BU.size else np.zeros(0)
     okb = np.all(np.isfinite(BO), axis=1) & np.all(np.isfinite(BU), axis=1) & (bnorm > 1e-12)
+    C = None
+    if point_colours is not None:
+        C = np.asarray(point_colours, float).reshape(-1, 3) if np.size(point_colours) else np.zeros((0, 3))
+        if C.shape != P.shape:
+            raise InputError(f"point colours {C.shape} and points {P.shape} differ in shape")
+        C = np.ascontiguousarray(C[ok])
     return Observations(np.ascontiguousarray(P[ok]), np.ascontiguousarray(O[okr]), np.ascontiguousarray(U),
                         int((~ok).sum()), int((~okr).sum()), V, np.ascontiguousarray(BO[okb]),
-                        np.ascontiguousarray(BU[okb] / bnorm[okb, None]))
+                        np.ascontiguousarray(BU[okb] / bnorm[okb, None]), C)
 
 
 def _terms(model, layout, free):
@@ -528,6 +544,7 @@ class Problem:
         self._no_rows = np.zeros((0, k))
         self._no_vis = np.zeros((0, n_parts))
         self._vis_p = self._vis_r = self._no_vis  # visibility weights (Problem.start)
+        self._vis_weighted = False  # _vis_p holds weights other than 0 and 1 (grouped.applies)
         # (key, stats, normal equations or None) of the pass Problem.start ran, until the next pass
         self._fresh = None
         # (x, points stats at x, the segmentation before) of a speculative trial (trial_cost)
@@ -648,10 +665,10 @@ class Problem:
             if P["assign2"].size:  # Options.fuzzy_segmentation (never a speculative trial)
                 fuzzy_points_pass(*args, self.options.fuzzy_segmentation, P["assign2"], P["share"])
             elif GROUPED and grouped.applies(self._grouped_terms, seg_p, want_p, rows_p is not None,
-                                             self.mode, self._vis_p, self._blend):
-                # points_pass's arguments but radii, shape, segment, want, rows (and visible, blend)
+                                             self.mode, self._vis_weighted, self._blend):
+                # points_pass's arguments but radii, shape, segment, want, rows (and blend)
                 grouped.grouped_points_pass(*args[:6], *args[8:14], *args[15:18], args[19], *args[20:28],
-                                            judged)
+                                            self._vis_p, judged)
             else:
                 points_pass(*args, self._vis_p, judged, self._blend)
         if self.obs.ray_origins.shape[0]:
@@ -775,6 +792,14 @@ class Problem:
         self._vis_p = self._vis_r = self._no_vis
         if o.visibility:
             self._visibility_weights(x)
+        self._vis_weighted = self._vis_p.shape[0] > 0
+        allowed = obs.point_parts
+        if allowed is not None and obs.points.shape[0]:
+            # the parts each point's colour allows (appearance.py), as visibility weights of 0
+            if allowed.shape != (obs.points.shape[0], self.model.n_parts):
+                raise InputError(f"point_parts has shape {allowed.shape}, expected "
+                                 f"{(obs.points.shape[0], self.model.n_parts)}")
+            self._vis_p = allowed if self._vis_p.shape[0] == 0 else self._vis_p * allowed
         if self.unseen_parts.size and obs.ray_origins.shape[0]:
             if self._vis_r.shape[0] == 0:
                 self._vis_r = np.ones((obs.ray_origins.shape[0], self.model.n_parts))

@@ -38,6 +38,7 @@ from numba import njit
 from ..errors import Cancelled, SolverError
 from ..progress import call
 from . import lm, parallel
+from .appearance import Appearance, learn, with_point_parts
 from .field import part_distances
 from .kinematics import dof_support, frames, named_joint_positions
 from .prediction import HISTORY, constant_velocity
@@ -135,6 +136,10 @@ class TrackOptions:
     # 18.4 / 18.4; with f - 1/2: walk 55.2 / 52.9, fast 73.2 / 100.5; the 4-camera ring
     # (views 60 deg apart) is unaffected (README, "Results")
     support_views: float = 20.0
+    # the points' colours rule out the parts they cannot belong to (appearance.py), learnt
+    # from the frames tracked so far (appearance.learn: each point near one part only).  A
+    # hidden hand no longer takes the trousers' points
+    appearance: bool = True
     seed: int = 0
 
 
@@ -254,6 +259,8 @@ class Tracker:
         self.support = dof_support(model)
         self.limbs = limb_tables(model, self.layout, self.support)
         self.rng = np.random.default_rng(self.options.seed)
+        # the body parts' colours, learnt as the tracking goes (TrackOptions.appearance)
+        self.appearance = Appearance(model.n_parts) if self.options.appearance else None
         self.reset(start_state)
 
     def reset(self, state):
@@ -447,6 +454,7 @@ class Tracker:
             return FrameTrack(index, predicted, LOST, "bridged", bridged=True, n_points=n_points,
                               n_rays=n_rays, solver_status="no observations",
                               seconds=time.perf_counter() - t0)
+        observations = with_point_parts(observations, self.appearance)
         jobs = [(self.state, "previous", None)]
         if self.options.use_prediction and len(self.history) >= 2:
             jobs.append((predicted, "predicted", None))
@@ -493,7 +501,14 @@ class Tracker:
             self.inlier_ratios.append(best["ratio"])
             self.distances.append(best["distance"])
             self.last_good_observations = observations
+            if status == TRACKED:
+                self._learn_appearance(observations, best["x"])
         return track
+
+    def _learn_appearance(self, observations, x):
+        """Add a tracked frame's points to the parts' colours (appearance.learn at state x)."""
+        if self.appearance is not None and observations.point_colours is not None:
+            learn(self.model, [x], [observations], appearance=self.appearance)
 
 
 def track(model, frames, start_state, options=None, progress=None, start_frame=False):

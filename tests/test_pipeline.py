@@ -105,9 +105,11 @@ def test_the_second_pass_is_kept_only_where_it_explains_the_data_better(demo_res
 
 def test_the_fit_from_the_truth_is_the_floor_of_the_fitted_error(demo_result):
     """bench.accuracy_bench.fit_from_truth: the global fit started at the true poses and body,
-    on the pipeline's own observations and fit options.  It starts at the truth and ends near
-    it (the demo's first 5 frames: 15.5 mm, the left wrist, which no camera sees in some of
-    them, 65 mm off), below what the pipeline reaches from its tracking (17.9 mm)."""
+    on the pipeline's own observations, fit options and held limbs.  It starts at the truth
+    and ends near it (the demo's first 5 frames: 11.3 mm, the left wrist, which no camera sees
+    in some of them, 27 mm off), below what the pipeline reaches from its tracking (15.0
+    mm; without the tracker's held limbs, the floor's hidden wrist went 65 mm off and the
+    sequence 15.5 mm, above the pipeline's once that had learnt the parts' colours)."""
     from metaball_mocap.bench import accuracy_bench
 
     result, _out, paths = demo_result

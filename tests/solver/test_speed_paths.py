@@ -1,5 +1,6 @@
 """Shortcuts taken for speed give exactly what the full computation gives."""
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -497,13 +498,22 @@ def test_segmentation_with_the_rows_y_equals_the_plain_search(tracking_model, kn
     assert n_same > 50
 
 
-@pytest.mark.parametrize("mode", [0, 1, 2])
-def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_data, perturbed, mode,
+def _point_parts(model, obs, rng):
+    """Observations with point_parts (appearance.py's 0/1 table): each point barred from a
+    third of the parts at random (each keeps one at least)."""
+    allowed = (rng.random((obs.points.shape[0], model.n_parts)) > 1 / 3).astype(float)
+    allowed[np.arange(allowed.shape[0]), rng.integers(0, model.n_parts, allowed.shape[0])] = 1.0
+    return dataclasses.replace(obs, point_parts=allowed)
+
+
+@pytest.mark.parametrize("mode,parts", [(0, False), (1, False), (2, False), (2, True)])
+def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_data, perturbed, mode, parts,
                                                 monkeypatch):
     """grouped.grouped_points_pass (the points evaluated part by part) gives points_pass's
     segmentation, and its residuals, weights, cost and normal equations to rounding (its sums
     run in another order, its exp and log are vmath's) -- in a plain pass and in a
-    speculative trial whose step moves points to other parts."""
+    speculative trial whose step moves points to other parts; and with the parts each
+    point's colour allows (point_parts), which points_pass takes as visibility weights."""
     from metaball_mocap.solver import grouped
     from metaball_mocap.solver import problem as problem_module
 
@@ -511,6 +521,8 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
     layout = StateLayout(model)
     O, U = synthetic.silhouette_rays(model, known, "l_thigh", [0.5, -3.0, 0.5], 10, spread=0.6)
     obs = make_observations(recovery_data, O, U)
+    if parts:
+        obs = _point_parts(model, obs, np.random.default_rng(4))
     x = perturbed(model, known, np.random.default_rng(9), 3.0, 0.01)
     y = x.copy()
     y[layout.index("l_shoulder.rz")] += 0.3
@@ -532,6 +544,17 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
     (a0, t0, b0, _), (a1, t1, b1, s1) = out[False], out[True]
     assert t1 == pytest.approx(t0, rel=1e-13)
     assert ((b1.point_part != s1) & (s1 >= 0)).sum() > 20  # points that changed part at y
+    if parts:  # a point stays on a part its colour bars only where no part it may take is
+        # near, and weighs nothing there
+        def barred(e):
+            return (e.point_part >= 0) & (obs.point_parts[np.arange(len(e.point_part)),
+                                                          np.maximum(e.point_part, 0)] == 0)
+
+        plain = Problem(model, dataclasses.replace(obs, point_parts=None), "pose", Options())
+        plain.mode = mode
+        plain.start(x)
+        assert barred(a1).sum() < 0.9 * barred(plain.evaluate(x)).sum()
+        assert np.all(a1.stats["point_weight"][barred(a1)] == 0.0)
     for e0, e1 in ((a0, a1), (b0, b1)):
         np.testing.assert_array_equal(e0.point_part, e1.point_part)
         assert e1.cost == pytest.approx(e0.cost, rel=1e-13)
@@ -543,12 +566,13 @@ def test_grouped_points_pass_equals_points_pass(tracking_model, known, recovery_
             np.testing.assert_allclose(e1.stats[k], e0.stats[k], rtol=1e-12, atol=1e-13 * scale)
 
 
-@pytest.mark.parametrize("options", ["tracking", "tracker", "default"])
+@pytest.mark.parametrize("options", ["tracking", "tracker", "default", "colours"])
 def test_fused_loop_equals_the_python_loop(tracking_model, options, monkeypatch):
     """fused.run (the LM iterations in one kernel) gives levenberg_marquardt's Python loop's
     solve bit for bit -- state, cost, iterations, evaluations, cost history, status and the
     final evaluation -- over the coarse and Eq. 15 stages of bench-solver-like frames, with
-    §3.7 weights or without, the collision rows and the neutral prior or without."""
+    §3.7 weights or without, the collision rows and the neutral prior or without, and with
+    the parts the points' colours allow (point_parts)."""
     from metaball_mocap.bench.solver_bench import _frame
     from metaball_mocap.solver import fused, lm
     from metaball_mocap.solver.problem import tracking_options
@@ -557,9 +581,11 @@ def test_fused_loop_equals_the_python_loop(tracking_model, options, monkeypatch)
     layout = StateLayout(model)
     opts = {"tracking": tracking_options(),
             "tracker": tracking_options(part_weighting=False, max_iterations=10),
-            "default": Options(coarse_points=500)}[options]
+            "default": Options(coarse_points=500), "colours": tracking_options()}[options]
     rng = np.random.default_rng(3)
     frames = [_frame(model, layout, rng, 1500) for _ in range(3)]
+    if options == "colours":
+        frames = [(i, _point_parts(model, obs, rng), x0) for i, obs, x0 in frames]
     calls = _count_calls(monkeypatch, fused, "run")
     for _, obs, x0 in frames:
         out = {}

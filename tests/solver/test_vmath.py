@@ -32,7 +32,9 @@ def test_log_array_is_within_an_ulp_of_math_log_over_the_normal_range():
                         [1.0, 2.0, 0.5, math.sqrt(2.0), math.nextafter(math.sqrt(2.0), 2.0), 1e-300]])
     out, E = np.empty_like(x), np.empty(x.size, np.int64)
     log_array(x, out, E, x.size)
-    ref = np.log(x)
+    # math's log (glibc's, within an ulp): numpy's own SIMD log differs from it by 2 ulp on
+    # an AVX-512 machine (AMD EPYC, session 37)
+    ref = np.array([math.log(v) for v in x])
     assert _ulps(out, ref).max() <= 1.0
     assert out[x == 1.0][0] == 0.0
     y = x.copy()  # in place, and only the first n entries
