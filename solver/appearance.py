@@ -20,9 +20,14 @@ Learnt from the tracker's own segmentation (track.Tracker, online, from the fram
 tracked well) or from tracked states (`learn`: the global fit's).
 """
 
+import dataclasses
+
 import numpy as np
 
 from ..errors import SolverError
+from .field import part_distances
+from .kinematics import frames
+from .state import StateLayout
 
 # a chromaticity sample's spread is floored at this: the render's parts spread by 0.005-0.03
 FLOOR = 0.01
@@ -129,10 +134,6 @@ def learn(model, states, observations, near=0.05, margin=0.03, appearance=None):
     least `margin` farther.  A point where a hand rests on a thigh teaches neither; where an upper
     arm meets the forearm the few points of the other's colour leave the median and MAD as
     they are."""
-    from .field import part_distances
-    from .kinematics import frames
-    from .state import StateLayout
-
     layout = StateLayout(model)
     appearance = appearance or Appearance(model.n_parts)
     unrelated = ~adjacent_parts(model)
@@ -154,8 +155,6 @@ def learn(model, states, observations, near=0.05, margin=0.03, appearance=None):
 def with_point_parts(observations, appearance):
     """`observations` (a problem.Observations) with point_parts from `appearance` (unchanged
     without colours or while nothing is learnt)."""
-    import dataclasses
-
     if appearance is None or observations.point_colours is None or observations.points.shape[0] == 0:
         return observations
     parts = appearance.point_parts(observations.point_colours)

@@ -507,7 +507,7 @@ class Tracker:
 
     def _learn_appearance(self, observations, x):
         """Add a tracked frame's points to the parts' colours (appearance.learn at state x)."""
-        if self.appearance is not None and observations.point_colours is not None:
+        if self.appearance is not None:
             learn(self.model, [x], [observations], appearance=self.appearance)
 
 
