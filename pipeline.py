@@ -546,9 +546,14 @@ def track_options(overrides):
 def _track_sequence(model, pairs, start, at, progress, options):
     """From the initialised frame `at` forwards, then backwards to the first frame."""
     from .solver import track
+    from .solver.appearance import Appearance
 
-    forward = track.track(model, pairs[at:], start, options, progress=progress, start_frame=True)
-    backward = track.track(model, pairs[:at][::-1], start, options) if at else []
+    # the backward pass goes on with the parts' colours the forward pass learnt (as the
+    # add-on's track session does, one tracker for both)
+    colours = Appearance(model.n_parts)
+    forward = track.track(model, pairs[at:], start, options, progress=progress, start_frame=True,
+                          appearance=colours)
+    backward = track.track(model, pairs[:at][::-1], start, options, appearance=colours) if at else []
     return backward[::-1] + forward
 
 

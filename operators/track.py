@@ -28,6 +28,10 @@ ACTIVE = []
 #: a hand correction counts when it changes a pose parameter by more than this (rad, m);
 #: below it the pose read back is the shown state (pose_to_state round trip: ~1e-8)
 CORRECTION_TOLERANCE = 1e-5
+#: a re-tracked sub-range relearns the parts' colours from at most this many of the earlier
+#: run's tracked frames before it (the last ones; 50 frames give most parts their full sample
+#: of appearance.Appearance.capacity), not from a long sequence's every frame
+APPEARANCE_FRAMES = 50
 
 
 def is_running():
@@ -125,6 +129,9 @@ class TrackSession:
             rows = [self.previous[i] for i in before]
             self.tracker.distances = [float(r[2]) for r in rows if r[2] >= 0]
             self.tracker.inlier_ratios = [float(r[3]) for r in rows if r[3] >= 0]
+            # and the parts' colours it had learnt by then (TrackOptions.appearance)
+            tracked = [i for i in before if build.STATUS_NAMES.get(self.previous[i][1]) == "tracked"]
+            self._replay_appearance(tracked[-APPEARANCE_FRAMES:])
         self.results = []
         self.starts = []          # the tracker's start state (tracking model) of each step
         self.corrections = []     # (sequence index or None before the first frame, corrected state)
@@ -144,6 +151,18 @@ class TrackSession:
     def start(cls, context, frame_start=-1, frame_end=-1, start_state=None, follow=False):
         """A new session (the same as the constructor)."""
         return cls(context, frame_start, frame_end, start_state, follow)
+
+    def _replay_appearance(self, indices):
+        """The tracker learns the parts' colours from the earlier run's tracked frames
+        `indices` (in order) at their stored states, as that run's tracker did."""
+        from .. import pipeline
+        from ..capture import observations
+
+        if self.tracker.appearance is None:
+            return
+        for i in indices:
+            obs = pipeline.solver_observations(observations.frame_observations(self.seq, i), self.seq.rig)
+            self.tracker.learn_appearance(obs, self.previous[i][0])
 
     # ----------------------------------------------------------------- model conversions
 

@@ -502,24 +502,31 @@ class Tracker:
             self.distances.append(best["distance"])
             self.last_good_observations = observations
             if status == TRACKED:
-                self._learn_appearance(observations, best["x"])
+                self.learn_appearance(observations, best["x"])
         return track
 
-    def _learn_appearance(self, observations, x):
-        """Add a tracked frame's points to the parts' colours (appearance.learn at state x)."""
+    def learn_appearance(self, observations, x):
+        """Add a tracked frame's points to the parts' colours (appearance.learn at state x):
+        step() does after every TRACKED frame; a caller continuing an earlier run (the
+        add-on's re-tracked sub-range) replays that run's tracked frames."""
         if self.appearance is not None:
             learn(self.model, [x], [observations], appearance=self.appearance)
 
 
-def track(model, frames, start_state, options=None, progress=None, start_frame=False):
+def track(model, frames, start_state, options=None, progress=None, start_frame=False, appearance=None):
     """Track `frames`, a list of (index, solver Observations or None), from `start_state`
     (with start_frame, an estimate of the first of those frames; else of the frame before).
     An entry's observations may also be a function of the predicted state returning them
-    (observations that depend on the model, e.g. silhouettes it seeds).
+    (observations that depend on the model, e.g. silhouettes it seeds).  `appearance`: the
+    parts' colours learnt so far (an appearance.Appearance the tracker goes on learning
+    into, e.g. shared by a sequence's forward and backward passes), else a new one
+    (TrackOptions.appearance).
 
     Returns the list of FrameTrack.  If `progress` raises `Cancelled`, the exception carries
     the frames tracked so far in `err.results` (nothing computed is lost)."""
     tracker = Tracker(model, start_state, options, start_frame)
+    if appearance is not None and tracker.appearance is not None:
+        tracker.appearance = appearance
     results = []
     for k, (index, observations) in enumerate(frames):
         try:

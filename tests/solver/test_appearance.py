@@ -145,6 +145,13 @@ def test_the_tracker_learns_the_colours_of_the_frames_it_tracks(model):
             assert tracker.appearance is None
         assert all(("l_elbow.rz" in r.held) == held for r in results[3:]), [r.held for r in results]
         assert not any("l_elbow.rz" in r.held for r in results[:3])
+    # track() learns into the colours it is given (the pipeline's forward and backward passes
+    # share them): the backward pass over the hidden frames holds the hand from its first frame
+    colours = appearance.Appearance(model.n_parts)
+    track.track(model, frames[:3], x, appearance=colours)
+    assert colours.summary()[2][model.part_names.index("l_hand")]
+    backward = track.track(model, frames[3:], x, appearance=colours)
+    assert all("l_elbow.rz" in r.held for r in backward), [r.held for r in backward]
 
 
 def test_learning_at_a_state_skips_where_parts_the_skeleton_does_not_join_touch(model):
