@@ -136,10 +136,12 @@ def learn(model, states, observations, near=0.05, margin=0.03, appearance=None):
     they are."""
     layout = StateLayout(model)
     appearance = appearance or Appearance(model.n_parts)
-    unrelated = ~adjacent_parts(model)
+    unrelated = None  # (only where some frame has colours: the tracker calls this every frame)
     for x, obs in zip(states, observations, strict=True):
         if obs.point_colours is None or obs.points.shape[0] == 0:
             continue
+        if unrelated is None:
+            unrelated = ~adjacent_parts(model)
         fr = frames(model, layout.check(x), layout)
         D = np.empty((obs.points.shape[0], model.n_parts))
         part_distances(np.ascontiguousarray(obs.points), fr.prim_R, fr.prim_c, fr.prim_l,
