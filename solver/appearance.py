@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import SolverError
 from .field import part_distances
 from .kinematics import frames
+from .problem import _per_model
 from .state import StateLayout
 
 # a chromaticity sample's spread is floored at this: the render's parts spread by 0.005-0.03
@@ -136,12 +137,11 @@ def learn(model, states, observations, near=0.05, margin=0.03, appearance=None):
     they are."""
     layout = StateLayout(model)
     appearance = appearance or Appearance(model.n_parts)
-    unrelated = None  # (only where some frame has colours: the tracker calls this every frame)
     for x, obs in zip(states, observations, strict=True):
         if obs.point_colours is None or obs.points.shape[0] == 0:
             continue
-        if unrelated is None:
-            unrelated = ~adjacent_parts(model)
+        # once per model (the tracker and pipeline.fit_observations call this every frame)
+        unrelated = _per_model(model, "_unrelated_parts_cache", 0, lambda: ~adjacent_parts(model))
         fr = frames(model, layout.check(x), layout)
         D = np.empty((obs.points.shape[0], model.n_parts))
         part_distances(np.ascontiguousarray(obs.points), fr.prim_R, fr.prim_c, fr.prim_l,
